@@ -1,0 +1,38 @@
+# Cart-pole swing-up: the fast problem (tens of ms per solve). `make iteration` uses this by default.
+problem:
+  name: swingup
+  intervals: 50          # Hermite-Simpson intervals
+  L_T: 200               # samples per trajectory (what the network outputs)
+  task_space:            # [low, high]; uniform sampling
+    pole_mass: [0.2, 0.4]        # kg
+    pole_length: [0.45, 0.6]     # m
+    T_min: [1.4, 1.7]            # s
+    T_max: [1.9, 2.3]            # s (kept inside one pump-count regime: a few switching surfaces, not a patchwork)
+    initial_angle: [-0.5, 0.5]   # rad; the swing direction flips at 0
+  force_max: 20.0
+  track_half_length: 1.5
+gtl:
+  method: gtl0
+  n_tasks: 1000
+  shard_size: 100
+  rho: 1.0               # relative to the normalised cost J/J0 (see docs/architecture.md)
+  gamma: 1.0
+  seed: 0
+network:
+  n_hidden_layers: 1
+  hidden_size: 200
+  n_up: 5
+  kernel_size: 5
+training:
+  epochs: 300
+  batch_size: 64
+  lr: 0.001
+  patience: 40
+  seed: 0
+execution:
+  executor: process
+  workers: 0             # one per core
+evaluation:
+  n_tasks: 200
+  seed: 10000
+  thresholds: [0.01, 0.05, 0.1]

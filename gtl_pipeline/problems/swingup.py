@@ -1,0 +1,198 @@
+"""Cart-pole swing-up: a problem that solves in tens of milliseconds, with a discontinuous optimal map.
+
+The pole starts at rest near hanging (theta = 0, angle theta0) and must end upright at rest with the
+cart back at the centre. "Upright" is theta_T^2 = pi^2: both +pi and -pi are allowed, so the swing
+direction is the optimiser's choice; it flips at theta0 = 0 where both directions cost the same.
+That switching surface is what plain regression averages over and GTL learns to avoid.
+
+Transcription: Hermite-Simpson (separated form) on `intervals` intervals, free final time T within
+the task's bounds. The L_T samples of X are the cubic Hermite interpolant of the scheme (the same
+polynomial the collocation constraints enforce), controls are the scheme's quadratic.
+"""
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from gtl_pipeline.config import ConfigError, check
+from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription
+
+G = 9.81
+
+DEFAULT_TASK_SPACE = {
+    "pole_mass": TaskParameter("pole_mass", 0.1, 1.0, "kg", "mass at the tip of the pole"),
+    "pole_length": TaskParameter("pole_length", 0.3, 1.0, "m", "pole length"),
+    "T_min": TaskParameter("T_min", 0.8, 3.0, "s", "lower bound of the duration"),
+    "T_max": TaskParameter("T_max", 1.0, 4.0, "s", "upper bound of the duration"),
+    "initial_angle": TaskParameter("initial_angle", -1.0, 1.0, "rad", "initial pole angle (0 = hanging)"),
+}
+
+OPTIONS = {
+    "name": "swingup", "intervals": 50, "L_T": 200, "task_space": None, "cart_mass": 1.0,
+    "force_max": 20.0, "track_half_length": 1.5,
+    # Per-channel scales of the guided penalty (x, theta, x_dot, theta_dot), T scale, nominal cost J0.
+    "channel_scales": [0.5, 1.0, 1.5, 4.0], "T_scale": 0.2, "cost_scale": 60.0,
+}
+
+
+def cartpole_dynamics(x, u, m_pole, length, m_cart):
+    """Point-mass pole on a cart (theta = 0 hanging down). Works on casadi and numpy values."""
+    sin, cos = (ca.sin, ca.cos) if isinstance(x, (ca.SX, ca.MX)) else (np.sin, np.cos)
+    _, th, dx, dth = x[0], x[1], x[2], x[3]
+    s, c = sin(th), cos(th)
+    den = m_cart + m_pole * s**2
+    ddx = (length * m_pole * s * dth**2 + u + m_pole * G * c * s) / den
+    ddth = -(length * m_pole * c * s * dth**2 + u * c + (m_cart + m_pole) * G * s) / (length * den)
+    return [dx, dth, ddx, ddth]
+
+
+class SwingUpProblem(Problem):
+    name = "swingup"
+
+    def __init__(self, config: dict | None = None):
+        config = dict(config or {})
+        unknown = sorted(set(config) - set(OPTIONS))
+        if unknown:
+            raise ConfigError(f"problem.{unknown[0]}: unknown key for swingup (allowed: {', '.join(OPTIONS)})")
+        opts = {**OPTIONS, **config}
+        check(isinstance(opts["intervals"], int) and 4 <= opts["intervals"] <= 500, "problem.intervals",
+              f"must be an integer in [4, 500], got {opts['intervals']!r}")
+        check(isinstance(opts["L_T"], int) and 8 <= opts["L_T"] <= 2000, "problem.L_T",
+              f"must be an integer in [8, 2000], got {opts['L_T']!r}")
+        for key in ("cart_mass", "force_max", "track_half_length", "T_scale", "cost_scale"):
+            check(float(opts[key]) > 0, f"problem.{key}", f"must be > 0, got {opts[key]!r}")
+        check(len(opts["channel_scales"]) == 4 and all(s > 0 for s in opts["channel_scales"]),
+              "problem.channel_scales", "must be 4 positive numbers")
+        self.task_space = TaskSpace.from_config(DEFAULT_TASK_SPACE, opts["task_space"], "problem.task_space")
+        lo = dict(zip(self.task_space.names, self.task_space.low))
+        hi = dict(zip(self.task_space.names, self.task_space.high))
+        check(hi["T_min"] <= lo["T_max"], "problem.task_space.T_min",
+              "every sampled T_min must be <= every sampled T_max (ranges overlap)")
+        self.opts = opts
+        self.N = opts["intervals"]
+        self.L_T = opts["L_T"]
+        self.state_names = ["cart_x", "pole_theta", "cart_x_vel", "pole_theta_vel"]
+        self.control_names = ["cart_force"]
+        self.error_channels = [1]  # the norm-inf metric is on the pole angle, in rad
+        self.channel_scales = np.asarray(opts["channel_scales"], float)
+        self.T_scale = float(opts["T_scale"])
+        self.cost_scale = float(opts["cost_scale"])
+
+    # ---- layout of w: knots x (N+1, 4), mids x (N, 4), knot u (N+1), mid u (N), T ----
+    def _split(self, w):
+        N = self.N
+        i = 0
+        xk = ca.reshape(w[i:i + 4 * (N + 1)], 4, N + 1); i += 4 * (N + 1)
+        xm = ca.reshape(w[i:i + 4 * N], 4, N); i += 4 * N
+        uk = w[i:i + N + 1]; i += N + 1
+        um = w[i:i + N]; i += N
+        return xk, xm, uk, um, w[i]
+
+    def _pack(self, xk, xm, uk, um, T) -> np.ndarray:
+        return np.concatenate([np.ravel(xk, order="F"), np.ravel(xm, order="F"), uk, um, [T]])
+
+    @property
+    def n_w(self) -> int:
+        return 4 * (2 * self.N + 1) + 2 * self.N + 1 + 1
+
+    def _sample_grid(self):
+        """Interval index and local coordinate of each of the L_T uniform samples (fixed, T-independent)."""
+        s = np.linspace(0.0, 1.0, self.L_T) * self.N
+        k = np.minimum(np.floor(s).astype(int), self.N - 1)
+        return k, s - k
+
+    def transcribe(self) -> Transcription:
+        N = self.N
+        w = ca.SX.sym("w", self.n_w)
+        tau = ca.SX.sym("tau", self.task_space.m)
+        names = self.task_space.names
+        m_pole, length = tau[names.index("pole_mass")], tau[names.index("pole_length")]
+        m_cart = self.opts["cart_mass"]
+        xk, xm, uk, um, T = self._split(w)
+        h = T / N
+
+        def f(x, u):
+            return ca.vertcat(*cartpole_dynamics(x, u, m_pole, length, m_cart))
+
+        fk = [f(xk[:, k], uk[k]) for k in range(N + 1)]
+        g, J = [], 0
+        for k in range(N):
+            fm = f(xm[:, k], um[k])
+            g.append(xm[:, k] - (xk[:, k] + xk[:, k + 1]) / 2 - h / 8 * (fk[k] - fk[k + 1]))
+            g.append(xk[:, k + 1] - xk[:, k] - h / 6 * (fk[k] + 4 * fm + fk[k + 1]))
+            J += h / 6 * (uk[k] ** 2 + 4 * um[k] ** 2 + uk[k + 1] ** 2)
+        g.append(xk[1, N] ** 2 - math.pi**2)  # upright, either way round
+        g = ca.vertcat(*g)
+
+        kk, sig = self._sample_grid()
+        X_rows, U_rows = [], []
+        for k, s in zip(kk, sig):
+            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+            X_rows.append((h00 * xk[:, k] + h10 * h * fk[k] + h01 * xk[:, k + 1] + h11 * h * fk[k + 1]).T)
+            l0, lm, l1 = 2 * (s - 0.5) * (s - 1), -4 * s * (s - 1), 2 * s * (s - 0.5)
+            U_rows.append(l0 * uk[k] + lm * um[k] + l1 * uk[k + 1])
+        X_samples = ca.vertcat(*X_rows)
+        U_samples = ca.vertcat(*U_rows)
+        n_g = g.numel()
+
+        def bounds(tau_num):
+            t = self.task_space.as_dict(tau_num)
+            inf = np.inf
+            d, fmax = self.opts["track_half_length"], self.opts["force_max"]
+            x_lo = np.tile([-d, -inf, -inf, -inf], 2 * N + 1)
+            x_hi = np.tile([d, inf, inf, inf], 2 * N + 1)
+            lbw = np.concatenate([x_lo, np.full(2 * N + 1, -fmax), [t["T_min"]]])
+            ubw = np.concatenate([x_hi, np.full(2 * N + 1, fmax), [t["T_max"]]])
+            # initial state at rest at the task's angle, final cart at the centre at rest
+            lbw[0:4] = ubw[0:4] = [0.0, t["initial_angle"], 0.0, 0.0]
+            for i in (0, 2, 3):
+                lbw[4 * N + i] = ubw[4 * N + i] = 0.0
+            zeros = np.zeros(n_g)
+            return lbw, ubw, zeros, zeros
+
+        return Transcription(w=w, g=g, J=J, tau=tau, X_samples=X_samples, T=T, U_samples=U_samples,
+                             bounds=bounds)
+
+    # ---- guesses ----
+    def initial_guess(self, tau) -> np.ndarray:
+        """Angle on a line from theta0 to +-pi (towards the side the pole already leans): converges reliably."""
+        t = self.task_space.as_dict(tau)
+        th0 = t["initial_angle"]
+        target = math.pi if th0 >= 0 else -math.pi
+        T = 0.5 * (t["T_min"] + t["T_max"])
+        s_k = np.linspace(0, 1, self.N + 1)
+        s_m = (s_k[:-1] + s_k[1:]) / 2
+
+        def states(s):
+            th = th0 + (target - th0) * s
+            return np.stack([np.zeros_like(s), th, np.zeros_like(s), np.full_like(s, (target - th0) / T)])
+
+        return self._pack(states(s_k), states(s_m), np.zeros(self.N + 1), np.zeros(self.N), T)
+
+    def guess_from_trajectory(self, tau, X, T) -> np.ndarray:
+        """Resample an L_T-sample trajectory (e.g. a network prediction) on the collocation grid.
+
+        Forces follow from the cart equation with x_ddot from differentiating x_dot, so the guess is
+        nearly dynamically consistent and Ipopt starts close to Z.
+        """
+        t = self.task_space.as_dict(tau)
+        T = float(np.clip(T, t["T_min"], t["T_max"]))
+        X = np.asarray(X, float)
+        s = np.linspace(0, 1, X.shape[0])
+        s_k = np.linspace(0, 1, self.N + 1)
+        s_m = (s_k[:-1] + s_k[1:]) / 2
+        interp = lambda q: np.stack([np.interp(q, s, X[:, i]) for i in range(4)])  # noqa: E731
+        xk, xm = interp(s_k), interp(s_m)
+        xk[:, 0] = [0.0, t["initial_angle"], 0.0, 0.0]
+        ddx = np.gradient(X[:, 2], s * T)
+        th, dth = X[:, 1], X[:, 3]
+        m, L, mc = t["pole_mass"], t["pole_length"], self.opts["cart_mass"]
+        u = (mc + m * np.sin(th) ** 2) * ddx - L * m * np.sin(th) * dth**2 - m * G * np.cos(th) * np.sin(th)
+        fmax = self.opts["force_max"]
+        u = np.clip(u, -fmax, fmax)
+        return self._pack(xk, xm, np.interp(s_k, s, u), np.interp(s_m, s, u), T)
+
+    def ipopt_options(self) -> dict:
+        return {"max_iter": 500, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10}

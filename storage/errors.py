@@ -1,0 +1,28 @@
+"""Storage exceptions: one type per failure a caller may want to handle differently."""
+from __future__ import annotations
+
+import os
+
+
+class StorageError(Exception):
+    """Base class of every error raised by `storage`."""
+
+
+class ShardError(StorageError):
+    """A file is not a readable shard of the expected kind (truncated, corrupt, wrong version...)."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        self.path = os.fspath(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+class OverwriteError(ShardError, FileExistsError):
+    """Refused to replace an existing file whose content differs (pass overwrite=True to allow)."""
+
+    def __init__(self, path: str | os.PathLike, reason: str = "exists with a different checksum; pass overwrite=True to replace it"):
+        super().__init__(path, reason)
+
+
+class RunDirError(StorageError):
+    """The run directory or its manifest is inconsistent with the request."""
