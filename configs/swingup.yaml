@@ -29,6 +29,7 @@ training:
   lr: 0.001
   patience: 40
   seed: 0
+  num_threads: 0      # 0: the orchestrator gives training every core (solvers are idle then)
 execution:
   executor: process
   workers: 0             # one per core

@@ -77,12 +77,10 @@ class ExecutionConfig:
 
     executor: str = "process"  # 'process' | 'serial'
     workers: int = 0  # 0 = one per core
-    torch_threads: int = 0  # 0 = all cores when training (solvers are idle then)
 
     def __post_init__(self):
         check(self.executor in ("process", "serial"), "executor", f"must be 'process' or 'serial', got {self.executor!r}")
         check(isinstance(self.workers, int) and self.workers >= 0, "workers", f"must be >= 0, got {self.workers!r}")
-        check(isinstance(self.torch_threads, int) and self.torch_threads >= 0, "torch_threads", "must be >= 0")
 
     @property
     def n_workers(self) -> int:

@@ -236,7 +236,7 @@ class TrajectoryNet(nn.Module):
         Xn, Tn = self.forward_normalised(self.normalise_tau(tau))
         return self.denormalise_outputs(Xn, Tn)
 
-    def predict(self, tau: np.ndarray, batch_size: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, tau: np.ndarray, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
         """numpy tau [n, m] (or [m]) -> (X [n, L_T, p], T [n]) float64 numpy, eval mode, no grad."""
         tau_np = np.asarray(tau, dtype=np.float64)
         if tau_np.ndim == 1:

@@ -80,10 +80,10 @@ def trajectory_table(meta: ShardMeta, batch: TrajectoryBatch) -> pa.Table:
     cols["X"] = _tensor(batch.X)
     cols["U"] = _tensor(batch.U)
     for name in _STRINGS:
-        cols[name] = pa.array(batch.__dict__[name].tolist(), pa.string())
+        cols[name] = pa.array(getattr(batch, name).tolist(), pa.string())
     cols["iterations"] = pa.array(batch.iterations, pa.int64())
     for name in _FLOATS[1:]:
-        cols[name] = pa.array(batch.__dict__[name], pa.float64())
+        cols[name] = pa.array(getattr(batch, name), pa.float64())
     cols.update(_guide_columns(batch))
     for name in meta.extra_names:
         cols[f"extra_{name}"] = _tensor(batch.extras[name])

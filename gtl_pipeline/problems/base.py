@@ -156,6 +156,7 @@ class Problem(ABC):
     channel_scales: np.ndarray
     T_scale: float
     cost_scale: float
+    extra_names: dict[str, list[str]] = {}  # extras of the transcription -> column names (stored in shards)
 
     @abstractmethod
     def transcribe(self) -> Transcription: ...

@@ -1,0 +1,41 @@
+# gtl-pipeline: `make test` and `make iteration` work on a fresh machine (Python 3.11, pip, gcc).
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+CONFIG ?= configs/swingup.yaml
+RUN_DIR ?= runs/$(basename $(notdir $(CONFIG)))
+STAMP   = $(VENV)/.installed
+
+.PHONY: setup test iteration evaluate inspect bench clean-venv
+
+$(BIN)/python:
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (or PYTHON=python3)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+# torch is pinned to 2.13.0 (the CPU build on this machine's disk); any other spec pulls GBs of CUDA wheels.
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+iteration: $(STAMP)
+	$(BIN)/gtl iteration --config $(CONFIG) --run-dir $(RUN_DIR)
+	$(BIN)/gtl inspect $(RUN_DIR)
+
+evaluate: $(STAMP)
+	$(BIN)/gtl evaluate --run-dir $(RUN_DIR)
+
+inspect: $(STAMP)
+	$(BIN)/gtl inspect $(RUN_DIR)
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_orchestration.py
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,252 @@
+"""The `gtl` command line: every stage of the pipeline, locally or as a cluster job.
+
+Errors a user can fix (bad config, corrupt shard, missing run) exit with status 2 and one line
+naming the field or file; nothing is written before the config has been validated.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+from gtl_pipeline.config import ConfigError
+
+
+class UserError(click.ClickException):
+    exit_code = 2
+
+
+def _fail_cleanly(fn):
+    """Turn the errors a user can act on into one clear line instead of a traceback."""
+    import functools
+
+    from storage import RunDirError, ShardError
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (ConfigError, ShardError, RunDirError, FileNotFoundError) as exc:
+            raise UserError(str(exc)) from None
+
+    return wrapper
+
+
+def _echo_json(obj) -> None:
+    click.echo(json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+@click.group()
+def main():
+    """Guided Trajectory Learning: learn a trajectory generator from trajectory optimisation."""
+
+
+config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False),
+                          help="YAML config (default: configs/swingup.yaml).")
+
+
+@main.command()
+@config_opt
+@click.option("--run-dir", required=True, type=click.Path(file_okay=False), help="Run directory (created if missing).")
+@click.option("--iterations", default=1, show_default=True, type=click.IntRange(1, 100))
+@click.option("--no-progress", is_flag=True)
+@_fail_cleanly
+def run(config_path, run_dir, iterations, no_progress):
+    """Run ITERATIONS more GTL-0 iterations of a run (iteration 0 is Regression)."""
+    from orchestrator.iteration import run as run_iterations
+
+    for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress):
+        _print_iteration(summary)
+
+
+def _print_iteration(s: dict) -> None:
+    g = s.get("guidance") or {}
+    extra = f", rho*D/J median {g['median_rho_D_over_J']:.3g}" if g else ""
+    click.echo(f"iteration {s['iteration']} ({s['method']}): {s['counts']} starts {s['starts']}{extra}; "
+               f"solve {s['solve_wall_s']:.1f} s, train {s['train_wall_s']:.1f} s (best epoch "
+               f"{s['train']['best_epoch']}, val loss {s['train']['best_val_loss']:.4g}) -> {s['run_dir']}")
+
+
+@main.command()
+@config_opt
+@click.option("--run-dir", required=True, type=click.Path(file_okay=False))
+@click.option("--no-progress", is_flag=True)
+@_fail_cleanly
+def iteration(config_path, run_dir, no_progress):
+    """Run the next iteration of a run directory (what `make iteration` calls)."""
+    from orchestrator.iteration import run_iteration
+
+    _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress))
+
+
+@main.command()
+@config_opt
+@click.option("--tasks", "n_tasks", required=True, type=click.IntRange(1, None), help="Number of tasks to sample.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Output folder (a run directory).")
+@click.option("--seed", default=None, type=int, help="Sampling seed (default: the config's gtl.seed).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary.")
+@_fail_cleanly
+def solve(config_path, n_tasks, out, seed, as_json):
+    """Solve sampled tasks (original problems, no learning), write shards, summarise."""
+    from gtl_pipeline.config import config_to_yaml, load_config
+    from orchestrator.iteration import solve_stage, write_tasks
+    from orchestrator.sampling import sample_tasks
+    from storage import RunDir, summarize
+
+    overrides = {"gtl.n_tasks": n_tasks}
+    if seed is not None:
+        overrides["gtl.seed"] = seed
+    cfg = load_config(config_path, overrides)
+    problem = cfg.make_problem()
+    rd = RunDir(out)
+    rd.create(cfg.raw, config_to_yaml(cfg))
+    ids, tau = sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0)
+    shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
+    solve_stage(rd, cfg, problem, 0, shards, show_progress=not as_json)
+    summary = summarize(rd.trajectories_dir(0))
+    if as_json:
+        _echo_json(summary)
+    else:
+        from storage import format_summary
+
+        click.echo(format_summary(summary))
+
+
+@main.group()
+def worker():
+    """Commands a cluster job runs."""
+
+
+@worker.command("solve-shard")
+@click.argument("shard", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", default=None, type=click.Path(dir_okay=False),
+              help="Output trajectory shard (default: ../trajectories/<name> next to the task shard's folder).")
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False),
+              help="Config with the problem section (default: the run's config.yaml above the shard).")
+@_fail_cleanly
+def solve_shard_cmd(shard, out, config_path):
+    """Solve one task shard into one trajectory shard (+ MCAP); prints the worker's JSON report."""
+    from gtl_pipeline.config import load_config
+    from workers.solve_shard import solve_shard
+
+    shard = Path(shard)
+    if config_path is None:
+        for parent in shard.resolve().parents:
+            if (parent / "config.yaml").exists():
+                config_path = parent / "config.yaml"
+                break
+        else:
+            raise UserError(f"{shard}: no config.yaml above it; pass --config")
+    cfg = load_config(config_path)
+    out = Path(out) if out else shard.parent.parent / "trajectories" / shard.name
+    report = solve_shard(shard, out, cfg.problem, warm_from_targets=cfg.gtl.warm_start_from_targets)
+    _echo_json(report.to_dict())
+
+
+@main.command()
+@click.option("--run-dir", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--iteration", "k", required=True, type=click.IntRange(0, None))
+@_fail_cleanly
+def train(run_dir, k):
+    """(Re)train W^k on iteration k's stored trajectories and publish the next targets."""
+    from orchestrator.iteration import open_run, publish_targets, train_stage
+
+    rd, cfg = open_run(run_dir)
+    problem = cfg.make_problem()
+    summary = train_stage(rd, cfg, problem, k)
+    publish_targets(rd, cfg, problem, k)
+    _echo_json(summary)
+
+
+@main.command()
+@click.option("--run-dir", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--no-control", is_flag=True, help="Skip the Regression data-size control.")
+@click.option("--json", "as_json", is_flag=True)
+@_fail_cleanly
+def evaluate(run_dir, no_control, as_json):
+    """Held-out errors of every iteration's network (vs original optimum and vs guided solution)."""
+    from orchestrator.evaluation import evaluate_run, format_evaluation
+
+    result = evaluate_run(run_dir, control=not no_control, show_progress=not as_json)
+    if as_json:
+        _echo_json(result)
+    else:
+        click.echo(format_evaluation(result))
+
+
+@main.command()
+@click.argument("path", type=click.Path(exists=True))
+@click.option("--json", "as_json", is_flag=True)
+@_fail_cleanly
+def inspect(path, as_json):
+    """Summarise a shard, an iteration folder or a run: statuses, solve times, task ranges, schema."""
+    from storage import format_summary, summarize
+
+    summary = summarize(path)
+    if as_json:
+        _echo_json(summary)
+    else:
+        click.echo(format_summary(summary))
+
+
+@main.command()
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--tau", "tau_items", multiple=True, help="name=value, one per task parameter.")
+@click.option("--out", type=click.Path(dir_okay=False), help="Write X [L_T, p] and T to this .npz.")
+@click.option("--json", "as_json", is_flag=True)
+@_fail_cleanly
+def predict(checkpoint, tau_items, out, as_json):
+    """Predict the trajectory of one task with a trained network."""
+    from gtl_pipeline.training import load_checkpoint
+
+    net, meta = load_checkpoint(checkpoint)
+    names = meta.get("param_names") or []
+    given = {}
+    for item in tau_items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise UserError(f"--tau {item!r}: expected name=value")
+        given[name] = float(value)
+    missing = [n for n in names if n not in given]
+    unknown = [n for n in given if n not in names]
+    if missing or unknown:
+        raise UserError(f"--tau: missing {missing}, unknown {unknown}; parameters are {names}")
+    tau = np.array([[given[n] for n in names]])
+    X, T = net.predict(tau)
+    if out:
+        np.savez(out, X=X[0], T=T[0], tau=tau[0], state_names=np.array(meta.get("state_names", [])))
+    if as_json or not out:
+        _echo_json({"T": float(T[0]), "X": X[0].tolist(), "state_names": meta.get("state_names")})
+
+
+@main.command()
+@click.argument("path", type=click.Path(exists=True))
+@click.option("--json", "as_json", is_flag=True)
+@_fail_cleanly
+def validate(path, as_json):
+    """Re-check stored or predicted trajectories numerically (Pinocchio for the robot, numpy for swing-up)."""
+    from gtl_pipeline.validation import validate_shard
+
+    paths = sorted(Path(path).rglob("shard_*.parquet")) if Path(path).is_dir() else [Path(path)]
+    paths = [p for p in paths if "tasks" not in p.parts and "targets" not in p.parts]
+    results = [validate_shard(p) for p in paths]
+    n = sum(r["n"] for r in results)
+    passed = sum(r["n_passed"] for r in results)
+    summary = {"path": str(path), "shards": results, "n": n, "n_passed": passed,
+               "pass_fraction": passed / n if n else float("nan")}
+    if as_json:
+        _echo_json(summary)
+        return
+    for r in results:
+        for t in r["trajectories"]:
+            if not t["passed"]:
+                worst = ", ".join(f"{k}={v:.3g}" for k, v in t["violations"].items() if v > t["limits"].get(k, 0))
+                click.echo(f"{r['path']} task {t['task_id']}: FAIL {worst}")
+    click.echo(f"{passed}/{n} trajectories pass ({summary['pass_fraction']:.1%})")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

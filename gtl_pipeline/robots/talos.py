@@ -1,0 +1,182 @@
+"""Talos legs: URDF lookup (example-robot-data), reduction to the 12 leg joints, morphology.
+
+The URDF is located through the installed ``example-robot-data`` distribution (a cmeel wheel: its
+files live under ``<site-packages>/cmeel.prefix/share/example-robot-data/robots``), never through a
+machine path.  Lookup order: ``$EXAMPLE_ROBOT_DATA_MODEL_DIR`` (a ``robots`` folder), the files of the
+installed distribution (``importlib.metadata``), then ``cmeel.consts.CMEEL_PREFIX`` and the
+``example_robot_data`` Python module of older releases.
+
+Morphology (see docs/walking.md):
+- ``thigh_scale`` scales the knee joint placement (hip -> knee translation) and the z component
+  (along the leg) of the thigh link COM offset; ``shank_scale`` does the same for the ankle joint
+  placement and the shank link.  Link masses and rotational inertias about their COM are kept.
+- ``payload_kg`` is a point mass rigidly attached to the pelvis (base) at ``PAYLOAD_OFFSET`` in the
+  base frame (on the torso, in the sagittal plane: left/right symmetry is kept).
+"""
+from __future__ import annotations
+
+import functools
+import importlib.metadata
+import os
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+URDF_RELPATH = "talos_data/robots/talos_reduced.urdf"
+SRDF_RELPATH = "talos_data/srdf/talos.srdf"
+
+LEG_JOINT_NAMES: list[str] = [f"leg_left_{i}_joint" for i in range(1, 7)] + [
+    f"leg_right_{i}_joint" for i in range(1, 7)
+]
+LEFT_SOLE_FRAME = "left_sole_link"
+RIGHT_SOLE_FRAME = "right_sole_link"
+BASE_JOINT_NAME = "root_joint"
+
+# Flat contact patch of the sole, from the collision mesh ankle_X_collision.stl: the faces within
+# 5 mm of its lowest point (z = -0.1074 in the ankle frame, 0.4 mm under the sole frame) span
+# x in [-0.111, 0.100], y in [-0.062, 0.062] (sole frame).  We use the centred rectangle
+# |x| <= 0.100, |y| <= 0.062 (see sole_patch_from_mesh()).
+SOLE_HALF_LENGTH = 0.100
+SOLE_HALF_WIDTH = 0.062
+
+GRAVITY = 9.81  # Pinocchio's default (model.gravity = [0, 0, -9.81])
+
+# Knee (thigh) and ankle (shank) joints whose placements are scaled, and the links (bodies of the
+# parent joints) whose COM offsets are scaled.
+THIGH_SCALED_JOINTS = ("leg_left_4_joint", "leg_right_4_joint")  # placement: hip -> knee
+SHANK_SCALED_JOINTS = ("leg_left_5_joint", "leg_right_5_joint")  # placement: knee -> ankle
+THIGH_BODIES = ("leg_left_3_joint", "leg_right_3_joint")  # bodies carried by these joints
+SHANK_BODIES = ("leg_left_4_joint", "leg_right_4_joint")
+
+PAYLOAD_OFFSET = np.array([0.0, 0.0, 0.20])  # payload COM in the base (pelvis) frame [m]
+
+
+def robots_dir() -> Path:
+    """The ``robots`` folder of the installed example-robot-data."""
+    candidates: list[Path] = []
+    env = os.environ.get("EXAMPLE_ROBOT_DATA_MODEL_DIR")
+    if env:
+        candidates.append(Path(env))
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+        for f in dist.files or ():
+            s = str(f)
+            if s.endswith(URDF_RELPATH):
+                candidates.append(Path(dist.locate_file(f)).parents[2])
+                break
+        candidates.append(Path(dist.locate_file("cmeel.prefix/share/example-robot-data/robots")))
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    try:
+        from cmeel.consts import CMEEL_PREFIX  # type: ignore
+
+        candidates.append(Path(CMEEL_PREFIX) / "share/example-robot-data/robots")
+    except Exception:
+        pass
+    try:  # older example-robot-data releases ship a Python module
+        import example_robot_data  # type: ignore
+
+        candidates.append(Path(example_robot_data.getModelPath(URDF_RELPATH)) / "robots")
+    except Exception:
+        pass
+    for c in candidates:
+        if (c / URDF_RELPATH).is_file():
+            return c
+    raise FileNotFoundError(
+        f"{URDF_RELPATH} not found in the installed example-robot-data (tried {candidates})"
+    )
+
+
+def urdf_path() -> Path:
+    return robots_dir() / URDF_RELPATH
+
+
+def srdf_path() -> Path:
+    return robots_dir() / SRDF_RELPATH
+
+
+@functools.lru_cache(maxsize=1)
+def _full_model() -> pin.Model:
+    model = pin.buildModelFromUrdf(str(urdf_path()), pin.JointModelFreeFlyer())
+    pin.loadReferenceConfigurations(model, str(srdf_path()), False)
+    return model
+
+
+@functools.lru_cache(maxsize=1)
+def _reduced_base() -> tuple[pin.Model, np.ndarray]:
+    full = _full_model()
+    q_ref = full.referenceConfigurations["half_sitting"].copy()
+    lock = [full.getJointId(n) for n in full.names[2:] if n not in LEG_JOINT_NAMES]
+    # Upper body locked at neutral (zero joint angles); its mass is aggregated into the pelvis.
+    q_lock = pin.neutral(full)
+    red = pin.buildReducedModel(full, lock, q_lock)
+    assert list(red.names[2:]) == LEG_JOINT_NAMES, list(red.names)
+    q_half = np.array([q_ref[full.joints[full.getJointId(n)].idx_q] for n in LEG_JOINT_NAMES])
+    return red, q_half
+
+
+def half_sitting() -> np.ndarray:
+    """The 12 leg joint angles of the SRDF ``half_sitting`` posture (LEG_JOINT_NAMES order)."""
+    return _reduced_base()[1].copy()
+
+
+def apply_morphology(
+    model: pin.Model, thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0
+) -> pin.Model:
+    """Return a copy of the (default-morphology) reduced model with the morphology applied."""
+    m = model.copy()
+    for names, s in ((THIGH_SCALED_JOINTS, thigh_scale), (SHANK_SCALED_JOINTS, shank_scale)):
+        for n in names:
+            j = m.getJointId(n)
+            M = m.jointPlacements[j]
+            m.jointPlacements[j] = pin.SE3(M.rotation, M.translation * s)
+    for names, s in ((THIGH_BODIES, thigh_scale), (SHANK_BODIES, shank_scale)):
+        for n in names:
+            j = m.getJointId(n)
+            I = m.inertias[j]
+            c = I.lever.copy()
+            c[2] *= s
+            m.inertias[j] = pin.Inertia(I.mass, c, I.inertia)
+    if payload_kg != 0.0:
+        j = m.getJointId(BASE_JOINT_NAME)
+        m.inertias[j] = m.inertias[j] + pin.Inertia(
+            float(payload_kg), PAYLOAD_OFFSET.copy(), np.zeros((3, 3))
+        )
+    return m
+
+
+def load_talos_legs(thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0) -> pin.Model:
+    """Free-flyer Talos reduced to its 12 leg joints (nq 19, nv 18), morphology applied."""
+    if not (thigh_scale > 0 and shank_scale > 0 and payload_kg >= 0):
+        raise ValueError("thigh_scale, shank_scale must be > 0 and payload_kg >= 0")
+    return apply_morphology(_reduced_base()[0], thigh_scale, shank_scale, payload_kg)
+
+
+def sole_patch_from_mesh(tol: float = 0.005) -> dict[str, float]:
+    """Bounding box (sole frame) of the collision-mesh faces within ``tol`` of the lowest point."""
+    import struct
+
+    stl = (robots_dir() / "talos_data/meshes/v2/ankle_X_collision.stl").read_bytes()
+    n = struct.unpack("<I", stl[80:84])[0]
+    rec = np.frombuffer(stl[84 : 84 + 50 * n], dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]))
+    v = rec["v"].reshape(-1, 3).astype(float)
+    model = _reduced_base()[0]
+    z_sole = model.frames[model.getFrameId(LEFT_SOLE_FRAME)].placement.translation[2]
+    low = v[v[:, 2] < v[:, 2].min() + tol]
+    return {
+        "x_min": low[:, 0].min(), "x_max": low[:, 0].max(),
+        "y_min": low[:, 1].min(), "y_max": low[:, 1].max(),
+        "z_bottom": v[:, 2].min() - z_sole,
+    }
+
+
+def joint_limits(model: pin.Model | None = None) -> dict[str, np.ndarray]:
+    """URDF position / velocity / effort limits of the 12 leg joints (LEG_JOINT_NAMES order)."""
+    model = model or _reduced_base()[0]
+    return {
+        "q_min": model.lowerPositionLimit[7:].copy(),
+        "q_max": model.upperPositionLimit[7:].copy(),
+        "v_max": model.velocityLimit[6:].copy(),
+        "tau_max": model.effortLimit[6:].copy(),
+    }

@@ -1,0 +1,114 @@
+"""Synthetic, physically consistent reference trajectories (for tests and figure smoke checks).
+
+These are not optimal: they are built by inverse kinematics so that every validation check has a
+known-good input, independently of the trajectory-optimisation code.
+
+``walking_reference`` : the right foot follows a minimum-jerk path from (-L, -w, 0) to (+L, -w, 0)
+with the height profile ``h (4 s (1 - s))^2`` while the left sole stays at the origin, the base
+stays level at a fixed height and the centre of mass stays above the left sole. The IK is solved on
+a fine grid (``oversample`` x finer than the output), velocities and accelerations are finite
+differences on that grid (errors ~1e-6), and the torques and stance wrench come from ``pin.rnea``
+with those accurate accelerations and the 18x18 contact split.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .walking import N_JOINTS, WalkingModel
+
+HALF_SITTING_LEG = np.array([0.0, 0.0, -0.411354, 0.859395, -0.448041, 0.0] * 2)
+
+
+@dataclass
+class WalkingReference:
+    t: np.ndarray        # [L_T]
+    X: np.ndarray        # [L_T, 24]
+    T: float
+    U: np.ndarray        # [L_T, 12]
+    extras: dict         # base_q [L_T,7], base_v [L_T,6], stance_wrench [L_T,6]
+    tau: dict
+
+
+def _min_jerk(s):
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def _ik(wm: WalkingModel, q0: np.ndarray, right_target: pin.SE3, base_z: float, com_xy: np.ndarray,
+        iters: int = 50, tol: float = 1e-11) -> np.ndarray:
+    model, data = wm.model, wm.data
+    q = q0.copy()
+    for _ in range(iters):
+        pin.forwardKinematics(model, data, q)
+        pin.updateFramePlacements(model, data)
+        pin.computeJointJacobians(model, data, q)
+        Ml, Mr = data.oMf[wm.left], data.oMf[wm.right]
+        err_l = pin.log6(Ml).vector
+        err_r = pin.log6(right_target.inverse() * Mr).vector
+        Rb = data.oMi[1].rotation
+        err_b = pin.log3(Rb)
+        com = pin.centerOfMass(model, data, q)
+        err = np.concatenate([err_l, err_r, err_b, [data.oMi[1].translation[2] - base_z], com[:2] - com_xy])
+        if np.max(np.abs(err)) < tol:
+            return q
+        Jl = pin.Jlog6(Ml) @ pin.getFrameJacobian(model, data, wm.left, pin.LOCAL)
+        Jr = pin.Jlog6(right_target.inverse() * Mr) @ pin.getFrameJacobian(model, data, wm.right, pin.LOCAL)
+        Jb = np.zeros((3, model.nv))
+        Jb[:, 3:6] = pin.Jlog3(Rb)
+        Jz = np.zeros((1, model.nv))
+        Jz[0, :3] = Rb[2, :]
+        Jc = pin.jacobianCenterOfMass(model, data, q)[:2]
+        J = np.vstack([Jl, Jr, Jb, Jz, Jc])
+        dq = -np.linalg.solve(J, err)
+        q = pin.integrate(model, q, dq)
+    raise RuntimeError(f"IK did not converge (residual {np.max(np.abs(err)):.2e})")
+
+
+def contact_split(wm: WalkingModel, q: np.ndarray, v: np.ndarray, a: np.ndarray):
+    """(tau [12], wrench [6]) with rnea(q, v, a) = S^T tau + J_left^T wrench."""
+    model, data = wm.model, wm.data
+    rhs = pin.rnea(model, data, q, v, a).copy()
+    J = pin.computeFrameJacobian(model, data, q, wm.left, pin.LOCAL)
+    ST = np.zeros((model.nv, N_JOINTS))
+    ST[wm.idx_v, np.arange(N_JOINTS)] = 1.0
+    sol = np.linalg.solve(np.hstack([ST, J.T]), rhs)
+    return sol[:N_JOINTS], sol[N_JOINTS:]
+
+
+def walking_reference(wm: WalkingModel, L_T: int = 41, T: float = 0.8, step_length: float = 0.1,
+                      step_width: float = 0.17, clearance: float = 0.05, base_height: float = 1.0,
+                      oversample: int = 20, T_min: float = 0.6, T_max: float = 1.2) -> WalkingReference:
+    model = wm.model
+    n_f = oversample * (L_T - 1) + 1
+    tf = np.linspace(0.0, T, n_f)
+    s = tf / T
+    x = -step_length + 2 * step_length * _min_jerk(s)
+    z = clearance * (4 * s * (1 - s)) ** 2
+    q = wm.full_q(np.array([0.0, 0.0, base_height, 0, 0, 0, 1]), HALF_SITTING_LEG)
+    Qf = np.zeros((n_f, model.nq))
+    for k in range(n_f):
+        target = pin.SE3(np.eye(3), np.array([x[k], -step_width, z[k]]))
+        q = _ik(wm, q, target, base_height, np.zeros(2))
+        Qf[k] = q
+    hf = tf[1] - tf[0]
+    # velocities / accelerations in the tangent space (difference the configurations on the group)
+    D = np.array([pin.difference(model, Qf[k], Qf[k + 1]) for k in range(n_f - 1)]) / hf
+    Vf = np.zeros((n_f, model.nv))
+    Vf[1:-1] = 0.5 * (D[1:] + D[:-1])
+    Vf[0] = 1.5 * D[0] - 0.5 * D[1]
+    Vf[-1] = 1.5 * D[-1] - 0.5 * D[-2]
+    Af = np.gradient(Vf, hf, axis=0, edge_order=2)
+    idx = np.arange(0, n_f, oversample)
+    Q, V, A = Qf[idx], Vf[idx], Af[idx]
+    U = np.zeros((L_T, N_JOINTS))
+    W = np.zeros((L_T, 6))
+    for k in range(L_T):
+        U[k], W[k] = contact_split(wm, Q[k], V[k], A[k])
+    X = np.hstack([Q[:, wm.idx_q], V[:, wm.idx_v]])
+    tau = {"step_length": step_length, "step_width": step_width, "clearance": clearance,
+           "T_min": T_min, "T_max": T_max, "thigh_scale": 1.0, "shank_scale": 1.0, "payload_mass": 0.0}
+    return WalkingReference(t=tf[idx], X=X, T=T, U=U,
+                            extras={"base_q": Q[:, :7].copy(), "base_v": V[:, :6].copy(), "stance_wrench": W},
+                            tau=tau)

@@ -1,0 +1,417 @@
+"""Independent Pinocchio re-check of a Talos walking step (stored solution or network prediction).
+
+Conventions (see ``gtl_pipeline.problems.talos_walk``): ``X [L_T, 24]`` = 12 leg joint positions
+then 12 joint velocities (``LEG_JOINT_NAMES`` order) at the uniform times ``t_k = k T / (L_T - 1)``;
+single support on the LEFT foot, flat and fixed, world frame = left sole frame at the origin; the
+right foot lifts from ``(-step_length, -step_width, 0)`` and lands flat at ``(+step_length,
+-step_width, 0)``. ``U [L_T, 12]`` joint torques; extras ``base_q [L_T, 7]`` (xyz + quaternion xyzw,
+Pinocchio's free-flyer configuration), ``base_v [L_T, 6]`` (Pinocchio's free-flyer velocity: linear,
+angular, in the base frame), ``stance_wrench [L_T, 6]`` (force, torque about the left sole origin, in
+the left sole frame, applied by the ground on the robot).
+
+Nothing here uses the CasADi transcription: the whole-body quantities are re-derived from the joint
+samples with Pinocchio.
+
+Derivative scheme (documented contract of this module)
+------------------------------------------------------
+* Base pose: forward kinematics with the base at identity gives ``base_M_sole(q)``; the stance sole
+  is at the world origin, so ``world_M_base = base_M_sole^-1``.
+* Base velocity: ``J_sole(q) [v_b; v_j] = 0`` with the 6x18 LOCAL sole Jacobian, i.e.
+  ``v_b = -J_b^-1 J_j v_j`` (``J_b`` is the 6x6 base block, always invertible).
+* Joint accelerations: second-order finite differences of the joint *velocity* samples,
+  ``a_k = (v_{k+1} - v_{k-1}) / 2h`` inside and the second-order one-sided formulas
+  ``(-3 v_0 + 4 v_1 - v_2) / 2h`` / ``(3 v_N - 4 v_{N-1} + v_{N-2}) / 2h`` at the ends
+  (``numpy.gradient(..., edge_order=2)``), ``h = T / (L_T - 1)``. The error is O(h^2); it is the
+  reason the inverse-dynamics tolerance is not at machine precision.
+* Base acceleration: the stance sole does not accelerate, ``J a + dJ v = 0`` (``dJ v`` is the sole's
+  spatial acceleration drift at zero joint acceleration; the sole's velocity is zero so spatial and
+  classical accelerations coincide): ``a_b = -J_b^-1 (J_j a_j + dJ v)``.
+* Implied torques and stance wrench: ``rnea(q, v, a) = M a + h`` and the square 18x18 system
+  ``[S^T  J^T] [tau; f] = M a + h`` (``S^T = [0; I_12]``).
+* Kinematic consistency of the samples: the trapezoidal defect
+  ``(q_{k+1} - q_k) / h - (v_k + v_{k+1}) / 2`` (rad/s), O(h^2) for any smooth trajectory.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Callable, Mapping
+
+import numpy as np
+import pinocchio as pin
+
+from .report import ValidationReport
+
+# Names provided by gtl_pipeline.robots; the fallbacks are only used while that package is not there.
+try:  # pragma: no cover - depends on the robots package being present
+    from gtl_pipeline.robots import (LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME,
+                                     SOLE_HALF_LENGTH, SOLE_HALF_WIDTH)
+except ImportError:  # pragma: no cover
+    LEG_JOINT_NAMES = tuple(f"leg_{side}_{i}_joint" for side in ("left", "right") for i in range(1, 7))
+    LEFT_SOLE_FRAME = "left_sole_link"
+    RIGHT_SOLE_FRAME = "right_sole_link"
+    SOLE_HALF_LENGTH = 0.10
+    SOLE_HALF_WIDTH = 0.065
+
+N_JOINTS = 12
+
+
+@dataclass(frozen=True)
+class WalkingTolerances:
+    """Physical thresholds and the tolerance of every named check (SI units).
+
+    Physical thresholds: ``friction_mu``, ``min_normal_force`` [N], ``cop_margin`` [m] (the CoP must
+    stay ``cop_margin`` inside the sole edges), ``sole_half_length`` / ``sole_half_width`` (None ->
+    the robot package's SOLE_HALF_*), ``limit_scale`` (fraction of the URDF velocity/torque limits
+    that is allowed, 1.0 = the URDF values).
+    Tolerances: one per violation name in the report.
+    """
+
+    # physical thresholds
+    friction_mu: float = 0.7
+    min_normal_force: float = 10.0
+    cop_margin: float = 0.0
+    sole_half_length: float | None = None
+    sole_half_width: float | None = None
+    limit_scale: float = 1.0
+    # tolerances, one per check (the names of the report entries)
+    inverse_dynamics_residual: float = 5.0   # N or N m, max |M a + h - S^T U - J^T f| (stored only)
+    velocity_consistency: float = 0.05       # rad/s, trapezoidal defect between q and v samples
+    stance_foot_drift: float = 2e-3          # m, left sole position error given base_q (stored only)
+    stance_foot_rotation: float = 2e-3       # rad, left sole orientation error given base_q
+    stance_foot_velocity: float = 1e-2       # m/s (and rad/s), |J_sole v| given base_v (stored only)
+    normal_force: float = 1.0                # N below min_normal_force
+    friction: float = 1.0                    # N outside the friction pyramid
+    cop: float = 2e-3                        # m outside the (shrunk) sole
+    joint_position_limit: float = 1e-4       # rad
+    joint_velocity_limit: float = 1e-3       # rad/s
+    torque_limit: float = 1.0                # N m (implied torques carry the O(h^2) scheme error)
+    landing_position: float = 2e-3           # m, right sole at T vs (+step_length, -step_width, 0)
+    landing_orientation: float = 5e-3        # rad, right sole at T vs flat, yaw 0
+    initial_foot_position: float = 2e-3      # m, right sole at 0 vs (-step_length, -step_width, 0)
+    initial_foot_orientation: float = 5e-3   # rad
+    clearance: float = 2e-3                  # m below the required mid-step height
+    swing_foot_penetration: float = 2e-3     # m, lowest right-sole corner below the ground
+    duration: float = 1e-6                   # s outside [T_min, T_max]
+
+    @classmethod
+    def from_dict(cls, d: Mapping | None) -> "WalkingTolerances":
+        if d is None:
+            return cls()
+        if isinstance(d, cls):
+            return d
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown walking tolerance {unknown[0]!r} (allowed: {', '.join(sorted(names))})")
+        return cls(**dict(d))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------------------------------
+# Models (cached per morphology: building and reducing the URDF takes ~0.1-0.5 s)
+# --------------------------------------------------------------------------------------------------
+
+MORPHOLOGY_PARAMS = {"thigh_scale": ("thigh_scale", 1.0), "shank_scale": ("shank_scale", 1.0),
+                     "payload_mass": ("payload_kg", 0.0), "payload_kg": ("payload_kg", 0.0),
+                     "payload": ("payload_kg", 0.0)}
+
+
+def morphology_from_tau(tau: Mapping[str, float]) -> dict[str, float]:
+    """The keyword arguments of ``load_talos_legs`` implied by the task (defaults when absent)."""
+    out = {"thigh_scale": 1.0, "shank_scale": 1.0, "payload_kg": 0.0}
+    for name, (kw, _) in MORPHOLOGY_PARAMS.items():
+        if name in tau:
+            out[kw] = float(tau[name])
+    return out
+
+
+def _default_loader(**kw) -> pin.Model:
+    from gtl_pipeline.robots import load_talos_legs
+
+    return load_talos_legs(**kw)
+
+
+class WalkingModel:
+    """A Pinocchio model of the legs plus what the checks need (ids, limits, data)."""
+
+    def __init__(self, model: pin.Model):
+        self.model = model
+        self.data = model.createData()
+        if model.nq != 7 + N_JOINTS or model.nv != 6 + N_JOINTS:
+            raise ValueError(f"expected a free-flyer model with 12 joints, got nq={model.nq}, nv={model.nv}")
+        self.left = model.getFrameId(LEFT_SOLE_FRAME)
+        self.right = model.getFrameId(RIGHT_SOLE_FRAME)
+        for name, fid in ((LEFT_SOLE_FRAME, self.left), (RIGHT_SOLE_FRAME, self.right)):
+            if fid >= model.nframes:
+                raise ValueError(f"frame {name!r} not in the model")
+        jids = [model.getJointId(n) for n in LEG_JOINT_NAMES]
+        if any(j >= model.njoints for j in jids):
+            missing = [n for n, j in zip(LEG_JOINT_NAMES, jids) if j >= model.njoints]
+            raise ValueError(f"joints {missing} not in the model")
+        self.idx_q = np.array([model.joints[j].idx_q for j in jids])
+        self.idx_v = np.array([model.joints[j].idx_v for j in jids])
+        self.q_lower = np.asarray(model.lowerPositionLimit)[self.idx_q].copy()
+        self.q_upper = np.asarray(model.upperPositionLimit)[self.idx_q].copy()
+        self.v_limit = np.asarray(model.velocityLimit)[self.idx_v].copy()
+        self.tau_limit = np.asarray(model.effortLimit)[self.idx_v].copy()
+        self.mass = float(sum(model.inertias[i].mass for i in range(model.njoints)))
+
+    def full_q(self, base_q: np.ndarray, qj: np.ndarray) -> np.ndarray:
+        q = np.zeros(self.model.nq)
+        q[:7] = base_q
+        q[self.idx_q] = qj
+        return q
+
+    def full_v(self, base_v: np.ndarray, vj: np.ndarray) -> np.ndarray:
+        v = np.zeros(self.model.nv)
+        v[:6] = base_v
+        v[self.idx_v] = vj
+        return v
+
+
+class ModelCache:
+    """Pinocchio models keyed by morphology (thigh scale, shank scale, payload)."""
+
+    def __init__(self, loader: Callable[..., pin.Model] | None = None, maxsize: int = 64):
+        self.loader = loader or _default_loader
+        self.maxsize = maxsize
+        self._models: dict[tuple, WalkingModel] = {}
+
+    @staticmethod
+    def key(morph: Mapping[str, float]) -> tuple:
+        return tuple(round(float(morph[k]), 9) for k in ("thigh_scale", "shank_scale", "payload_kg"))
+
+    def get(self, tau: Mapping[str, float] | None = None, **morph) -> WalkingModel:
+        m = morphology_from_tau(tau or {})
+        m.update(morph)
+        k = self.key(m)
+        if k not in self._models:
+            if len(self._models) >= self.maxsize:
+                self._models.pop(next(iter(self._models)))
+            self._models[k] = WalkingModel(self.loader(thigh_scale=k[0], shank_scale=k[1], payload_kg=k[2]))
+        return self._models[k]
+
+    def __len__(self):
+        return len(self._models)
+
+
+_IDENTITY_BASE = np.array([0.0, 0, 0, 0, 0, 0, 1])
+
+
+# --------------------------------------------------------------------------------------------------
+# Whole-body reconstruction from the joint samples
+# --------------------------------------------------------------------------------------------------
+
+@dataclass
+class StanceDynamics:
+    """Everything implied by the joint samples with the left sole fixed at the origin."""
+
+    t: np.ndarray          # [L_T]
+    q: np.ndarray          # [L_T, 19] full configurations (base from FK)
+    v: np.ndarray          # [L_T, 18]
+    a: np.ndarray          # [L_T, 18]
+    tau: np.ndarray        # [L_T, 12] implied joint torques
+    wrench: np.ndarray     # [L_T, 6] implied stance wrench (left sole frame)
+    rnea: np.ndarray       # [L_T, 18] M a + h
+    jac: np.ndarray        # [L_T, 6, 18] LOCAL left sole Jacobian
+
+
+def base_pose_from_stance(wm: WalkingModel, qj: np.ndarray) -> np.ndarray:
+    """Free-flyer configuration (xyz, quat xyzw) that puts the left sole flat at the origin."""
+    model, data = wm.model, wm.data
+    q = wm.full_q(_IDENTITY_BASE, qj)
+    pin.framesForwardKinematics(model, data, q)
+    return pin.SE3ToXYZQUAT(data.oMf[wm.left].inverse())
+
+
+def stance_dynamics(wm: WalkingModel, X: np.ndarray, T: float) -> StanceDynamics:
+    """Reconstruct base motion, accelerations, implied torques and wrench (see the module doc)."""
+    model, data = wm.model, wm.data
+    X = np.asarray(X, dtype=float)
+    L = X.shape[0]
+    if X.ndim != 2 or X.shape[1] != 2 * N_JOINTS or L < 3:
+        raise ValueError(f"X must be [L_T >= 3, 24], got {X.shape}")
+    h = float(T) / (L - 1)
+    qj, vj = X[:, :N_JOINTS], X[:, N_JOINTS:]
+    aj = np.gradient(vj, h, axis=0, edge_order=2)
+    nv = model.nv
+    Q = np.zeros((L, model.nq))
+    V = np.zeros((L, nv))
+    A = np.zeros((L, nv))
+    TAU = np.zeros((L, N_JOINTS))
+    F = np.zeros((L, 6))
+    R = np.zeros((L, nv))
+    JJ = np.zeros((L, 6, nv))
+    ST = np.zeros((nv, N_JOINTS))
+    ST[wm.idx_v, np.arange(N_JOINTS)] = 1.0
+    for k in range(L):
+        q = wm.full_q(base_pose_from_stance(wm, qj[k]), qj[k])
+        J = pin.computeFrameJacobian(model, data, q, wm.left, pin.LOCAL)
+        Jb, Jj = J[:, :6], J[:, wm.idx_v]
+        v = wm.full_v(-np.linalg.solve(Jb, Jj @ vj[k]), vj[k])
+        pin.forwardKinematics(model, data, q, v, np.zeros(nv))
+        drift = pin.getFrameAcceleration(model, data, wm.left, pin.LOCAL).vector
+        a = wm.full_v(-np.linalg.solve(Jb, Jj @ aj[k] + drift), aj[k])
+        rhs = pin.rnea(model, data, q, v, a).copy()
+        sol = np.linalg.solve(np.hstack([ST, J.T]), rhs)
+        Q[k], V[k], A[k], R[k], JJ[k] = q, v, a, rhs, J
+        TAU[k], F[k] = sol[:N_JOINTS], sol[N_JOINTS:]
+    t = np.linspace(0.0, float(T), L)
+    return StanceDynamics(t=t, q=Q, v=V, a=A, tau=TAU, wrench=F, rnea=R, jac=JJ)
+
+
+def frame_placements(wm: WalkingModel, Q: np.ndarray, frame: int) -> list[pin.SE3]:
+    out = []
+    for q in Q:
+        pin.framesForwardKinematics(wm.model, wm.data, q)
+        out.append(wm.data.oMf[frame].copy())
+    return out
+
+
+def sole_corners(M: pin.SE3, half_length: float, half_width: float) -> np.ndarray:
+    c = np.array([[sx * half_length, sy * half_width, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+    return (M.rotation @ c.T).T + M.translation
+
+
+def wrench_checks(F: np.ndarray, tol: WalkingTolerances, hl: float, hw: float) -> tuple[dict, dict]:
+    """Normal force, friction pyramid, CoP violations of stance wrenches [n, 6] (sole frame)."""
+    fz = F[:, 2]
+    normal = max(0.0, float(tol.min_normal_force - fz.min()))
+    fric = float(np.max(np.maximum(np.abs(F[:, 0]), np.abs(F[:, 1])) - tol.friction_mu * fz))
+    safe = np.where(fz > 1e-9, fz, np.nan)
+    cop_x = -F[:, 4] / safe
+    cop_y = F[:, 3] / safe
+    cx = np.nanmax(np.abs(cop_x)) if np.any(np.isfinite(cop_x)) else math.inf
+    cy = np.nanmax(np.abs(cop_y)) if np.any(np.isfinite(cop_y)) else math.inf
+    if np.any(~np.isfinite(safe)):
+        cx = cy = math.inf  # no (or pulling) contact: the CoP is undefined
+    cop = max(0.0, cx - (hl - tol.cop_margin), cy - (hw - tol.cop_margin))
+    details = {"min_normal_force": float(fz.min()), "max_cop_x": float(cx), "max_cop_y": float(cy)}
+    return {"normal_force": normal, "friction": max(0.0, fric), "cop": cop}, details
+
+
+def _rot_angle(R: np.ndarray) -> float:
+    return float(np.linalg.norm(pin.log3(R)))
+
+
+def _task_value(tau: Mapping, *names, default=None):
+    for n in names:
+        if n in tau:
+            return float(tau[n])
+    return default
+
+
+def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str, float], X, T,
+                                U=None, extras: Mapping | None = None,
+                                tol: WalkingTolerances | Mapping | None = None) -> ValidationReport:
+    """Re-check one walking step with Pinocchio.
+
+    Works for a stored solution (X, T, U, extras) and for a network prediction (X and T only): the
+    checks that need U / base_q / base_v / stance_wrench are only run when those are given.
+    ``tau`` maps task parameter names to values (step_length, step_width, clearance, T_min, T_max,
+    thigh_scale, shank_scale, payload_mass; absent ones skip their check or take the nominal
+    morphology).
+    """
+    tol = WalkingTolerances.from_dict(tol)
+    cache = model_cache if model_cache is not None else ModelCache()
+    wm = cache.get(tau)
+    X = np.asarray(X, dtype=float)
+    T = float(np.asarray(T).reshape(()))
+    extras = dict(extras or {})
+    hl = tol.sole_half_length if tol.sole_half_length is not None else SOLE_HALF_LENGTH
+    hw = tol.sole_half_width if tol.sole_half_width is not None else SOLE_HALF_WIDTH
+    viol: dict[str, float] = {}
+    details: dict[str, float] = {"T": T}
+
+    if not np.all(np.isfinite(X)) or not math.isfinite(T) or T <= 0:
+        viol["finite"] = math.inf
+        return ValidationReport.from_checks(viol, {"finite": 0.0}, details)
+
+    sd = stance_dynamics(wm, X, T)
+    L = X.shape[0]
+    h = T / (L - 1)
+    qj, vj = X[:, :N_JOINTS], X[:, N_JOINTS:]
+
+    # kinematic consistency of the samples (trapezoidal defect)
+    viol["velocity_consistency"] = float(np.max(np.abs((qj[1:] - qj[:-1]) / h - 0.5 * (vj[1:] + vj[:-1]))))
+
+    # inverse dynamics residual (stored solutions)
+    wrench_sets = [sd.wrench]
+    if U is not None and extras.get("stance_wrench") is not None:
+        U = np.asarray(U, dtype=float)
+        Fs = np.asarray(extras["stance_wrench"], dtype=float)
+        res = np.empty_like(sd.rnea)
+        for k in range(L):
+            gen = np.zeros(wm.model.nv)
+            gen[wm.idx_v] = U[k]
+            res[k] = sd.rnea[k] - gen - sd.jac[k].T @ Fs[k]
+        viol["inverse_dynamics_residual"] = float(np.max(np.abs(res)))
+        details["torque_mismatch"] = float(np.max(np.abs(sd.tau - U)))
+        details["wrench_mismatch"] = float(np.max(np.abs(sd.wrench - Fs)))
+        wrench_sets.append(Fs)
+    elif extras.get("stance_wrench") is not None:
+        wrench_sets.append(np.asarray(extras["stance_wrench"], dtype=float))
+
+    # stance foot: fixed flat at the origin (stored base pose / velocity)
+    if extras.get("base_q") is not None:
+        bq = np.asarray(extras["base_q"], dtype=float)
+        Qs = np.array([wm.full_q(bq[k], qj[k]) for k in range(L)])
+        Ms = frame_placements(wm, Qs, wm.left)
+        viol["stance_foot_drift"] = max(float(np.linalg.norm(M.translation)) for M in Ms)
+        viol["stance_foot_rotation"] = max(_rot_angle(M.rotation) for M in Ms)
+        if extras.get("base_v") is not None:
+            bv = np.asarray(extras["base_v"], dtype=float)
+            sv = []
+            for k in range(L):
+                J = pin.computeFrameJacobian(wm.model, wm.data, Qs[k], wm.left, pin.LOCAL)
+                sv.append(np.max(np.abs(J @ wm.full_v(bv[k], vj[k]))))
+            viol["stance_foot_velocity"] = float(max(sv))
+
+    # contact wrench: unilateral, friction pyramid, CoP in the sole (implied and, if given, stored)
+    per = [wrench_checks(F, tol, hl, hw) for F in wrench_sets]
+    for name in ("normal_force", "friction", "cop"):
+        viol[name] = max(p[0][name] for p in per)
+    details.update(per[0][1])
+
+    # joint limits
+    ls = tol.limit_scale
+    viol["joint_position_limit"] = float(max(0.0, np.max(wm.q_lower - qj), np.max(qj - wm.q_upper)))
+    viol["joint_velocity_limit"] = float(max(0.0, np.max(np.abs(vj) - ls * wm.v_limit)))
+    torques = [sd.tau] + ([np.asarray(U, dtype=float)] if U is not None else [])
+    viol["torque_limit"] = float(max(0.0, max(np.max(np.abs(tq) - ls * wm.tau_limit) for tq in torques)))
+    details["max_implied_torque"] = float(np.max(np.abs(sd.tau)))
+
+    # swing foot (on the FK-derived base: the stance foot is at the origin)
+    Mr = frame_placements(wm, sd.q, wm.right)
+    step_length = _task_value(tau, "step_length")
+    step_width = _task_value(tau, "step_width")
+    if step_length is not None and step_width is not None:
+        target_end = np.array([step_length, -step_width, 0.0])
+        target_start = np.array([-step_length, -step_width, 0.0])
+        viol["landing_position"] = float(np.linalg.norm(Mr[-1].translation - target_end))
+        viol["initial_foot_position"] = float(np.linalg.norm(Mr[0].translation - target_start))
+    viol["landing_orientation"] = _rot_angle(Mr[-1].rotation)
+    viol["initial_foot_orientation"] = _rot_angle(Mr[0].rotation)
+    z = np.array([M.translation[2] for M in Mr])
+    # height at mid-step: linear interpolation of the sole height between the samples around T/2
+    z_mid = float(np.interp(0.5 * T, sd.t, z))
+    details["swing_height_mid"] = z_mid
+    details["swing_height_max"] = float(z.max())
+    clearance = _task_value(tau, "clearance", "swing_clearance", "step_height")
+    if clearance is not None:
+        viol["clearance"] = max(0.0, clearance - z_mid)
+    lowest = min(float(sole_corners(M, hl, hw)[:, 2].min()) for M in Mr)
+    viol["swing_foot_penetration"] = max(0.0, -lowest)
+
+    # duration
+    T_min, T_max = _task_value(tau, "T_min", "t_min"), _task_value(tau, "T_max", "t_max")
+    if T_min is not None or T_max is not None:
+        lo = T_min if T_min is not None else -math.inf
+        hi = T_max if T_max is not None else math.inf
+        viol["duration"] = max(0.0, lo - T, T - hi)
+
+    limits = {k: getattr(tol, k) for k in viol}
+    return ValidationReport.from_checks(viol, limits, details)

@@ -1,0 +1,221 @@
+"""Run-directory layout and its manifest: what exists, with which checksum, at which stage.
+
+The manifest is the single source of truth for resuming: a shard counts as done only when its
+file exists AND its sha256 matches the manifest entry. Several worker processes may record
+shards at once, so every update is a read-modify-write under an exclusive flock on
+RUN_DIR/.manifest.lock, and the JSON itself is replaced atomically (readers need no lock).
+"""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+from .atomic import atomic_write_bytes, sha256_file
+from .errors import RunDirError
+
+MANIFEST = "manifest.json"
+CONFIG_YAML = "config.yaml"
+LOCK = ".manifest.lock"
+MANIFEST_VERSION = 1
+DONE = "done"
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + f".{int(time.time() * 1000) % 1000:03d}Z"
+
+
+def _jsonable(obj: Any, what: str) -> Any:
+    """Round-trip through JSON so comparisons see what will be stored (tuples -> lists...)."""
+    try:
+        return json.loads(json.dumps(obj))
+    except (TypeError, ValueError) as exc:
+        raise RunDirError(f"{what} is not JSON-serialisable: {exc}") from exc
+
+
+class RunDir:
+    """Paths of one run and its manifest.json (config snapshot, iteration states, shards)."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+
+    # ------------------------------------------------------------------ layout
+    @staticmethod
+    def shard_name(index: int) -> str:
+        return f"shard_{int(index):05d}"
+
+    def iteration_dir(self, k: int) -> Path:
+        return self.root / f"iter_{int(k):03d}"
+
+    def tasks_dir(self, k: int) -> Path:
+        return self.iteration_dir(k) / "tasks"
+
+    def trajectories_dir(self, k: int) -> Path:
+        return self.iteration_dir(k) / "trajectories"
+
+    def targets_dir(self, k: int) -> Path:
+        return self.iteration_dir(k) / "targets"
+
+    def checkpoint_path(self, k: int) -> Path:
+        return self.iteration_dir(k) / "checkpoint.pt"
+
+    def training_path(self, k: int) -> Path:
+        return self.iteration_dir(k) / "training.json"
+
+    def evaluation_dir(self) -> Path:
+        return self.root / "evaluation"
+
+    def shard_path(self, k: int, kind: str, index: int, ext: str = "parquet") -> Path:
+        """e.g. shard_path(0, 'trajectories', 3, 'mcap') -> iter_000/trajectories/shard_00003.mcap"""
+        folder = {"tasks": self.tasks_dir, "trajectories": self.trajectories_dir, "targets": self.targets_dir}
+        if kind not in folder:
+            raise RunDirError(f"shard kind {kind!r}: expected one of {sorted(folder)}")
+        return folder[kind](k) / f"{self.shard_name(index)}.{ext}"
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST
+
+    def exists(self) -> bool:
+        return self.manifest_path.exists()
+
+    # ---------------------------------------------------------------- manifest
+    def load(self) -> dict[str, Any]:
+        """The manifest as a dict (RunDirError if the run was never created or it is corrupt)."""
+        try:
+            return json.loads(self.manifest_path.read_text())
+        except FileNotFoundError:
+            raise RunDirError(f"{self.root}: no {MANIFEST} (not a run directory, or create() was never called)") from None
+        except (ValueError, OSError) as exc:
+            raise RunDirError(f"{self.manifest_path}: unreadable manifest ({exc})") from exc
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / LOCK, "a+") as lock:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+
+    def _save(self, manifest: dict[str, Any]) -> None:
+        manifest["updated"] = _now()
+        atomic_write_bytes(self.manifest_path, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+
+    @contextlib.contextmanager
+    def _update(self) -> Iterator[dict[str, Any]]:
+        """Locked read-modify-write of the manifest."""
+        with self._locked():
+            manifest = self.load()
+            yield manifest
+            self._save(manifest)
+
+    def create(self, config_dict: dict[str, Any], config_yaml_text: str) -> dict[str, Any]:
+        """Start a run (or resume one with the same config); a different config raises RunDirError."""
+        config = _jsonable(config_dict, "config")
+        with self._locked():
+            if self.exists():
+                manifest = self.load()
+                old = manifest.get("config", {})
+                differing = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+                if differing:
+                    raise RunDirError(f"{self.root} already holds a run with a different config; differing keys: {differing}")
+                return manifest
+            atomic_write_bytes(self.root / CONFIG_YAML, config_yaml_text.encode())
+            manifest = {"format_version": MANIFEST_VERSION, "created": _now(), "config": config,
+                        "iterations": {}, "shards": {}}
+            self._save(manifest)
+            return manifest
+
+    def config(self) -> dict[str, Any]:
+        return self.load()["config"]
+
+    # ------------------------------------------------------------------ shards
+    def _relative(self, path: str | os.PathLike) -> str:
+        p = Path(path)
+        p = p if p.is_absolute() else self.root / p
+        try:
+            return p.resolve().relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            raise RunDirError(f"{path} is outside the run directory {self.root}") from None
+
+    def record_shard(self, iteration: int, kind: str, path: str | os.PathLike, rows: int,
+                     extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Record a finished file (its sha256 now) in the manifest; re-recording is harmless."""
+        rel = self._relative(path)
+        full = self.root / rel
+        if not full.is_file():
+            raise RunDirError(f"record_shard: {full} does not exist")
+        entry = {"iteration": int(iteration), "kind": str(kind), "rows": int(rows),
+                 "sha256": sha256_file(full), "bytes": full.stat().st_size,
+                 "extra": _jsonable(extra or {}, "record_shard extra")}
+        with self._locked():
+            manifest = self.load()
+            old = manifest["shards"].get(rel)
+            if old and all(old.get(k) == v for k, v in entry.items()):
+                return old  # unchanged: no write, original time kept
+            entry["time"] = _now()
+            manifest["shards"][rel] = entry
+            self._save(manifest)
+        return entry
+
+    def shard_entry(self, path: str | os.PathLike) -> dict[str, Any] | None:
+        return self.load()["shards"].get(self._relative(path))
+
+    def shard_is_complete(self, iteration: int, kind: str, path: str | os.PathLike) -> bool:
+        """True when the file exists and matches its manifest entry (so it need not be recomputed)."""
+        entry = self.shard_entry(path)
+        full = self.root / self._relative(path)
+        if entry is None or entry["iteration"] != int(iteration) or entry["kind"] != kind or not full.is_file():
+            return False
+        return full.stat().st_size == entry["bytes"] and sha256_file(full) == entry["sha256"]
+
+    def prepare_shard(self, iteration: int, kind: str, path: str | os.PathLike) -> bool:
+        """True if the shard must be (re)computed. A stale file there (missing from or disagreeing
+        with the manifest) is renamed to <name>.stale-<time> so the overwrite=False write that
+        follows cannot clash with it, and nothing is silently lost."""
+        if self.shard_is_complete(iteration, kind, path):
+            return False
+        full = self.root / self._relative(path)
+        if full.exists():
+            os.replace(full, full.with_name(f"{full.name}.stale-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"))
+        return True
+
+    def shards(self, iteration: int | None = None, kind: str | None = None) -> dict[str, dict[str, Any]]:
+        """Manifest entries (relative path -> entry), optionally filtered."""
+        return {rel: e for rel, e in self.load()["shards"].items()
+                if (iteration is None or e["iteration"] == iteration) and (kind is None or e["kind"] == kind)}
+
+    # -------------------------------------------------------------- iterations
+    def set_iteration_state(self, k: int, state: str, **info: Any) -> dict[str, Any]:
+        """Move iteration k to `state` ('solving', 'training', 'done', ...); info is merged in."""
+        if not isinstance(state, str) or not state:
+            raise RunDirError(f"iteration state must be a non-empty string, got {state!r}")
+        info = _jsonable(info, "iteration info")
+        with self._update() as manifest:
+            it = manifest["iterations"].setdefault(str(int(k)), {"history": []})
+            now = _now()
+            it.update(info)
+            it["state"] = state
+            it["updated"] = now
+            it["history"].append({"state": state, "time": now})
+            return it
+
+    def iteration_state(self, k: int) -> str | None:
+        return self.load()["iterations"].get(str(int(k)), {}).get("state")
+
+    def completed_iterations(self) -> list[int]:
+        return sorted(int(k) for k, v in self.load()["iterations"].items() if v.get("state") == DONE)
+
+    def next_iteration(self) -> int:
+        """The first iteration (from 0) that is not done: where a resumed run continues."""
+        done = set(self.completed_iterations())
+        k = 0
+        while k in done:
+            k += 1
+        return k

@@ -1,0 +1,145 @@
+"""Solve one task shard into one trajectory shard: what a cluster job runs.
+
+A worker process builds each problem's NLP once (cached per process) and re-solves it for every
+task. It writes its own Parquet + MCAP output and returns only small metadata, so the same function
+runs under a local process pool, Dask or a Slurm array job. Re-running a finished shard reads the
+existing output instead of recomputing; a corrupt output is moved aside (never silently lost).
+
+Guided tasks (a task shard with targets Z) are warm-started from Z: a cold start from the default
+guess would ignore the network and defeat GTL. A guided solve that fails is retried once from the
+cold guess and recorded as start='cold_fallback'.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, asdict
+from pathlib import Path
+
+import numpy as np
+
+from gtl_pipeline.problems.base import Problem, ProblemSolver, SolveResult
+from gtl_pipeline.problems.registry import make_problem
+from storage import (ShardError, ShardMeta, TrajectoryBatch, read_task_shard, read_trajectory_shard,
+                     write_mcap_shard, write_trajectory_shard)
+
+_SOLVERS: dict[str, tuple[Problem, ProblemSolver]] = {}
+
+
+def solver_for(problem_config: dict) -> tuple[Problem, ProblemSolver]:
+    """The per-process solver cache: the NLP is built once per worker, not once per task."""
+    key = json.dumps(problem_config, sort_keys=True)
+    if key not in _SOLVERS:
+        problem = make_problem(problem_config)
+        _SOLVERS[key] = (problem, problem.build())
+    return _SOLVERS[key]
+
+
+def shard_meta(problem: Problem, iteration: int, rho: float = 0.0, gamma: float = 1.0) -> ShardMeta:
+    return ShardMeta(
+        problem=problem.name, param_names=problem.task_space.names, param_units=problem.task_space.units,
+        state_names=problem.state_names, control_names=problem.control_names, L_T=problem.L_T,
+        iteration=iteration, extra_names=dict(problem.extra_names), rho=rho, gamma=gamma,
+        position_names=problem.position_names,
+    )
+
+
+@dataclass
+class ShardReport:
+    """What a worker sends back: small, JSON-able."""
+
+    task_shard: str
+    output: str
+    rows: int
+    counts: dict
+    cpu_s: float
+    wall_s: float
+    build_s: float
+    reused: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def solve_task(solver: ProblemSolver, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
+               warm_from_targets: bool = True) -> SolveResult:
+    """One task, with the GTL warm-start policy and the recorded cold fallback."""
+    problem = solver.problem
+    guided = Z_X is not None and rho > 0
+    kw = dict(Z_X=Z_X, Z_T=Z_T, lam_X=lam_X, lam_T=lam_T, rho=rho, gamma=gamma) if guided else {}
+    if guided and warm_from_targets:
+        res = solver.solve(tau, x0=problem.guess_from_trajectory(tau, Z_X, Z_T), start="warm", **kw)
+        if res.success:
+            return res
+        fallback = solver.solve(tau, start="cold_fallback", **kw)
+        fallback.solve_time_s += res.solve_time_s  # the failed attempt was paid for too
+        fallback.wall_time_s += res.wall_time_s
+        return fallback
+    return solver.solve(tau, **kw)
+
+
+def result_row(task_id: int, tau, res: SolveResult, Z_X=None, Z_T=None, lam_X=None, lam_T=None) -> dict:
+    row = dict(task_id=int(task_id), tau=np.asarray(tau, float), X=res.X, U=res.U, T=res.T, status=res.status,
+               outcome=res.outcome, start=res.start, iterations=res.iterations, solve_time_s=res.solve_time_s,
+               wall_time_s=res.wall_time_s, cost=res.cost, guide_distance=res.guide_distance, extras=res.extras)
+    if Z_X is not None:
+        row.update(Z_X=Z_X, Z_T=Z_T)
+    if lam_X is not None:
+        row.update(lam_X=lam_X, lam_T=lam_T)
+    return row
+
+
+def _existing_output(out: Path, task_ids: np.ndarray) -> TrajectoryBatch | None:
+    """A finished output for exactly these tasks, or None. A corrupt file is moved aside, not deleted."""
+    if not out.exists():
+        return None
+    try:
+        _, batch = read_trajectory_shard(out)
+    except ShardError:
+        out.rename(out.with_name(f"{out.name}.corrupt-{int(time.time())}"))
+        return None
+    if np.array_equal(np.sort(batch.task_id), np.sort(task_ids)):
+        return batch
+    raise ShardError(out, "exists but holds other tasks than its task shard; refusing to overwrite it")
+
+
+def counts_of(outcomes) -> dict:
+    vals, cnt = np.unique(np.asarray(outcomes, dtype=str), return_counts=True)
+    return {str(v): int(c) for v, c in zip(vals, cnt)}
+
+
+def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, problem_config: dict,
+                warm_from_targets: bool = True, write_mcap: bool = True, progress=None) -> ShardReport:
+    """Solve every task of `task_shard`, write `output` (.parquet) and its .mcap sibling."""
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    task_shard, out = Path(task_shard), Path(output)
+    tmeta, tasks = read_task_shard(task_shard)
+    existing = _existing_output(out, tasks.task_id)
+    if existing is not None:
+        if write_mcap and not out.with_suffix(".mcap").exists():
+            write_mcap_shard(out.with_suffix(".mcap"), read_trajectory_shard(out)[0], existing)
+        return ShardReport(str(task_shard), str(out), len(existing), counts_of(existing.outcome), 0.0,
+                           time.perf_counter() - t_wall, 0.0, reused=True)
+    problem, solver = solver_for(problem_config)
+    if tmeta.param_names != problem.task_space.names:
+        raise ShardError(task_shard, f"task parameters {tmeta.param_names} do not match problem "
+                                     f"{problem.name}'s {problem.task_space.names}")
+    build_s = solver.build_time_s if not getattr(solver, "_reported_build", False) else 0.0
+    solver._reported_build = True
+    rows = []
+    for i, task_id in enumerate(tasks.task_id):
+        pick = lambda a: None if a is None else a[i]  # noqa: E731
+        Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
+        res = solve_task(solver, tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets)
+        rows.append(result_row(task_id, tasks.tau[i], res, Z_X, Z_T, lam_X, lam_T))
+        if progress is not None:
+            progress(res.outcome)
+    meta = shard_meta(problem, tmeta.iteration, tmeta.rho, tmeta.gamma)
+    batch = TrajectoryBatch.from_rows(meta, rows)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_trajectory_shard(out, meta, batch)
+    if write_mcap:
+        write_mcap_shard(out.with_suffix(".mcap"), meta, batch)
+    return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome),
+                       time.process_time() - t_cpu, time.perf_counter() - t_wall, build_s)
