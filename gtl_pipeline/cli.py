@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import click
@@ -104,9 +105,11 @@ def solve(config_path, n_tasks, out, seed, as_json):
     rd = RunDir(out)
     rd.create(cfg.raw, config_to_yaml(cfg))
     ids, tau = sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0)
+    t0 = time.perf_counter()
     shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
     solve_stage(rd, cfg, problem, 0, shards, show_progress=not as_json)
-    summary = summarize(rd.trajectories_dir(0))
+    summary = {"out": str(rd.root), "wall_s": time.perf_counter() - t0,
+               **summarize(rd.trajectories_dir(0))["trajectories"]}
     if as_json:
         _echo_json(summary)
     else:

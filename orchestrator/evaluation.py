@@ -98,8 +98,8 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
             both = np.isfinite(a) & np.isfinite(b)
             for stat in ("mean", "median"):
                 ci = paired_bootstrap_ci(a[both], b[both], statistic=stat, n_boot=ev.n_boot, seed=ev.seed)
-                comparisons.append({"a": last, "b": other, "errors": ref, "statistic": stat, "n": int(both.sum()),
-                                    **{k: float(v) for k, v in ci.items()}})
+                comparisons.append({"a": last, "b": other, "errors": ref, "statistic": stat,
+                                    **{k: float(v) for k, v in ci.items()}, "n": int(both.sum())})
     result = {"run_dir": str(rd.root), "problem": problem.name, "n_test": int(ev.n_tasks),
               "error_channels": [problem.state_names[i] for i in ch], "rho": cfg.gtl.rho,
               "original_failed": int((~ok_orig).sum()), "rows": rows, "comparisons": comparisons}

@@ -43,8 +43,12 @@ def _executor_factory(cfg: RunConfig):
 
 
 def write_tasks(rd: RunDir, cfg: RunConfig, problem, folder: Path, iteration: int, task_ids, tau,
-                Z_X=None, Z_T=None, rho: float = 0.0) -> list[Path]:
-    """Split tasks into task shards under `folder` (skipping shards already written identically)."""
+                Z_X=None, Z_T=None, rho: float = 0.0, record_iteration: int | None = None) -> list[Path]:
+    """Split tasks into task shards under `folder` (skipping shards already written identically).
+
+    `record_iteration` is the manifest's iteration of the folder: targets for iteration k+1 live in
+    (and are recorded under) iteration k, the iteration that published them."""
+    rec = iteration if record_iteration is None else record_iteration
     meta = shard_meta(problem, iteration, rho=rho, gamma=cfg.gtl.gamma)
     paths = []
     for i, sl in enumerate(shard_slices(len(task_ids), cfg.gtl.shard_size)):
@@ -52,10 +56,10 @@ def write_tasks(rd: RunDir, cfg: RunConfig, problem, folder: Path, iteration: in
         kind = "targets" if Z_X is not None else "tasks"
         batch = TaskBatch(task_id=task_ids[sl], iteration=iteration, tau=tau[sl],
                           Z_X=None if Z_X is None else Z_X[sl], Z_T=None if Z_T is None else Z_T[sl])
-        if not rd.shard_is_complete(iteration, kind, path):
-            rd.prepare_shard(iteration, kind, path)
+        if not rd.shard_is_complete(rec, kind, path):
+            rd.prepare_shard(rec, kind, path)
             write_task_shard(path, meta, batch)
-            rd.record_shard(iteration, kind, path, len(batch))
+            rd.record_shard(rec, kind, path, len(batch))
         paths.append(path)
     return paths
 
@@ -149,7 +153,8 @@ def publish_targets(rd: RunDir, cfg: RunConfig, problem, k: int) -> list[Path]:
     net, _ = load_checkpoint(rd.checkpoint_path(k))
     ids, tau = sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k + 1)
     Z_X, Z_T = net.predict(tau)
-    return write_tasks(rd, cfg, problem, rd.targets_dir(k), k + 1, ids, tau, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
+    return write_tasks(rd, cfg, problem, rd.targets_dir(k), k + 1, ids, tau, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho,
+                       record_iteration=k)
 
 
 def guidance_stats(batch: TrajectoryBatch, cost_scale: float, rho: float) -> dict:

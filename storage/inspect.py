@@ -143,11 +143,10 @@ def _run(root: Path) -> dict[str, Any]:
     run = RunDir(root)
     manifest = run.load()
     ks = {int(m.group(1)) for p in root.iterdir() if p.is_dir() and (m := _ITER_RE.match(p.name))}
-    ks |= {int(k) for k in manifest["iterations"]} | {e["iteration"] for e in manifest["shards"].values()}
+    ks |= {int(k) for k in manifest["iterations"]}  # evaluation shards are not an iteration
     iterations = {str(k): _iteration(run, run.iteration_dir(k), k, manifest) for k in sorted(ks)}
-    other = {rel: e for rel, e in manifest["shards"].items() if e["iteration"] not in ks}
     checks = [it["checksums"] for it in iterations.values()]
-    totals = {"checked": sum(c["checked"] for c in checks) + len(other),
+    totals = {"checked": sum(c["checked"] for c in checks),
               "ok": sum(c["ok"] for c in checks),
               **{key: sorted(x for c in checks for x in c[key]) for key in ("mismatched", "missing", "unrecorded")}}
     done = sorted(int(k) for k, v in manifest["iterations"].items() if v.get("state") == "done")
@@ -215,6 +214,12 @@ def _fmt(x: Any) -> str:
     return str(x)
 
 
+def _short_type(t: str) -> str:
+    """'extension<arrow.fixed_shape_tensor[value_type=double, shape=[200,4], ...]>' -> 'double[200,4]'."""
+    m = re.match(r"extension<arrow\.fixed_shape_tensor\[value_type=(\w+), shape=(\[[\d,]*\])", t)
+    return f"{m.group(1)}{m.group(2)}" if m else t
+
+
 def _counts(d: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in d.items()) or "-"
 
@@ -243,7 +248,7 @@ def _shard_lines(d: dict[str, Any], indent: str, with_schema: bool, label: str |
     tau = "; ".join(f"{n} [{_fmt(v['min'])}, {_fmt(v['max'])}] {v['unit']}" for n, v in d["tau"].items())
     lines.append(f"{i}tau: {tau or '-'}")
     if with_schema:
-        lines.append(f"{i}columns: " + ", ".join(f"{c['name']}:{c['type'].split('[')[0]}" for c in d["schema"]["columns"]))
+        lines.append(f"{i}columns: " + ", ".join(f"{c['name']}:{_short_type(c['type'])}" for c in d["schema"]["columns"]))
     return lines
 
 

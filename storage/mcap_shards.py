@@ -120,8 +120,14 @@ def _array(values: list[list[float | None]], width: int) -> np.ndarray:
 def read_mcap_joint_states(path: str | os.PathLike) -> dict[int, dict[str, Any]]:
     """task_id -> {t [L_T], position [L_T,k], velocity [L_T,k'], effort, control, name}."""
     rows: dict[int, dict[str, list]] = {}
+    L_T = None
     try:
         with open(path, "rb") as f:
+            reader = make_reader(f)
+            for record in reader.iter_metadata():
+                if record.name == "gtl":
+                    L_T = int(json.loads(record.metadata["meta"])["L_T"])
+            f.seek(0)
             reader = make_reader(f)
             for schema, channel, message in reader.iter_messages():
                 if not channel.topic.startswith(TOPIC_PREFIX):
@@ -136,6 +142,9 @@ def read_mcap_joint_states(path: str | os.PathLike) -> dict[int, dict[str, Any]]
         raise ShardError(path, "no such file") from exc
     except (McapError, OSError, ValueError, KeyError, TypeError, struct.error, EOFError) as exc:
         raise ShardError(path, f"unreadable MCAP ({type(exc).__name__}: {exc})") from exc
+    lengths = {len(acc["t"]) for acc in rows.values()}
+    if L_T is None or lengths - {L_T}:
+        raise ShardError(path, f"incomplete MCAP: samples per trajectory {sorted(lengths)}, expected L_T={L_T}")
     out = {}
     for tid, acc in rows.items():
         out[tid] = {"t": np.asarray(acc["t"], dtype=np.float64), "name": list(acc["name"])}

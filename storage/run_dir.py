@@ -41,7 +41,7 @@ class RunDir:
     """Paths of one run and its manifest.json (config snapshot, iteration states, shards)."""
 
     def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
+        self.root = Path(root).absolute()  # paths it hands out must not depend on a later chdir
 
     # ------------------------------------------------------------------ layout
     @staticmethod
@@ -146,7 +146,11 @@ class RunDir:
 
     def record_shard(self, iteration: int, kind: str, path: str | os.PathLike, rows: int,
                      extra: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Record a finished file (its sha256 now) in the manifest; re-recording is harmless."""
+        """Record a finished file (its sha256 now) in the manifest; re-recording is harmless.
+
+        `path` may be absolute or relative to the run root (not to the working directory); the
+        manifest stores it relative to the root so a run folder can be moved.
+        """
         rel = self._relative(path)
         full = self.root / rel
         if not full.is_file():

@@ -167,6 +167,9 @@ def test_trajectory_shard_round_trip(tmp_path, guided, extras):
     info = json.loads(pf.schema_arrow.metadata[b"gtl"])
     assert info["kind"] == "trajectories" and (info["p"], info["q"], info["L_T"]) == (P, Q, L_T)
     np.testing.assert_array_equal(pq.read_table(path, columns=["tau_mass"]).column(0).to_numpy(), batch.tau[:, 1])
+    empty = batch.select(np.zeros(N, dtype=bool))
+    write_trajectory_shard(tmp_path / "empty.parquet", meta, empty)
+    assert_batches_equal(read_trajectory_shard(tmp_path / "empty.parquet")[1], empty)
 
 
 def test_task_shard_round_trip(tmp_path):
@@ -183,6 +186,11 @@ def test_task_shard_round_trip(tmp_path):
             assert (a is None) == (b is None)
             if a is not None:
                 np.testing.assert_array_equal(a, b)
+    both = TaskBatch.concat([tasks2.select([4]), tasks2.select(np.arange(N) < 2)])
+    assert list(both.task_id) == [4, 0, 1] and both.Z_X.shape == (3, L_T, P)
+    np.testing.assert_array_equal(both.lam_T, full.lam_T[[4, 0, 1]])
+    with pytest.raises(ValueError, match="present in some batches only"):
+        TaskBatch.concat([tasks2, TaskBatch(full.task_id, 1, full.tau)])
     with pytest.raises(ShardError, match="is a tasks shard, expected trajectories"):
         read_trajectory_shard(tmp_path / "plain.parquet")
 
@@ -362,7 +370,8 @@ def test_summarize_shard_and_run(tmp_path):
     assert d["guide_distance"] is None and not d["guided"]
     assert d["tau"]["mass"]["min"] == pytest.approx(batch.tau[:, 1].min()) and d["tau"]["mass"]["unit"] == "kg"
     assert "X" in [c["name"] for c in d["schema"]["columns"]] and d["schema"]["metadata"]["problem"] == "swingup"
-    assert "solve time (CPU s)" in format_summary(d)
+    text = format_summary(d)
+    assert "solve time (CPU s)" in text and f"X:double[{L_T},{P}]" in text
 
     r = summarize(run.root)
     json.dumps(r)  # plain JSON

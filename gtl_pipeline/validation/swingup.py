@@ -18,8 +18,9 @@ control ``U [L_T, 1]`` (cart force). Derivative scheme: ``numpy.gradient(X, h, e
   first equation from the differentiated velocities, the pole equation must then hold:
   ``|theta'' + (cos(theta) x'' + g sin(theta)) / l|``.
 
-All the FD errors are O(h^2 x''') so the default tolerances are relative to the acceleration scale:
-the residual is divided by ``max(1, max_k |accel|)`` (reported in ``details`` unnormalised).
+All the FD errors are O(h^2 x''') so the default tolerances are relative: a residual is divided by
+``max(1, max_k |velocity|)`` or ``max(1, max_k |acceleration|)``; each is reported as its max over
+the samples (``NAME``) and its RMS over the samples (``NAME_rms``); ``details`` has ``NAME_abs``.
 """
 from __future__ import annotations
 
@@ -39,13 +40,21 @@ DEFAULT_CONSTANTS = {"cart_mass": 1.0, "force_max": 20.0, "track_half_length": 1
 
 @dataclass(frozen=True)
 class SwingupTolerances:
-    kinematic_residual: float = 0.02        # relative (see module doc)
-    ode_residual: float = 0.02              # relative
-    underactuation_residual: float = 0.02   # relative
+    # residuals relative to the velocity / acceleration scale (see module doc): the max over the
+    # samples (catches a local error; HS solutions reach ~0.02 where the force saturates, since the
+    # control is quadratic between knots) and the RMS over the samples (catches a global model error)
+    kinematic_residual: float = 0.05
+    kinematic_residual_rms: float = 0.01
+    ode_residual: float = 0.05
+    ode_residual_rms: float = 0.01
+    underactuation_residual: float = 0.05
+    underactuation_residual_rms: float = 0.01
     initial_state: float = 1e-4             # m, rad, m/s, rad/s: start at rest at initial_angle, x = 0
     final_state: float = 1e-3               # end upright (theta = +-pi) at rest at x = 0
-    force_bound: float = 1e-3               # N above force_max
-    track_bound: float = 1e-4               # m beyond track_half_length
+    # bounds: the transcription enforces them at collocation points only; the L_T-sample interpolants
+    # overshoot between them by O(h^2) (measured: 0.27 N over 20 N, 0.5 mm over the track end)
+    force_bound: float = 0.5                # N above force_max
+    track_bound: float = 2e-3               # m beyond track_half_length
     duration: float = 1e-6                  # s outside [T_min, T_max]
 
     @classmethod
@@ -95,6 +104,14 @@ def simulate_cartpole(x0, u_of_t, T: float, L_T: int, m: float, l: float, M: flo
     return X, np.array([u_of_t(tt) for tt in t])
 
 
+def _residual(viol, details, name, r, scale):
+    """r [L_T, k] absolute residuals: record the relative max and RMS (of the per-sample max)."""
+    per = np.max(np.abs(r), axis=1)
+    details[name + "_abs"] = float(per.max())
+    viol[name] = float(per.max()) / scale
+    viol[name + "_rms"] = float(np.sqrt(np.mean(per**2))) / scale
+
+
 def validate_swingup_trajectory(tau: Mapping[str, float], X, T, U=None, constants: Mapping | None = None,
                                 tol: SwingupTolerances | Mapping | None = None) -> ValidationReport:
     """Re-check one swing-up trajectory (stored: X, T, U; prediction: X, T)."""
@@ -114,18 +131,14 @@ def validate_swingup_trajectory(tau: Mapping[str, float], X, T, U=None, constant
     details: dict[str, float] = {"T": T}
 
     vel_scale = max(1.0, float(np.max(np.abs(X[:, 2:]))))
-    kin = float(np.max(np.abs(dX[:, :2] - X[:, 2:])))
-    details["kinematic_residual_abs"] = kin
-    viol["kinematic_residual"] = kin / vel_scale
+    _residual(viol, details, "kinematic_residual", dX[:, :2] - X[:, 2:], vel_scale)
 
     acc_fd = dX[:, 2:]
     if U is not None:
         u = np.asarray(U, dtype=float).reshape(L, -1)[:, 0]
         acc = cartpole_accelerations(X, u, m, l, M)
         scale = max(1.0, float(np.max(np.abs(acc))))
-        ode = float(np.max(np.abs(acc_fd - acc)))
-        details["ode_residual_abs"] = ode
-        viol["ode_residual"] = ode / scale
+        _residual(viol, details, "ode_residual", acc_fd - acc, scale)
         viol["force_bound"] = max(0.0, float(np.max(np.abs(u))) - const["force_max"])
         details["max_force"] = float(np.max(np.abs(u)))
     else:
@@ -133,12 +146,11 @@ def validate_swingup_trajectory(tau: Mapping[str, float], X, T, U=None, constant
         ddx, ddth = acc_fd[:, 0], acc_fd[:, 1]
         res = ddth + (np.cos(th) * ddx + G * np.sin(th)) / l
         scale = max(1.0, float(np.max(np.abs(acc_fd))))
-        details["underactuation_residual_abs"] = float(np.max(np.abs(res)))
-        viol["underactuation_residual"] = details["underactuation_residual_abs"] / scale
+        _residual(viol, details, "underactuation_residual", res[:, None], scale)
         # the force the cart equation implies must respect the bound too (FD accuracy: relative tol)
         u_impl = (M + m) * ddx + m * l * np.cos(th) * ddth - m * l * np.sin(th) * X[:, 3] ** 2
         details["max_force"] = float(np.max(np.abs(u_impl)))
-        viol["force_bound"] = max(0.0, details["max_force"] - const["force_max"] * (1 + tol.ode_residual))
+        viol["force_bound"] = max(0.0, details["max_force"] - const["force_max"] * (1 + tol.ode_residual_rms) - tol.force_bound)
 
     theta0 = float(tau["initial_angle"])
     viol["initial_state"] = float(np.max(np.abs(X[0] - np.array([0.0, theta0, 0.0, 0.0]))))

@@ -42,16 +42,8 @@ import pinocchio as pin
 
 from .report import ValidationReport
 
-# Names provided by gtl_pipeline.robots; the fallbacks are only used while that package is not there.
-try:  # pragma: no cover - depends on the robots package being present
-    from gtl_pipeline.robots import (LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME,
-                                     SOLE_HALF_LENGTH, SOLE_HALF_WIDTH)
-except ImportError:  # pragma: no cover
-    LEG_JOINT_NAMES = tuple(f"leg_{side}_{i}_joint" for side in ("left", "right") for i in range(1, 7))
-    LEFT_SOLE_FRAME = "left_sole_link"
-    RIGHT_SOLE_FRAME = "right_sole_link"
-    SOLE_HALF_LENGTH = 0.10
-    SOLE_HALF_WIDTH = 0.065
+from gtl_pipeline.robots import (LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH,
+                                 SOLE_HALF_WIDTH, mirror_joints)
 
 N_JOINTS = 12
 
@@ -93,6 +85,7 @@ class WalkingTolerances:
     clearance: float = 2e-3                  # m below the required mid-step height
     swing_foot_penetration: float = 2e-3     # m, lowest right-sole corner below the ground
     duration: float = 1e-6                   # s outside [T_min, T_max]
+    periodicity: float | None = 1e-3         # rad, |mirror(q(T)) - q(0)| (None: not checked)
 
     @classmethod
     def from_dict(cls, d: Mapping | None) -> "WalkingTolerances":
@@ -405,6 +398,10 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
         viol["clearance"] = max(0.0, clearance - z_mid)
     lowest = min(float(sole_corners(M, hl, hw)[:, 2].min()) for M in Mr)
     viol["swing_foot_penetration"] = max(0.0, -lowest)
+
+    # periodicity of the joint positions through the mirror map (positions are continuous at impact)
+    if tol.periodicity is not None:
+        viol["periodicity"] = float(np.max(np.abs(mirror_joints(qj[-1]) - qj[0])))
 
     # duration
     T_min, T_max = _task_value(tau, "T_min", "t_min"), _task_value(tau, "T_max", "t_max")

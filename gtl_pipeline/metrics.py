@@ -1,0 +1,227 @@
+"""Error metrics of predicted trajectories (the paper's norm-inf error and its summaries).
+
+* :func:`norm_inf_error`: per task, the max over time samples and the chosen state channels of
+  ``|X_pred - X_ref|`` (the paper reports it on the joint positions).
+* :func:`summarize_errors`: n, mean, median, mode, p90, max and the fractions above thresholds.
+  The *mode* of this continuous distribution is the peak of a histogram of ``log10(error)`` with a
+  fixed number of equal-width bins (default 50) spanning the observed range; the reported mode is
+  ``10 ** centre`` of the fullest bin (the lowest such bin on ties).  The log scale matches the way
+  these errors are spread over decades and plotted in the paper.
+* :func:`paired_bootstrap_ci`: percentile bootstrap CI of ``stat(a) - stat(b)`` over the same test
+  tasks, resampling task indices jointly (so the pairing is kept).
+* :func:`format_table`: a plain-text table.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+__all__ = [
+    "MODE_BINS",
+    "format_table",
+    "histogram_mode",
+    "norm_inf_error",
+    "paired_bootstrap_ci",
+    "summarize_errors",
+    "threshold_key",
+]
+
+MODE_BINS = 50
+# Errors at or below this are clipped to it before taking log10 for the mode histogram.
+_LOG_FLOOR = 1e-12
+
+
+def norm_inf_error(
+    X_pred: np.ndarray, X_ref: np.ndarray, channels: Sequence[int] | None = None
+) -> np.ndarray:
+    """max over samples and ``channels`` of |X_pred - X_ref|.
+
+    Accepts [L_T, p] (returns shape [1]) or [n, L_T, p] (returns [n]).  ``channels`` are indices
+    into the last (state) axis; ``None`` uses every channel.  NaN in the inputs gives NaN.
+    """
+    a = np.asarray(X_pred, dtype=np.float64)
+    b = np.asarray(X_ref, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"X_pred shape {a.shape} != X_ref shape {b.shape}")
+    if a.ndim == 2:
+        a, b = a[None], b[None]
+    if a.ndim != 3:
+        raise ValueError(f"expected [L_T, p] or [n, L_T, p] arrays, got shape {a.shape}")
+    if channels is not None:
+        idx = np.asarray(channels, dtype=np.int64).reshape(-1)
+        if idx.size == 0:
+            raise ValueError("channels must not be empty")
+        p = a.shape[2]
+        if np.any(idx < -p) or np.any(idx >= p):
+            raise ValueError(f"channels {idx.tolist()} out of range for p={p}")
+        a, b = a[:, :, idx], b[:, :, idx]
+    if a.shape[1] == 0 or a.shape[2] == 0:
+        raise ValueError("empty trajectory (no samples or no channels)")
+    # np.max propagates NaN, which is what we want (a broken prediction must not look good).
+    return np.abs(a - b).max(axis=(1, 2))
+
+
+def threshold_key(threshold: float) -> str:
+    """``0.01 -> 'frac_above_0.01'``."""
+    return f"frac_above_{float(threshold):g}"
+
+
+def histogram_mode(errors: np.ndarray, bins: int = MODE_BINS) -> float:
+    """Peak of a ``bins``-bin histogram of log10(errors) (errors clipped at 1e-12), as an error."""
+    e = np.asarray(errors, dtype=np.float64).reshape(-1)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return math.nan
+    le = np.log10(np.maximum(e, _LOG_FLOOR))
+    lo, hi = float(le.min()), float(le.max())
+    if hi - lo < 1e-12:  # all equal: the mode is that value
+        return float(10.0**lo) if e.max() > _LOG_FLOOR else float(e.max())
+    counts, edges = np.histogram(le, bins=bins, range=(lo, hi))
+    k = int(np.argmax(counts))
+    return float(10.0 ** (0.5 * (edges[k] + edges[k + 1])))
+
+
+def summarize_errors(
+    errors: Iterable[float], thresholds: Sequence[float] = (0.01,), mode_bins: int = MODE_BINS
+) -> dict[str, Any]:
+    """Summary of per-task errors: n, mean, median, mode (see module docstring), p90, max and
+    ``frac_above_<thr>`` (fraction strictly above each threshold).  Non-finite errors are left out
+    of every statistic and counted in ``n_nonfinite``; ``n`` counts the finite ones."""
+    e = np.asarray(list(errors) if not isinstance(errors, np.ndarray) else errors, dtype=np.float64)
+    e = e.reshape(-1)
+    finite = np.isfinite(e)
+    f = e[finite]
+    out: dict[str, Any] = {"n": int(f.size), "n_nonfinite": int((~finite).sum())}
+    if f.size == 0:
+        out.update(mean=math.nan, median=math.nan, mode=math.nan, p90=math.nan, max=math.nan)
+        for thr in thresholds:
+            out[threshold_key(thr)] = math.nan
+        return out
+    out.update(
+        mean=float(f.mean()),
+        median=float(np.median(f)),
+        mode=histogram_mode(f, mode_bins),
+        p90=float(np.percentile(f, 90)),
+        max=float(f.max()),
+    )
+    for thr in thresholds:
+        out[threshold_key(thr)] = float(np.mean(f > thr))
+    return out
+
+
+_STATS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    # each maps [n_rows, n] -> [n_rows]
+    "mean": lambda a: a.mean(axis=1),
+    "median": lambda a: np.median(a, axis=1),
+    "p90": lambda a: np.percentile(a, 90, axis=1),
+    "max": lambda a: a.max(axis=1),
+}
+
+
+def paired_bootstrap_ci(
+    err_a: np.ndarray,
+    err_b: np.ndarray,
+    statistic: str | Callable[[np.ndarray], float] = "mean",
+    n_boot: int = 2000,
+    alpha: float = 0.05,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Percentile bootstrap CI of ``statistic(err_a) - statistic(err_b)``.
+
+    ``err_a`` and ``err_b`` are errors on the *same* tasks (same order); each bootstrap replicate
+    draws n task indices with replacement and applies them to both arrays.  ``statistic`` is
+    'mean', 'median', 'p90', 'max' or a callable on a 1-D array.  Returns ``diff`` (on the original
+    sample), ``low``, ``high`` (the alpha/2 and 1 - alpha/2 quantiles), plus ``n``, ``n_boot``,
+    ``alpha``.
+    """
+    a = np.asarray(err_a, dtype=np.float64).reshape(-1)
+    b = np.asarray(err_b, dtype=np.float64).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"paired errors need equal lengths, got {a.size} and {b.size}")
+    if a.size == 0:
+        raise ValueError("no errors given")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("errors must be finite (drop failed tasks from both arrays first)")
+    if isinstance(n_boot, bool) or not isinstance(n_boot, (int, np.integer)) or n_boot < 1:
+        raise ValueError(f"n_boot must be a positive integer, got {n_boot!r}")
+    if not (0.0 < alpha < 1.0):
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    if callable(statistic):
+        fn = statistic
+
+        def stat(rows: np.ndarray) -> np.ndarray:
+            return np.array([float(fn(r)) for r in rows])
+
+    elif statistic in _STATS:
+        stat = _STATS[statistic]
+    else:
+        raise ValueError(f"statistic must be one of {sorted(_STATS)} or a callable, got {statistic!r}")
+
+    n = a.size
+    diff = float(stat(a[None])[0] - stat(b[None])[0])
+    rng = np.random.default_rng(seed)
+    chunk = max(1, min(n_boot, 2_000_000 // n))  # bound memory to ~2e6 indices at a time
+    boots = np.empty(n_boot)
+    for s in range(0, n_boot, chunk):
+        k = min(chunk, n_boot - s)
+        idx = rng.integers(0, n, size=(k, n))
+        boots[s : s + k] = stat(a[idx]) - stat(b[idx])
+    low, high = np.quantile(boots, [alpha / 2, 1 - alpha / 2])
+    return {
+        "diff": diff,
+        "low": float(low),
+        "high": float(high),
+        "n": int(n),
+        "n_boot": int(n_boot),
+        "alpha": float(alpha),
+    }
+
+
+def _fmt(v: Any, float_fmt: str) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return format(float(v), float_fmt)
+    return str(v)
+
+
+def format_table(
+    rows: Sequence[Mapping[str, Any]],
+    columns: Sequence[str | tuple[str, str]] | None = None,
+    float_fmt: str = ".4g",
+) -> str:
+    """Plain-text table.  ``columns``: keys, or ``(key, header)`` pairs; default: the keys of the
+    first row.  Floats use ``float_fmt``, missing values are blank, numbers are right-aligned and
+    text left-aligned.  A header line and a dashed rule come first."""
+    if columns is None:
+        columns = list(rows[0].keys()) if rows else []
+    cols = [(c, c) if isinstance(c, str) else (c[0], c[1]) for c in columns]
+    if not cols:
+        return ""
+    cells = [[_fmt(r.get(k), float_fmt) for k, _ in cols] for r in rows]
+    numeric = [
+        all(
+            isinstance(r.get(k), (int, float, np.integer, np.floating)) or r.get(k) is None
+            for r in rows
+        )
+        and any(r.get(k) is not None for r in rows)
+        for k, _ in cols
+    ]
+    widths = [max([len(h)] + [len(row[j]) for row in cells]) for j, (_, h) in enumerate(cols)]
+
+    def line(vals: Sequence[str]) -> str:
+        parts = [
+            v.rjust(w) if num else v.ljust(w) for v, w, num in zip(vals, widths, numeric)
+        ]
+        return "  ".join(parts).rstrip()
+
+    out = [line([h for _, h in cols]), "  ".join("-" * w for w in widths)]
+    out += [line(row) for row in cells]
+    return "\n".join(out)

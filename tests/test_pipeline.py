@@ -1,0 +1,131 @@
+"""End to end on the swing-up problem, every layer real: process pool, Ipopt, Parquet/MCAP, torch."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import duckdb
+import numpy as np
+import pytest
+
+from orchestrator.dispatch import dispatch_shards
+from orchestrator.executors import make_executor
+from orchestrator.iteration import open_run, run_iteration, solve_stage, write_tasks
+from orchestrator.sampling import sample_tasks
+from storage import RunDir, read_mcap_joint_states, read_task_shard, read_trajectory_shard, summarize
+from workers.solve_shard import solve_shard
+
+pytestmark = pytest.mark.slow
+
+
+def _gtl(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_two_iterations_of_gtl0(tmp_path, tiny_config):
+    cfg_path, cfg = tiny_config()
+    run_dir = tmp_path / "run"
+    s0 = run_iteration(run_dir, cfg_path, show_progress=False)
+    s1 = run_iteration(run_dir, show_progress=False)
+    assert (s0["iteration"], s0["method"], s1["iteration"], s1["method"]) == (0, "regression", 1, "gtl0")
+    rd = RunDir(run_dir)
+    assert rd.completed_iterations() == [0, 1]
+    n = cfg["gtl"]["n_tasks"]
+    # iteration 1 solved the tasks iteration 0 published, guided and warm-started from Z
+    _, targets = read_task_shard(rd.targets_dir(0) / "shard_00000.parquet")
+    meta1, traj1 = read_trajectory_shard(rd.trajectories_dir(1) / "shard_00000.parquet")
+    np.testing.assert_array_equal(traj1.task_id, targets.task_id)
+    np.testing.assert_allclose(traj1.Z_X, targets.Z_X)
+    assert meta1.rho == cfg["gtl"]["rho"] and set(traj1.start) <= {"warm", "cold_fallback"}
+    assert np.all(np.isfinite(traj1.guide_distance[traj1.outcome != "failed"]))
+    assert s1["guidance"]["median_rho_D_over_J"] > 0
+    # fresh tasks every iteration (GTL-0)
+    _, traj0 = read_trajectory_shard(rd.trajectories_dir(0) / "shard_00000.parquet")
+    assert not np.intersect1d(traj0.task_id, traj1.task_id).size
+    assert not np.allclose(traj0.tau, traj1.tau[: len(traj0.tau)])
+    for k in (0, 1):
+        assert rd.checkpoint_path(k).exists() and (rd.targets_dir(k) / "shard_00000.parquet").exists()
+        mc = read_mcap_joint_states(rd.trajectories_dir(k) / "shard_00000.mcap")
+        assert len(mc) == n // 2
+    # the dataset is queryable by other tools
+    rows = duckdb.sql(f"select count(*), count(distinct iteration) from "
+                      f"'{run_dir}/iter_*/trajectories/*.parquet'").fetchall()[0]
+    assert rows == (2 * n, 2)
+    summary = summarize(run_dir)
+    assert summary["checksums"]["mismatched"] == [] and summary["checksums"]["unrecorded"] == []
+    # the warm start was used: training of iteration 1 started from W^0
+    assert json.loads(rd.training_path(1).read_text())["warm_start"] is True
+
+
+def test_rerun_does_not_recompute_and_corrupt_shard_is_recomputed(tmp_path, tiny_config):
+    cfg_path, _ = tiny_config()
+    rd, cfg = open_run(tmp_path / "run", cfg_path)
+    problem = cfg.make_problem()
+    ids, tau = sample_tasks(problem.task_space, 12, 0, 0)
+    shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
+    assert len(solve_stage(rd, cfg, problem, 0, shards, show_progress=False)) == 2
+    out = rd.trajectories_dir(0) / "shard_00001.parquet"
+    before = out.stat().st_mtime_ns
+    assert solve_stage(rd, cfg, problem, 0, shards, show_progress=False) == []  # nothing to do
+    assert out.stat().st_mtime_ns == before
+    out.write_bytes(out.read_bytes()[:100])  # corrupt it
+    reports = solve_stage(rd, cfg, problem, 0, shards, show_progress=False)
+    assert [r["output"] for r in reports] == [str(out)]
+    assert read_trajectory_shard(out)[1].task_id.size == 6
+    assert list(out.parent.glob("shard_00001.parquet.stale-*"))  # the bad file was kept aside, not lost
+
+
+def test_killed_worker_is_retried_and_nothing_is_lost(tmp_path, tiny_config):
+    cfg_path, _ = tiny_config(gtl={"n_tasks": 24, "shard_size": 4})
+    rd, cfg = open_run(tmp_path / "run", cfg_path)
+    problem = cfg.make_problem()
+    ids, tau = sample_tasks(problem.task_space, 24, 0, 0)
+    shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
+    from orchestrator.dispatch import ShardJob
+
+    jobs = [ShardJob(i, str(s), str(rd.trajectories_dir(0) / s.name), 4) for i, s in enumerate(shards)]
+    pools = []
+
+    def factory():
+        pools.append(make_executor("process", 2))
+        return pools[-1]
+
+    def killer():
+        while not pools or not getattr(pools[0], "_processes", None):
+            time.sleep(0.05)
+        time.sleep(1.5)  # workers are busy solving by now
+        pid = next(iter(pools[0]._processes))
+        os.kill(pid, signal.SIGKILL)
+
+    threading.Thread(target=killer, daemon=True).start()
+    reports = dispatch_shards(factory, jobs, cfg.problem, rd, 0, show_progress=False)
+    assert len(pools) == 2  # the broken pool was replaced once
+    assert len(reports) == len(jobs)
+    assert len(rd.shards(0, "trajectories")) == len(jobs)
+
+
+def test_cli_solve_inspect_worker(tmp_path, tiny_config):
+    cfg_path, _ = tiny_config()
+    out = tmp_path / "solve"
+    res = json.loads(_gtl("solve", "--config", cfg_path, "--tasks", 8, "--out", out, "--json").stdout)
+    assert res["rows"] == 8 and sum(res["outcome"].values()) == 8
+    ins = json.loads(_gtl("inspect", out / "iter_000/trajectories/shard_00000.parquet", "--json").stdout)
+    assert ins["rows"] == 6 and "X" in json.dumps(ins["schema"])
+    # a cluster job: one shard in, one shard out; a second run reuses the output
+    shard = out / "iter_000/tasks/shard_00001.parquet"
+    dest = tmp_path / "job_out.parquet"
+    r1 = json.loads(_gtl("worker", "solve-shard", shard, "--out", dest).stdout)
+    r2 = json.loads(_gtl("worker", "solve-shard", shard, "--out", dest).stdout)
+    assert r1["rows"] == 2 and not r1["reused"] and r2["reused"]
+    assert dest.with_suffix(".mcap").exists()
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(b"not a parquet file")
+    proc = _gtl("inspect", bad, check=False)
+    assert proc.returncode == 2 and "bad.parquet" in proc.stderr

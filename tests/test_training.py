@@ -1,0 +1,251 @@
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from gtl_pipeline.metrics import norm_inf_error
+from gtl_pipeline.network import NetworkConfig, TrajectoryNet
+from gtl_pipeline.training import (
+    TrainConfig,
+    load_checkpoint,
+    r_gamma_loss,
+    save_checkpoint,
+    split_indices,
+    train,
+)
+
+torch.set_num_threads(1)
+
+NET = NetworkConfig(hidden_size=32, n_up=2)
+
+
+def smooth_map(n, seed, L_T=32):
+    """A smooth task -> trajectory map: tau = (frequency a, phase b), 4 state channels."""
+    rng = np.random.default_rng(seed)
+    tau = np.column_stack([rng.uniform(0.5, 1.5, n), rng.uniform(-1, 1, n)])
+    t = np.linspace(0, 1, L_T)[None, :]
+    a, b = tau[:, :1], tau[:, 1:]
+    X = np.stack(
+        [np.sin(np.pi * t * a + b), np.cos(np.pi * t * a + b), a * t, b * (1 - t) ** 2], -1
+    )
+    T = 1.0 + 0.5 * tau[:, 0] + 0.2 * tau[:, 1]
+    return tau, X, T
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    tau, X, T = smooth_map(200, 0)
+    cfg = TrainConfig(epochs=100, batch_size=32, lr=1e-2, patience=1000)
+    return train(tau, X, T, cfg, NET), cfg
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("epochs", -1),
+        ("batch_size", 0),
+        ("lr", 0.0),
+        ("lr", float("nan")),
+        ("weight_decay", -1e-3),
+        ("val_fraction", 1.0),
+        ("val_fraction", -0.1),
+        ("patience", 0),
+        ("seed", -1),
+        ("gamma", -1.0),
+        ("device", "gpu"),
+        ("lr_schedule", "cosine"),
+        ("lr_factor", 1.0),
+        ("num_threads", -1),
+        ("batch_size", 3.0),
+    ],
+)
+def test_train_config_validation_names_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{field: value})
+
+
+def test_split_is_deterministic_and_disjoint():
+    tr, va = split_indices(100, 0.1, seed=3)
+    tr2, va2 = split_indices(100, 0.1, seed=3)
+    np.testing.assert_array_equal(tr, tr2)
+    np.testing.assert_array_equal(va, va2)
+    assert len(va) == 10 and len(tr) == 90
+    assert set(tr) | set(va) == set(range(100)) and not set(tr) & set(va)
+    _, va3 = split_indices(100, 0.1, seed=4)
+    assert not np.array_equal(va, va3)
+    assert len(split_indices(5, 0.01, 0)[1]) == 1  # at least one validation sample
+    assert len(split_indices(5, 0.0, 0)[1]) == 0
+    with pytest.raises(ValueError):
+        split_indices(1, 0.5, 0)
+
+
+def test_r_gamma_loss_exact():
+    Xh = torch.zeros(2, 3, 2)
+    X = torch.ones(2, 3, 2)
+    X[1] = 3.0  # per-task squared errors: 1 and 9
+    Th = torch.tensor([0.0, 0.0])
+    T = torch.tensor([2.0, 0.0])  # per-task squared T errors: 4 and 0
+    assert r_gamma_loss(Xh, Th, X, T, gamma=0.0).item() == pytest.approx(5.0)
+    assert r_gamma_loss(Xh, Th, X, T, gamma=1.0).item() == pytest.approx(7.0)
+    assert r_gamma_loss(Xh, Th, X, T, gamma=0.5).item() == pytest.approx(5.5)  # gamma^2 * 4 / 2
+
+
+def test_training_fits_smooth_map(fitted):
+    result, cfg = fitted
+    h = result.history
+    assert h[0]["epoch"] == 0 and h[-1]["epoch"] == result.epochs_run == cfg.epochs
+    assert result.n_train == 180 and result.n_val == 20
+    # the loss decreases by > 100x and reaches a small value
+    assert result.best_val_loss < h[0]["val_loss"] / 100
+    assert result.best_val_loss < 1e-2
+    assert h[-1]["train_loss"] < h[1]["train_loss"] / 20
+    # stated tolerance on held-out tasks (amplitudes are ~1): median norm-inf < 0.2, T within 0.05
+    tau_t, X_t, T_t = smooth_map(100, 1)
+    Xp, Tp = result.net.predict(tau_t)
+    err = norm_inf_error(Xp, X_t)
+    assert np.median(err) < 0.2
+    assert np.abs(Tp - T_t).max() < 0.05
+    s = result.summary()
+    assert s["n_train"] == 180 and s["best_epoch"] == result.best_epoch and not s["warm_start"]
+    assert result.device == "cpu" and not result.net.training
+
+
+def test_training_is_deterministic_by_seed():
+    tau, X, T = smooth_map(60, 0)
+    cfg = TrainConfig(epochs=3, batch_size=16, seed=5)
+    a = train(tau, X, T, cfg, NET)
+    b = train(tau, X, T, cfg, NET)
+    assert [e["val_loss"] for e in a.history] == [e["val_loss"] for e in b.history]
+    c = train(tau, X, T, TrainConfig(epochs=3, batch_size=16, seed=6), NET)
+    assert [e["val_loss"] for e in a.history] != [e["val_loss"] for e in c.history]
+
+
+def _val_loss(net, tau, X, T, val_idx, gamma=1.0):
+    with torch.no_grad():
+        tn = net.normalise_tau(torch.tensor(tau[val_idx], dtype=torch.float32))
+        Xn, Tn = net.normalise_targets(
+            torch.tensor(X[val_idx], dtype=torch.float32), torch.tensor(T[val_idx], dtype=torch.float32)
+        )
+        Xh, Th = net.forward_normalised(tn)
+        return r_gamma_loss(Xh, Th, Xn, Tn, gamma).item()
+
+
+def test_early_stopping_restores_best_epoch():
+    tau, X, T = smooth_map(80, 0)
+    # a far too large learning rate makes the validation loss bounce: training stops on patience
+    cfg = TrainConfig(epochs=200, batch_size=8, lr=0.05, patience=4, lr_schedule="none", val_fraction=0.25)
+    r = train(tau, X, T, cfg, NET)
+    vals = [e["val_loss"] for e in r.history]
+    assert r.stop_reason == "patience" and r.stopped_early
+    assert r.epochs_run == r.best_epoch + cfg.patience < cfg.epochs
+    assert r.best_epoch == int(np.argmin(vals))
+    assert r.best_val_loss == pytest.approx(min(vals))
+    assert vals[-1] > r.best_val_loss  # the last epoch is worse ...
+    _, val_idx = split_indices(len(tau), cfg.val_fraction, cfg.seed)
+    # ... but the returned net has the best epoch's weights
+    assert _val_loss(r.net, tau, X, T, val_idx) == pytest.approx(r.best_val_loss, rel=1e-4)
+
+
+def test_warm_start_starts_lower_and_keeps_normalisation(fitted):
+    prev, _ = fitted
+    # next "iteration": new tasks from the same map, shifted a little
+    tau, X, T = smooth_map(100, 7)
+    X = X + 0.05
+    cfg = TrainConfig(epochs=5, batch_size=32, lr=1e-2)
+    fresh = train(tau, X, T, cfg, NET)
+    warm = train(tau, X, T, cfg, NET, init_state=prev.net.state_dict())
+    assert warm.warm_start and not fresh.warm_start
+    assert warm.history[0]["val_loss"] < fresh.history[0]["val_loss"] / 10
+    assert warm.best_val_loss < fresh.best_val_loss
+    # the previous normalisation is kept (not refitted to the new data)
+    for k in ("tau_mean", "tau_std", "x_mean", "x_std", "t_mean", "t_std"):
+        torch.testing.assert_close(getattr(warm.net, k), getattr(prev.net, k))
+    assert not torch.allclose(fresh.net.x_mean, prev.net.x_mean)
+    # epoch 0 of the warm start is the previous model itself
+    _, val_idx = split_indices(len(tau), cfg.val_fraction, cfg.seed)
+    assert warm.history[0]["val_loss"] == pytest.approx(_val_loss(prev.net, tau, X, T, val_idx), rel=1e-4)
+
+
+def test_warm_start_shape_mismatch_raises(fitted):
+    prev, _ = fitted
+    tau, X, T = smooth_map(20, 0)
+    with pytest.raises(ValueError, match="init_state"):
+        train(tau, X, T, TrainConfig(epochs=1), NetworkConfig(hidden_size=16, n_up=2),
+              init_state=prev.net.state_dict())
+
+
+def test_bad_data_raises():
+    tau, X, T = smooth_map(20, 0)
+    X = X.copy()
+    X[3, 4, 1] = np.nan
+    with pytest.raises(ValueError, match="X"):
+        train(tau, X, T, TrainConfig(epochs=1), NET)
+    with pytest.raises(ValueError, match="T"):
+        train(tau, X[:, :, :], T[:5], TrainConfig(epochs=1), NET)
+
+
+def test_progress_callback_and_no_val():
+    tau, X, T = smooth_map(30, 0)
+    seen = []
+    r = train(tau, X, T, TrainConfig(epochs=4, val_fraction=0.0), NET, progress=seen.append)
+    assert [e["epoch"] for e in seen] == [1, 2, 3, 4]
+    assert r.n_val == 0 and all(e["val_loss"] is None for e in r.history)
+    assert r.best_val_loss == pytest.approx(min(e["train_loss"] for e in r.history))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only behaviour")
+def test_cuda_requested_without_cuda_raises():
+    tau, X, T = smooth_map(20, 0)
+    with pytest.raises(ValueError, match="device"):
+        train(tau, X, T, TrainConfig(epochs=1, device="cuda"), NET)
+    assert train(tau, X, T, TrainConfig(epochs=1, device="auto"), NET).device == "cpu"
+
+
+def test_checkpoint_round_trip_weights_only(tmp_path, fitted):
+    result, _ = fitted
+    path = tmp_path / "iter_000" / "checkpoint.pt"
+    extra = {
+        "problem": "swingup",
+        "state_names": ["x", "theta", "dx", "dtheta"],
+        "iteration": np.int64(0),
+        "training": result.summary(),
+        "scales": np.array([1.0, 2.0]),
+        "pair": (1, 2.5),
+    }
+    save_checkpoint(path, result.net, extra)
+    assert sorted(os.listdir(path.parent)) == ["checkpoint.pt"]  # no temp file left behind
+    raw = torch.load(path, weights_only=True)
+    assert raw["m"] == 2 and raw["p"] == 4 and raw["L_T"] == 32
+    net, meta = load_checkpoint(path)
+    assert isinstance(net, TrajectoryNet) and not net.training
+    assert meta["problem"] == "swingup" and meta["iteration"] == 0 and type(meta["iteration"]) is int
+    assert meta["state_names"] == ["x", "theta", "dx", "dtheta"]
+    assert meta["scales"] == [1.0, 2.0] and meta["pair"] == [1, 2.5]
+    assert meta["training"]["best_epoch"] == result.best_epoch
+    assert (meta["m"], meta["p"], meta["L_T"]) == (2, 4, 32)
+    assert NetworkConfig.from_dict(meta["net_config"]) == NET
+    tau_t, _, _ = smooth_map(50, 3)
+    X1, T1 = result.net.predict(tau_t)
+    X2, T2 = net.predict(tau_t)
+    np.testing.assert_array_equal(X1, X2)
+    np.testing.assert_array_equal(T1, T2)
+    # overwriting is atomic too
+    save_checkpoint(path, net, {"iteration": 1})
+    assert load_checkpoint(path)[1]["iteration"] == 1
+    assert sorted(os.listdir(path.parent)) == ["checkpoint.pt"]
+
+
+def test_checkpoint_rejects_non_plain_extra(tmp_path):
+    net = TrajectoryNet(2, 3, 8, NetworkConfig(hidden_size=8, n_up=2))
+    path = tmp_path / "c.pt"
+    with pytest.raises(TypeError, match="extra.obj"):
+        save_checkpoint(path, net, {"obj": object()})
+    with pytest.raises(ValueError, match="reserved"):
+        save_checkpoint(path, net, {"m": 3})
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "junk.pt").write_bytes(b"")
+    torch.save({"format": "other"}, tmp_path / "junk.pt")
+    with pytest.raises(ValueError, match="not a"):
+        load_checkpoint(tmp_path / "junk.pt")

@@ -1,0 +1,187 @@
+"""Pinocchio re-check of walking steps, on a synthetic step built by IK (independent of the solver)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from gtl_pipeline.robots import load_talos_legs, mirror_joints
+from gtl_pipeline.validation import ModelCache, WalkingTolerances, stance_dynamics, validate_walking_trajectory
+from gtl_pipeline.validation.synthetic import walking_reference
+
+# The synthetic step is not periodic (its COM stays over the stance foot): periodicity is tested apart.
+TOL = WalkingTolerances(periodicity=None)
+
+
+@pytest.fixture(scope="module")
+def cache():
+    return ModelCache()
+
+
+@pytest.fixture(scope="module")
+def ref(cache):
+    return walking_reference(cache.get({}), L_T=41, T=0.8, step_length=0.1, step_width=0.17, clearance=0.05)
+
+
+def test_consistent_stored_step_passes(cache, ref):
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, ref.extras, tol=TOL)
+    assert rep.passed, rep.summary()
+    # every check ran, the stored-only ones included
+    for name in ("inverse_dynamics_residual", "stance_foot_drift", "stance_foot_velocity", "cop", "friction",
+                 "normal_force", "torque_limit", "landing_position", "initial_foot_position", "clearance",
+                 "duration", "velocity_consistency", "joint_position_limit", "joint_velocity_limit"):
+        assert name in rep.violations
+    # the FD acceleration scheme is O(h^2): well under the tolerance, not zero
+    assert 0 < rep.violations["inverse_dynamics_residual"] < 0.2 * TOL.inverse_dynamics_residual
+    assert rep.details["min_normal_force"] > 800  # ~ m g of a 90 kg robot
+    assert rep.to_dict()["passed"] is True
+
+
+def test_prediction_only_passes_and_skips_stored_checks(cache, ref):
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, tol=TOL)
+    assert rep.passed, rep.summary()
+    assert "inverse_dynamics_residual" not in rep.violations
+    assert "stance_foot_drift" not in rep.violations
+
+
+def test_implied_wrench_matches_pinocchio_contact_dynamics(cache, ref):
+    """Independent check of the 18x18 split: forward dynamics with the implied torques and a rigid
+    6D contact must reproduce the accelerations and the wrench."""
+    wm = cache.get({})
+    sd = stance_dynamics(wm, ref.X, ref.T)
+    for k in (0, 13, 40):
+        tau_full = np.zeros(wm.model.nv)
+        tau_full[wm.idx_v] = sd.tau[k]
+        pin.forwardKinematics(wm.model, wm.data, sd.q[k], sd.v[k], np.zeros(wm.model.nv))
+        drift = pin.getFrameAcceleration(wm.model, wm.data, wm.left, pin.LOCAL).vector
+        J = pin.computeFrameJacobian(wm.model, wm.data, sd.q[k], wm.left, pin.LOCAL)
+        ddq = pin.forwardDynamics(wm.model, wm.data, sd.q[k], sd.v[k], tau_full, J, drift)
+        np.testing.assert_allclose(ddq, sd.a[k], atol=1e-7)
+        np.testing.assert_allclose(wm.data.lambda_c, sd.wrench[k], atol=1e-6)
+    # and the stored (accurate-acceleration) torques agree with the implied ones up to the FD error
+    assert np.max(np.abs(sd.tau - ref.U)) < 1.0
+
+
+def _failed(rep):
+    assert not rep.passed
+    return rep.failed_checks
+
+
+def test_torque_off_by_10Nm_fails(cache, ref):
+    U = ref.U.copy()
+    U[:, 3] += 10.0  # left knee
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, U, ref.extras, tol=TOL)
+    assert _failed(rep) == ["inverse_dynamics_residual"]
+    assert rep.violations["inverse_dynamics_residual"] == pytest.approx(10.0, abs=0.5)
+
+
+def test_wrench_off_fails(cache, ref):
+    ex = dict(ref.extras, stance_wrench=ref.extras["stance_wrench"] + np.array([0, 0, 30.0, 0, 0, 0]))
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, ex, tol=TOL)
+    assert _failed(rep) == ["inverse_dynamics_residual"]
+
+
+def test_stance_foot_drift_fails(cache, ref):
+    bq = ref.extras["base_q"].copy()
+    bq[:, 0] += np.linspace(0.0, 0.01, len(bq))  # the base slides 1 cm: the stance foot with it
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, dict(ref.extras, base_q=bq), tol=TOL)
+    assert "stance_foot_drift" in _failed(rep)
+    assert rep.violations["stance_foot_drift"] == pytest.approx(0.01, rel=1e-6)
+    assert rep.violations["stance_foot_rotation"] < 1e-9
+
+
+def test_stance_foot_velocity_fails(cache, ref):
+    bv = ref.extras["base_v"].copy()
+    bv[:, 0] += 0.05
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, dict(ref.extras, base_v=bv), tol=TOL)
+    assert _failed(rep) == ["stance_foot_velocity"]
+
+
+def test_cop_outside_the_sole_fails(cache, ref):
+    X = ref.X.copy()
+    X[:, 4] -= 0.3  # left ankle pitch: the whole robot leans ~17 degrees forward over the stance foot
+    rep = validate_walking_trajectory(cache, ref.tau, X, ref.T, tol=TOL)
+    assert "cop" in _failed(rep)
+    assert rep.details["max_cop_x"] > 0.2
+    assert rep.violations["normal_force"] == 0.0
+
+
+def test_pulling_on_the_ground_fails(cache, ref):
+    X = ref.X.copy()
+    wm = cache.get({})
+    # a fast vertical bounce of the whole body: the knee accelerates the pelvis downwards at > g
+    t = np.linspace(0, ref.T, len(X))
+    w = 2 * np.pi * 6
+    X[:, 3] += 0.15 * np.sin(w * t)
+    X[:, 15] += 0.15 * w * np.cos(w * t)
+    rep = validate_walking_trajectory(cache, ref.tau, X, ref.T, tol=TOL)
+    assert "normal_force" in _failed(rep)
+    assert wm.mass == pytest.approx(90.27, abs=0.01)
+
+
+def test_swing_foot_task_checks(cache, ref):
+    tau = dict(ref.tau, step_length=0.12, clearance=0.08, T_max=0.7)
+    rep = validate_walking_trajectory(cache, tau, ref.X, ref.T, tol=TOL)
+    failed = _failed(rep)
+    assert {"landing_position", "initial_foot_position", "clearance", "duration"} <= set(failed)
+    assert rep.violations["landing_position"] == pytest.approx(0.02, abs=1e-6)
+    assert rep.violations["clearance"] == pytest.approx(0.03, abs=1e-4)
+    assert rep.violations["duration"] == pytest.approx(0.1)
+
+
+def test_joint_limit_and_velocity_consistency(cache, ref):
+    X = ref.X.copy()
+    X[:, 12:] *= 1.3  # velocities no longer match the positions
+    rep = validate_walking_trajectory(cache, ref.tau, X, ref.T, tol=TOL)
+    assert "velocity_consistency" in _failed(rep)
+    X = ref.X.copy()
+    X[:, 9] = -0.05  # right knee beyond its lower limit (0)
+    rep = validate_walking_trajectory(cache, ref.tau, X, ref.T, tol=TOL)
+    assert "joint_position_limit" in _failed(rep)
+    assert rep.violations["joint_position_limit"] == pytest.approx(0.05)
+
+
+def test_torque_limit(cache, ref):
+    tol = dataclasses.replace(TOL, limit_scale=0.3)  # 30% of the URDF effort limits
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, ref.extras, tol=tol)
+    assert "torque_limit" in _failed(rep)
+
+
+def test_periodicity_through_the_mirror_map(cache, ref):
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T)  # default tolerances check it
+    expected = np.max(np.abs(mirror_joints(ref.X[-1, :12]) - ref.X[0, :12]))
+    assert rep.violations["periodicity"] == pytest.approx(expected)
+    assert "periodicity" in rep.failed_checks
+
+
+def test_non_finite_prediction_fails(cache, ref):
+    X = ref.X.copy()
+    X[3, 2] = np.nan
+    rep = validate_walking_trajectory(cache, ref.tau, X, ref.T, tol=TOL)
+    assert rep.failed_checks == ["finite"]
+
+
+def test_model_cache_per_morphology():
+    calls = []
+
+    def loader(**kw):
+        calls.append(kw)
+        return load_talos_legs(**kw)
+
+    c = ModelCache(loader)
+    a = c.get({"thigh_scale": 1.0, "step_length": 0.1})
+    assert c.get({"thigh_scale": 1.0, "step_length": 0.2}) is a
+    b = c.get({"thigh_scale": 1.1, "payload_mass": 5.0})
+    assert b is not a and len(c) == 2 and len(calls) == 2
+    assert calls[1] == {"thigh_scale": 1.1, "shank_scale": 1.0, "payload_kg": 5.0}
+    assert b.mass == pytest.approx(a.mass + 5.0)
+
+
+def test_scaled_morphology_changes_the_verdict(cache, ref):
+    """The checks use the task's morphology: the default-size step does not land on target with
+    longer thighs."""
+    tau = dict(ref.tau, thigh_scale=1.1)
+    rep = validate_walking_trajectory(cache, tau, ref.X, ref.T, tol=TOL)
+    assert "landing_position" in rep.failed_checks
