@@ -1,7 +1,7 @@
 """Per-task inference latency of TrajectoryNet at paper sizes (CPU by default).
 
 Usage: python benchmarks/bench_inference.py [--m 6] [--p 24] [--L_T 200] [--threads 1]
-Prints the median per-task latency for batch 1 (tensor forward and numpy ``predict``) and
+Prints the median and min per-task latency for batch 1 (tensor forward and numpy ``predict``) and
 for batch 1000 (``predict``), in microseconds.
 """
 
@@ -17,13 +17,14 @@ import torch
 from gtl_pipeline.network import NetworkConfig, TrajectoryNet
 
 
-def _time(fn, repeats: int) -> float:
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """(median, min) wall time of fn() in seconds; min ~ the uncontended cost on a shared box."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def main() -> None:
@@ -54,9 +55,13 @@ def main() -> None:
     net.predict(tau1000)
     pred1000 = _time(lambda: net.predict(tau1000), max(5, args.repeats // 30))
 
-    print(f"batch 1    forward : {fwd * 1e6:8.1f} us / task")
-    print(f"batch 1    predict : {pred1 * 1e6:8.1f} us / task")
-    print(f"batch 1000 predict : {pred1000 / 1000 * 1e6:8.1f} us / task ({pred1000 * 1e3:.1f} ms total)")
+    print("per-task latency (median / min over repeats)")
+    print(f"batch 1    forward : {fwd[0] * 1e6:8.1f} / {fwd[1] * 1e6:8.1f} us")
+    print(f"batch 1    predict : {pred1[0] * 1e6:8.1f} / {pred1[1] * 1e6:8.1f} us")
+    print(
+        f"batch 1000 predict : {pred1000[0] / 1000 * 1e6:8.1f} / {pred1000[1] / 1000 * 1e6:8.1f} us"
+        f"  ({pred1000[0] * 1e3:.1f} ms per batch)"
+    )
 
 
 if __name__ == "__main__":

@@ -108,14 +108,15 @@ def solve(config_path, n_tasks, out, seed, as_json):
     t0 = time.perf_counter()
     shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
     solve_stage(rd, cfg, problem, 0, shards, show_progress=not as_json)
-    summary = {"out": str(rd.root), "wall_s": time.perf_counter() - t0,
-               **summarize(rd.trajectories_dir(0))["trajectories"]}
+    wall = time.perf_counter() - t0
+    full = summarize(rd.trajectories_dir(0))
     if as_json:
-        _echo_json(summary)
+        _echo_json({"out": str(rd.root), "wall_s": wall, **full["trajectories"]})
     else:
         from storage import format_summary
 
-        click.echo(format_summary(summary))
+        click.echo(format_summary(full))
+        click.echo(f"{n_tasks} tasks in {wall:.1f} s wall -> {rd.root}")
 
 
 @main.group()
@@ -246,7 +247,7 @@ def validate(path, as_json):
     for r in results:
         for t in r["trajectories"]:
             if not t["passed"]:
-                worst = ", ".join(f"{k}={v:.3g}" for k, v in t["violations"].items() if v > t["limits"].get(k, 0))
+                worst = ", ".join(f"{k}={t['violations'].get(k)}" for k in t["failed"])
                 click.echo(f"{r['path']} task {t['task_id']}: FAIL {worst}")
     click.echo(f"{passed}/{n} trajectories pass ({summary['pass_fraction']:.1%})")
 

@@ -131,11 +131,17 @@ def parse_config(raw: dict, source: str = "<dict>") -> RunConfig:
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(SECTIONS)})")
     check("problem" in raw and isinstance(raw["problem"], dict), "problem", "section is required")
+    # One gamma: the guided penalty (gtl.gamma) and the loss R_gamma (training.gamma) must agree.
+    gamma = (raw.get("gtl") or {}).get("gamma", GTLConfig.gamma)
+    train_section = dict(raw.get("training") or {})
+    check(train_section.get("gamma", gamma) == gamma, "training.gamma",
+          f"must equal gtl.gamma ({gamma}); leave it out to inherit it")
+    train_section["gamma"] = gamma
     cfg = RunConfig(
         problem=dict(raw["problem"]),
         gtl=build_dataclass(GTLConfig, raw.get("gtl"), "gtl"),
         network=build_dataclass(NetworkConfig, raw.get("network"), "network"),
-        training=build_dataclass(TrainConfig, raw.get("training"), "training"),
+        training=build_dataclass(TrainConfig, train_section, "training"),
         execution=build_dataclass(ExecutionConfig, raw.get("execution"), "execution"),
         evaluation=build_dataclass(EvaluationConfig, raw.get("evaluation"), "evaluation"),
         raw=raw,

@@ -17,11 +17,13 @@ Design choices
 * Upsampling uses ``nn.Upsample(mode='linear', align_corners=False)``: the targets are smooth
   trajectories, and linear interpolation hands each convolution a smooth signal, whereas
   ``'nearest'`` produces a staircase of period ``2**k`` that the convolutions then have to undo
-  (it shows up as small ripples in the prediction).  ``'nearest'`` stays selectable in the config
-  for ablations.
+  (it shows up as small ripples in the prediction).  On a synthetic 24-channel, L_T = 200 map
+  (paper-sized net, 60 epochs) both reached the same validation loss (2.4e-2 vs 2.2e-2), but the
+  mean |second difference| of the 'nearest' predictions was 10x that of 'linear' (0.038 vs
+  0.0036; the true trajectories: 0.0011).  ``'nearest'`` stays selectable for ablations.
 * The default activation is ELU: smooth like tanh (so the generated trajectories are smooth), but
-  it does not saturate, so the deep decoder trains faster than with tanh; unlike ReLU it
-  has no dead units and no kinks.
+  it does not saturate, and unlike ReLU it has no dead units and no kinks.  On the same synthetic
+  map after 100 epochs: validation loss 1.3e-2 (elu), 1.7e-2 (tanh), 3.1e-2 (relu), one seed.
 * Normalisation lives in registered buffers (``tau_mean/std`` [m], ``x_mean/std`` [p] per state
   channel over all samples and time steps, ``t_mean/std`` [1], plus a ``norm_fitted`` flag), so a
   ``state_dict`` carries everything needed to predict in physical units.

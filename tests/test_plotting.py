@@ -107,13 +107,14 @@ def test_walking_figures(tmp_path, step):
     assert len(lines) == 12
     np.testing.assert_allclose(lines[3].get_ydata(), np.degrees(ref.X[:, 3]))
     sticks = plot_sagittal_stick_figure(ax2, wm.model, ref.X[:, :12], None, n_frames=4)
-    assert len(sticks) == 4 * 4  # per frame: 2 leg chains + 2 soles
+    assert len(sticks) == 4 * 4 + 1  # per frame: 2 leg chains + 2 soles; the swing sole path
+    np.testing.assert_allclose(sticks[-1].get_ydata()[[0, -1]], 0.0, atol=1e-9)  # lifts off, lands
     # the stance sole is drawn at the origin, heel to toe, at every frame
     left_sole = sticks[2]
     np.testing.assert_allclose(left_sole.get_xdata(), [-0.1, 0.1], atol=1e-9)
     np.testing.assert_allclose(left_sole.get_ydata(), [0.0, 0.0], atol=1e-9)
     # the right foot ends at +step_length (last frame's right sole centre)
-    right_sole = sticks[-1]
+    right_sole = sticks[-2]
     assert np.mean(right_sole.get_xdata()) == pytest.approx(ref.tau["step_length"], abs=1e-6)
     # given base poses give the same picture
     ax3 = fig.add_subplot(3, 3, 9)
@@ -125,7 +126,7 @@ def test_walking_figures(tmp_path, step):
 def test_step_figure(tmp_path, step):
     cache, ref = step
     fig = step_figure(ref.X, ref.T, ref.tau, model_cache=cache, extras=ref.extras)
-    assert isinstance(fig, Figure) and len(fig.axes) == 2
+    assert isinstance(fig, Figure) and len(fig.axes) == 3  # stick figure, its time colour bar, joints
     assert "step_length = 0.1 m" in fig._suptitle.get_text()
     _saved(fig, tmp_path / "talos_step.png")
     assert _no_pyplot_figures()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gtl_pipeline.validation import (ModelCache, SwingupTolerances, WalkingTolerances, tolerances_for,
-                                     validate_arrays, validate_shard)
+                                     validate_arrays, validate_batch, validate_shard)
 from gtl_pipeline.validation.api import find_run_config
 from gtl_pipeline.validation.swingup import simulate_cartpole
 from gtl_pipeline.validation.synthetic import walking_reference
@@ -94,8 +94,8 @@ def test_validate_shard_walking(walk, tmp_path):
     out = validate_shard(path, tolerances={"periodicity": None}, model_cache=cache)
     json.dumps(out)
     assert out["pass_fraction"] == 0.5
-    assert out["trajectories"][1]["failed"] == ["inverse_dynamics_residual"]
-    assert out["worst"]["inverse_dynamics_residual"] == pytest.approx(10.0, abs=0.5)
+    assert out["trajectories"][1]["failed"] == ["inverse_dynamics_joints"]
+    assert out["worst"]["inverse_dynamics_joints"] == pytest.approx(10.0, abs=0.5)
 
 
 def test_validate_arrays_dispatch(walk):
@@ -118,3 +118,15 @@ def test_tolerances_for():
     assert isinstance(t, WalkingTolerances) and t.cop == 0.01 and t.friction_mu == 0.5
     with pytest.raises(ValueError, match="unknown walking tolerance 'cpo'"):
         tolerances_for("talos_walk", {"cpo": 0.01})
+
+
+def test_validate_batch_of_predictions(walk):
+    cache, ref = walk
+    tau = np.array([[ref.tau[n] for n in WALK_NAMES]] * 2)
+    X = np.stack([ref.X, ref.X])
+    X[1, :, 4] -= 0.3  # leaning far forward: CoP outside the sole
+    out = validate_batch("talos_walk", WALK_NAMES, tau, X, [ref.T, ref.T], tolerances={"periodicity": None},
+                         model_cache=cache)
+    json.dumps(out)
+    assert out["n"] == 2 and out["pass_fraction"] == 0.5
+    assert "cop" in out["reports"][1]["failed"] and out["failed_checks"]["cop"] == 1

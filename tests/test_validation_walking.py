@@ -10,6 +10,7 @@ import pytest
 from gtl_pipeline.robots import load_talos_legs, mirror_joints
 from gtl_pipeline.validation import ModelCache, WalkingTolerances, stance_dynamics, validate_walking_trajectory
 from gtl_pipeline.validation.synthetic import walking_reference
+from gtl_pipeline.validation.walking import plastic_impact
 
 # The synthetic step is not periodic (its COM stays over the stance foot): periodicity is tested apart.
 TOL = WalkingTolerances(periodicity=None)
@@ -29,12 +30,14 @@ def test_consistent_stored_step_passes(cache, ref):
     rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, ref.extras, tol=TOL)
     assert rep.passed, rep.summary()
     # every check ran, the stored-only ones included
-    for name in ("inverse_dynamics_residual", "stance_foot_drift", "stance_foot_velocity", "cop", "friction",
+    for name in ("inverse_dynamics_joints", "inverse_dynamics_base_force", "inverse_dynamics_base_moment",
+                 "stance_foot_drift", "stance_foot_velocity", "cop", "friction",
                  "normal_force", "torque_limit", "landing_position", "initial_foot_position", "clearance",
                  "duration", "velocity_consistency", "joint_position_limit", "joint_velocity_limit"):
         assert name in rep.violations
     # the FD acceleration scheme is O(h^2): well under the tolerance, not zero
-    assert 0 < rep.violations["inverse_dynamics_residual"] < 0.2 * TOL.inverse_dynamics_residual
+    for name in ("inverse_dynamics_joints", "inverse_dynamics_base_force", "inverse_dynamics_base_moment"):
+        assert 0 < rep.violations[name] < 0.2 * getattr(TOL, name)
     assert rep.details["min_normal_force"] > 800  # ~ m g of a 90 kg robot
     assert rep.to_dict()["passed"] is True
 
@@ -42,7 +45,7 @@ def test_consistent_stored_step_passes(cache, ref):
 def test_prediction_only_passes_and_skips_stored_checks(cache, ref):
     rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, tol=TOL)
     assert rep.passed, rep.summary()
-    assert "inverse_dynamics_residual" not in rep.violations
+    assert not any(k.startswith("inverse_dynamics") for k in rep.violations)
     assert "stance_foot_drift" not in rep.violations
 
 
@@ -73,14 +76,15 @@ def test_torque_off_by_10Nm_fails(cache, ref):
     U = ref.U.copy()
     U[:, 3] += 10.0  # left knee
     rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, U, ref.extras, tol=TOL)
-    assert _failed(rep) == ["inverse_dynamics_residual"]
-    assert rep.violations["inverse_dynamics_residual"] == pytest.approx(10.0, abs=0.5)
+    assert _failed(rep) == ["inverse_dynamics_joints"]
+    assert rep.violations["inverse_dynamics_joints"] == pytest.approx(10.0, abs=0.5)
 
 
 def test_wrench_off_fails(cache, ref):
-    ex = dict(ref.extras, stance_wrench=ref.extras["stance_wrench"] + np.array([0, 0, 30.0, 0, 0, 0]))
+    ex = dict(ref.extras, stance_wrench=ref.extras["stance_wrench"] + np.array([0, 0, 80.0, 0, 0, 0]))
     rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, ref.U, ex, tol=TOL)
-    assert _failed(rep) == ["inverse_dynamics_residual"]
+    assert "inverse_dynamics_base_force" in _failed(rep)
+    assert rep.violations["inverse_dynamics_base_force"] == pytest.approx(80.0, rel=0.05)
 
 
 def test_stance_foot_drift_fails(cache, ref):
@@ -185,3 +189,59 @@ def test_scaled_morphology_changes_the_verdict(cache, ref):
     tau = dict(ref.tau, thigh_scale=1.1)
     rep = validate_walking_trajectory(cache, tau, ref.X, ref.T, tol=TOL)
     assert "landing_position" in rep.failed_checks
+
+
+def test_plastic_impact(cache, ref):
+    """The post-impact velocity stops the right sole, the impulse acts through it only and the impact
+    dissipates energy (the M-metric projection of v- onto J_R v = 0)."""
+    wm = cache.get({})
+    sd = stance_dynamics(wm, ref.X, ref.T)
+    # a landing with some downward velocity: add a vertical base velocity to the last state
+    q, vm = sd.q[-1], sd.v[-1].copy()
+    vm[2] -= 0.3
+    vp, lam = plastic_impact(wm, q, vm)
+    M = pin.crba(wm.model, wm.data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    J = pin.computeFrameJacobian(wm.model, wm.data, q, wm.right, pin.LOCAL)
+    np.testing.assert_allclose(J @ vp, 0.0, atol=1e-10)
+    np.testing.assert_allclose(M @ (vp - vm), J.T @ lam, atol=1e-9)
+    assert vp @ M @ vp < vm @ M @ vm
+    assert lam[2] > 0
+
+
+def test_impact_periodicity_check(cache, ref):
+    wm = cache.get({})
+    sd = stance_dynamics(wm, ref.X, ref.T)
+    vp, _ = plastic_impact(wm, sd.q[-1], sd.v[-1])
+    tol = dataclasses.replace(TOL, periodicity=1e-3)
+    rep = validate_walking_trajectory(cache, ref.tau, ref.X, ref.T, tol=tol)
+    expected = np.max(np.abs(mirror_joints(vp[wm.idx_v]) - ref.X[0, 12:]))
+    assert rep.violations["impact_periodicity"] == pytest.approx(expected, rel=1e-9)
+    X = ref.X.copy()
+    X[0, 12:] = mirror_joints(vp[wm.idx_v])  # the start velocity is the mirrored post-impact one
+    rep = validate_walking_trajectory(cache, ref.tau, X, ref.T, tol=tol)
+    assert rep.violations["impact_periodicity"] < 1e-6
+
+
+@pytest.mark.slow
+def test_real_solved_step_passes_and_perturbations_fail(cache):
+    """End to end: a step solved by the CasADi transcription passes the Pinocchio re-check (stored and
+    as a prediction), every kinematic task condition holds to ~1e-9, and a 10 N m torque error fails."""
+    from gtl_pipeline.problems.talos_walk import TalosWalkProblem
+
+    prob = TalosWalkProblem({"name": "talos_walk", "L_T": 60})
+    tau = np.array([0.5 * (lo + hi) for lo, hi in zip(prob.task_space.low, prob.task_space.high)])
+    res = prob.build().solve(tau)
+    assert res.outcome == "solved", res.status
+    tau_d = dict(zip(prob.task_space.names, tau))
+    tol = {"friction_mu": prob.opts["friction_mu"]}
+    rep = validate_walking_trajectory(cache, tau_d, res.X, res.T, res.U, res.extras, tol=tol)
+    assert rep.passed, rep.summary()
+    for name in ("stance_foot_drift", "landing_position", "initial_foot_position", "periodicity",
+                 "impact_periodicity"):
+        assert rep.violations[name] < 1e-6, name
+    assert validate_walking_trajectory(cache, tau_d, res.X, res.T, tol=tol).passed
+    U = res.U.copy()
+    U[:, 10] -= 10.0
+    rep = validate_walking_trajectory(cache, tau_d, res.X, res.T, U, res.extras, tol=tol)
+    assert rep.failed_checks == ["inverse_dynamics_joints"]

@@ -8,6 +8,8 @@ import numpy as np
 import pinocchio as pin
 from matplotlib import colormaps
 from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from gtl_pipeline.robots import LEG_JOINT_NAMES, SOLE_HALF_LENGTH
@@ -58,13 +60,15 @@ def leg_points(wm: WalkingModel, q_full: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def plot_sagittal_stick_figure(ax: Axes, model, q_joints_samples, base_q_or_None=None, n_frames: int = 6,
-                               cmap: str = "viridis", x_spread: float = 0.0, show_ground: bool = True):
+                               cmap: str = "viridis", x_spread: float = 0.0, show_ground: bool = True,
+                               show_swing_path: bool = True):
     """Stick figure of both legs in the x-z plane at ``n_frames`` evenly spaced samples.
 
     ``model``: a Pinocchio model of the legs (or a WalkingModel). ``base_q_or_None``: [L, 7] base
     poses; None puts the left sole flat at the origin (base from forward kinematics). The stance (left)
     leg is drawn solid, the swing (right) leg dashed, colour = time; soles as heel-toe segments.
-    ``x_spread`` shifts successive frames horizontally (0: overlaid). Returns the Line2D list.
+    ``x_spread`` shifts successive frames horizontally (0: overlaid). ``show_swing_path`` adds the
+    path of the right sole centre over all samples (last line). Returns the Line2D list.
     """
     wm = _as_walking_model(model)
     Q = np.asarray(q_joints_samples, float)[:, :N_JOINTS]
@@ -83,6 +87,14 @@ def plot_sagittal_stick_figure(ax: Axes, model, q_joints_samples, base_q_or_None
             M = wm.data.oMf[fid]
             heel_toe = np.array([M.act(np.array([s * SOLE_HALF_LENGTH, 0.0, 0.0])) for s in (-1, 1)])
             lines += ax.plot(heel_toe[:, 0] + dx, heel_toe[:, 2], color=col, lw=3, solid_capstyle="butt")
+    if show_swing_path and x_spread == 0.0:
+        path = []
+        for k in range(L):
+            bq = base_pose_from_stance(wm, Q[k]) if base_q_or_None is None else np.asarray(base_q_or_None, float)[k]
+            pin.framesForwardKinematics(wm.model, wm.data, wm.full_q(bq, Q[k]))
+            path.append(wm.data.oMf[wm.right].translation.copy())
+        path = np.array(path)
+        lines += ax.plot(path[:, 0], path[:, 2], color="0.3", lw=0.8, ls=":")
     if show_ground:
         ax.axhline(0.0, color="0.4", lw=1)
     ax.set_aspect("equal", adjustable="datalim")
@@ -108,7 +120,11 @@ def step_figure(X, T, tau: Mapping[str, float] | None = None, model=None, U=None
     fig = Figure(figsize=figsize, layout="constrained")
     ax_stick, ax_q = fig.subplots(1, 2, width_ratios=[1.0, 1.3])
     plot_sagittal_stick_figure(ax_stick, model, X[:, :N_JOINTS], base_q, n_frames=n_frames)
-    ax_stick.set_title("sagittal view (left leg solid, right dashed)", fontsize="small")
+    ax_stick.set_title("sagittal view (stance leg solid, swing leg dashed)", fontsize="small")
+    sm = ScalarMappable(norm=Normalize(0.0, T / 0.9), cmap="viridis")  # frames use 0..0.9 of the map
+    cb = fig.colorbar(sm, ax=ax_stick, shrink=0.7, pad=0.01)
+    cb.set_label("t [s]")
+    cb.ax.set_ylim(0.0, T)
     t = np.linspace(0.0, T, X.shape[0])
     plot_joint_angles(ax_q, t, X)
     ax_q.set_title("joint angles", fontsize="small")

@@ -16,8 +16,9 @@ from .walking import ModelCache, WalkingTolerances, validate_walking_trajectory
 PROBLEMS = ("swingup", "talos_walk")
 
 # Keys of a problem's config section that set a validation threshold (config key -> tolerance field).
-_WALK_CONFIG_TO_TOL = {"friction_mu": "friction_mu", "mu": "friction_mu", "min_normal_force": "min_normal_force",
-                       "cop_margin": "cop_margin"}
+# Only the physical friction coefficient is taken over: the NLP's min_normal_force (50 N) and
+# cop_margin (2 cm) are robustness margins; validation checks the physical limits (WalkingTolerances).
+_WALK_CONFIG_TO_TOL = {"friction_mu": "friction_mu"}
 
 _default_cache: ModelCache | None = None
 
@@ -67,6 +68,23 @@ def validate_arrays(problem_name: str, param_names: Sequence[str], tau, X, T, U=
         return validate_swingup_trajectory(tau_d, X, T, U, constants=problem_config, tol=tol)
     cache = model_cache if model_cache is not None else default_model_cache()
     return validate_walking_trajectory(cache, tau_d, X, T, U, extras, tol=tol)
+
+
+def validate_batch(problem_name: str, param_names: Sequence[str], tau, X, T, U=None, extras: Mapping | None = None,
+                   tolerances=None, problem_config: Mapping | None = None,
+                   model_cache: ModelCache | None = None) -> dict:
+    """Validate n trajectories (e.g. network predictions: tau [n, m], X [n, L_T, p], T [n]).
+
+    ``U`` [n, L_T, q] and ``extras`` {name: [n, L_T, k]} are optional. Returns the
+    ``summarize_reports`` summary plus ``reports`` (one ``to_dict()`` per row); JSON-serialisable.
+    """
+    tau, X, T = np.atleast_2d(np.asarray(tau, float)), np.asarray(X, float), np.asarray(T, float).ravel()
+    tol = tolerances_for(problem_name, tolerances, problem_config)
+    reports = [validate_arrays(problem_name, param_names, tau[i], X[i], T[i], None if U is None else U[i],
+                               {k: v[i] for k, v in (extras or {}).items()}, tolerances=tol,
+                               problem_config=problem_config, model_cache=model_cache)
+               for i in range(len(T))]
+    return {**summarize_reports(reports), "tolerances": tol.to_dict(), "reports": [r.to_dict() for r in reports]}
 
 
 def find_run_config(path: str | os.PathLike) -> dict | None:

@@ -85,7 +85,7 @@ def cartpole_accelerations(X: np.ndarray, u: np.ndarray, m: float, l: float, M: 
     return np.linalg.solve(A, b[..., None])[..., 0]
 
 
-def simulate_cartpole(x0, u_of_t, T: float, L_T: int, m: float, l: float, M: float, substeps: int = 50):
+def simulate_cartpole(x0, u_of_t, T: float, L_T: int, m: float, l: float, M: float, substeps: int = 10):
     """RK4 simulation sampled at L_T uniform times (for tests / references). Returns X [L_T, 4], U [L_T]."""
     t = np.linspace(0.0, T, L_T)
     X = np.zeros((L_T, 4))

@@ -21,8 +21,12 @@ Derivative scheme (documented contract of this module)
 * Joint accelerations: second-order finite differences of the joint *velocity* samples,
   ``a_k = (v_{k+1} - v_{k-1}) / 2h`` inside and the second-order one-sided formulas
   ``(-3 v_0 + 4 v_1 - v_2) / 2h`` / ``(3 v_N - 4 v_{N-1} + v_{N-2}) / 2h`` at the ends
-  (``numpy.gradient(..., edge_order=2)``), ``h = T / (L_T - 1)``. The error is O(h^2); it is the
-  reason the inverse-dynamics tolerance is not at machine precision.
+  (``numpy.gradient(..., edge_order=2)``), ``h = T / (L_T - 1)``. The error is O(h^2) for a smooth
+  trajectory. A trapezoidal solution's samples are not smooth at the knots (v piecewise linear) and
+  its stored U / wrench are linear between knot values: they disagree with the samples' dynamics
+  by O(h) between knots, which sets the inverse-dynamics tolerances (see WalkingTolerances).
+* Impact (checked with ``periodicity``): plastic 6D impact of the right sole,
+  ``[M -J_R^T; J_R 0] [v+; Lambda] = [M v-; 0]``, then ``mirror(v+) = v(0)``.
 * Base acceleration: the stance sole does not accelerate, ``J a + dJ v = 0`` (``dJ v`` is the sole's
   spatial acceleration drift at zero joint acceleration; the sole's velocity is zero so spatial and
   classical accelerations coincide): ``a_b = -J_b^-1 (J_j a_j + dJ v)``.
@@ -40,10 +44,10 @@ from typing import Callable, Mapping
 import numpy as np
 import pinocchio as pin
 
-from .report import ValidationReport
-
 from gtl_pipeline.robots import (LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH,
                                  SOLE_HALF_WIDTH, mirror_joints)
+
+from .report import ValidationReport
 
 N_JOINTS = 12
 
@@ -67,7 +71,13 @@ class WalkingTolerances:
     sole_half_width: float | None = None
     limit_scale: float = 1.0
     # tolerances, one per check (the names of the report entries)
-    inverse_dynamics_residual: float = 5.0   # N or N m, max |M a + h - S^T U - J^T f| (stored only)
+    # inverse-dynamics residual r = M a + h - S^T U - J^T f (stored solutions only), by row group.
+    # A trapezoidal solution's samples (v piecewise linear, U and f linear between knots) carry an
+    # O(h) mismatch (sigma - 1/2)(a_{k+1} - a_k) between knots: measured on 20-knot Talos steps up to
+    # 2.3 N m (joints), 23 N (base force, 2.5 % of the weight), 5.6 N m (base moment).
+    inverse_dynamics_joints: float = 5.0         # N m, joint rows
+    inverse_dynamics_base_force: float = 50.0    # N, base linear rows (pelvis frame)
+    inverse_dynamics_base_moment: float = 15.0   # N m, base angular rows (pelvis frame)
     velocity_consistency: float = 0.05       # rad/s, trapezoidal defect between q and v samples
     stance_foot_drift: float = 2e-3          # m, left sole position error given base_q (stored only)
     stance_foot_rotation: float = 2e-3       # rad, left sole orientation error given base_q
@@ -86,6 +96,12 @@ class WalkingTolerances:
     swing_foot_penetration: float = 2e-3     # m, lowest right-sole corner below the ground
     duration: float = 1e-6                   # s outside [T_min, T_max]
     periodicity: float | None = 1e-3         # rad, |mirror(q(T)) - q(0)| (None: not checked)
+    # plastic impact of the right sole at T (M (v+ - v-) = J_R^T Lambda, J_R v+ = 0), then the mirror
+    # map: |mirror(v+) - v(0)| (rad/s), the impulse in the friction pyramid (N s), and the trailing
+    # (right) sole's corners not moving down at t = 0 (m/s). Checked when periodicity is not None.
+    impact_periodicity: float = 5e-3
+    impact_impulse: float = 1e-3
+    trailing_foot_lift: float = 1e-3
 
     @classmethod
     def from_dict(cls, d: Mapping | None) -> "WalkingTolerances":
@@ -286,6 +302,41 @@ def wrench_checks(F: np.ndarray, tol: WalkingTolerances, hl: float, hw: float) -
     return {"normal_force": normal, "friction": max(0.0, fric), "cop": cop}, details
 
 
+def plastic_impact(wm: WalkingModel, q: np.ndarray, v_minus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Post-impact velocity and impulse (right sole frame) of a plastic 6D impact of the right sole:
+    ``M (v+ - v-) = J_R^T Lambda``, ``J_R v+ = 0`` (the left foot is free after the impact)."""
+    model, data = wm.model, wm.data
+    M = pin.crba(model, data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    J = pin.computeFrameJacobian(model, data, q, wm.right, pin.LOCAL)
+    nv = model.nv
+    K = np.block([[M, -J.T], [J, np.zeros((6, 6))]])
+    sol = np.linalg.solve(K, np.concatenate([M @ v_minus, np.zeros(6)]))
+    return sol[:nv], sol[nv:]
+
+
+def impact_checks(wm: WalkingModel, sd: StanceDynamics, mu: float, hl: float, hw: float) -> dict:
+    """Impact + mirror periodicity of the velocities, impulse cone, trailing-foot lift-off."""
+    v_plus, lam = plastic_impact(wm, sd.q[-1], sd.v[-1])
+    vj0 = sd.v[0, wm.idx_v]
+    per = float(np.max(np.abs(mirror_joints(v_plus[wm.idx_v]) - vj0)))
+    cone = max(0.0, -lam[2], abs(lam[0]) - mu * lam[2], abs(lam[1]) - mu * lam[2])
+    # right sole corner velocities at t = 0 (the trailing foot lifts off, no corner moves down)
+    model, data = wm.model, wm.data
+    pin.forwardKinematics(model, data, sd.q[0], sd.v[0])
+    pin.updateFramePlacements(model, data)
+    vr = pin.getFrameVelocity(model, data, wm.right, pin.LOCAL)
+    R = data.oMf[wm.right].rotation
+    corners = np.array([[sx * hl, sy * hw, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+    vz = np.array([(R @ (vr.linear + np.cross(vr.angular, c)))[2] for c in corners])
+    pin.forwardKinematics(model, data, sd.q[-1], sd.v[-1])
+    vland = pin.getFrameVelocity(model, data, wm.right, pin.LOCAL_WORLD_ALIGNED)
+    return {"violations": {"impact_periodicity": per, "impact_impulse": float(cone),
+                           "trailing_foot_lift": max(0.0, float(-vz.min()))},
+            "details": {"impact_impulse_z": float(lam[2]), "landing_speed": float(np.linalg.norm(vland.linear)),
+                        "landing_angular_speed": float(np.linalg.norm(vland.angular))}}
+
+
 def _rot_angle(R: np.ndarray) -> float:
     return float(np.linalg.norm(pin.log3(R)))
 
@@ -341,7 +392,10 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
             gen = np.zeros(wm.model.nv)
             gen[wm.idx_v] = U[k]
             res[k] = sd.rnea[k] - gen - sd.jac[k].T @ Fs[k]
-        viol["inverse_dynamics_residual"] = float(np.max(np.abs(res)))
+        rot = np.array([np.abs(res[:, :3]).max(), np.abs(res[:, 3:6]).max(), np.abs(res[:, 6:]).max()])
+        viol["inverse_dynamics_joints"] = float(rot[2])
+        viol["inverse_dynamics_base_force"] = float(rot[0])
+        viol["inverse_dynamics_base_moment"] = float(rot[1])
         details["torque_mismatch"] = float(np.max(np.abs(sd.tau - U)))
         details["wrench_mismatch"] = float(np.max(np.abs(sd.wrench - Fs)))
         wrench_sets.append(Fs)
@@ -402,6 +456,9 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
     # periodicity of the joint positions through the mirror map (positions are continuous at impact)
     if tol.periodicity is not None:
         viol["periodicity"] = float(np.max(np.abs(mirror_joints(qj[-1]) - qj[0])))
+        imp = impact_checks(wm, sd, tol.friction_mu, hl, hw)
+        viol.update(imp["violations"])
+        details.update(imp["details"])
 
     # duration
     T_min, T_max = _task_value(tau, "T_min", "t_min"), _task_value(tau, "T_max", "t_max")
