@@ -227,6 +227,56 @@ def predict(checkpoint, tau_items, out, as_json):
 
 
 @main.command()
+@click.option("--run-dir", type=click.Path(exists=True, file_okay=False), help="Figure of a run's evaluation.")
+@click.option("--shard", type=click.Path(exists=True, dir_okay=False), help="Figure of one stored trajectory.")
+@click.option("--task-id", type=int, default=None, help="With --shard: which trajectory (default: the first solved).")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG (or any matplotlib format).")
+@_fail_cleanly
+def plot(run_dir, shard, task_id, out):
+    """Draw a figure: a run's held-out errors and predictions, or one stored trajectory."""
+    if bool(run_dir) == bool(shard):
+        raise UserError("give exactly one of --run-dir or --shard")
+    if run_dir:
+        from gtl_pipeline.plotting.run_figures import evaluation_figure
+
+        fig = evaluation_figure(run_dir)
+    else:
+        fig = _trajectory_figure(shard, task_id)
+    fig.savefig(out, dpi=120)
+    click.echo(f"wrote {out}")
+
+
+def _trajectory_figure(shard, task_id):
+    from matplotlib.figure import Figure
+
+    from storage import read_trajectory_shard
+
+    meta, batch = read_trajectory_shard(shard)
+    ok = np.flatnonzero(batch.outcome != "failed")
+    if task_id is None:
+        if not ok.size:
+            raise UserError(f"{shard}: no solved trajectory")
+        i = int(ok[0])
+    else:
+        hits = np.flatnonzero(batch.task_id == task_id)
+        if not hits.size:
+            raise UserError(f"{shard}: no task {task_id}")
+        i = int(hits[0])
+    tau = dict(zip(meta.param_names, batch.tau[i]))
+    if meta.problem == "talos_walk":
+        from gtl_pipeline.plotting import step_figure
+
+        return step_figure(batch.X[i], batch.T[i], tau, U=batch.U[i], extras={k: v[i] for k, v in batch.extras.items()})
+    from gtl_pipeline.plotting import plot_swingup
+
+    fig = Figure(figsize=(7, 3.5), layout="constrained")
+    plot_swingup(fig.subplots(), np.linspace(0, batch.T[i], meta.L_T), batch.X[i])
+    fig.suptitle(f"{meta.problem} task {int(batch.task_id[i])}: " + ", ".join(f"{k}={v:.3g}" for k, v in tau.items()),
+                 fontsize="small")
+    return fig
+
+
+@main.command()
 @click.argument("path", type=click.Path(exists=True))
 @click.option("--json", "as_json", is_flag=True)
 @_fail_cleanly

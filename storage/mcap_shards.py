@@ -1,8 +1,9 @@
 """MCAP export of trajectories, for looking at them in Foxglove (no ROS needed).
 
-One topic per trajectory, `/trajectory/<task_id>`, one JSON message per sample shaped like a
-ROS/Foxglove JointState: {timestamp{sec,nsec}, name, position, velocity, effort} plus `control`
-(the full control vector, since under-actuated problems have fewer controls than joints) and
+One topic per trajectory, `/trajectory/<task_id>`, one JSON message per sample in Foxglove's own
+`foxglove.JointStates` schema ({timestamp{sec,nsec}, joints[{name, position, velocity, effort}]}),
+so Foxglove's joint-state panels recognise it without ROS. Two extra top-level fields ride along:
+`control` (the full control vector: under-actuated problems have fewer controls than joints) and
 `task_id`. Schema encoding "jsonschema", message encoding "json".
 
 Time: sample i of a trajectory of duration T is logged at t_i = i*T/(L_T-1), in ns, so EVERY
@@ -11,7 +12,7 @@ trajectory starts at log time 0 (they overlay in Foxglove's timeline instead of 
 Joints: `meta.position_names` if given, with the remaining states as their velocities (only when
 there are as many); otherwise the first p//2 states are positions and the rest velocities (odd p:
 all states are positions, no velocities). `effort` is U when q equals the joint count, else [].
-Non-finite numbers are written as JSON null (read back as NaN); a trajectory whose T is not a
+A non-finite value is left out of its joint object (read back as NaN); a trajectory whose T is not a
 finite, non-negative number has no time axis and is skipped (listed in the file metadata).
 """
 from __future__ import annotations
@@ -31,13 +32,13 @@ from .atomic import atomic_path
 from .batches import ShardMeta, TrajectoryBatch
 from .errors import ShardError
 
-SCHEMA_NAME = "gtl.JointState"
+SCHEMA_NAME = "foxglove.JointStates"  # the name Foxglove recognises (docs.foxglove.dev, schemas/joint-states)
 TOPIC_PREFIX = "/trajectory/"
 
-_NUM_ARRAY = {"type": "array", "items": {"type": ["number", "null"]}}
+_NUM = {"type": "number"}
 JOINT_STATE_SCHEMA = {
     "title": SCHEMA_NAME,
-    "description": "Joint state of one trajectory sample (ROS/Foxglove JointState layout) plus the control vector.",
+    "description": "The state of a set of joints at a given time (one trajectory sample), plus the control vector.",
     "type": "object",
     "properties": {
         "timestamp": {
@@ -45,11 +46,15 @@ JOINT_STATE_SCHEMA = {
             "title": "time",
             "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
         },
-        "name": {"type": "array", "items": {"type": "string"}},
-        "position": _NUM_ARRAY,
-        "velocity": _NUM_ARRAY,
-        "effort": _NUM_ARRAY,
-        "control": _NUM_ARRAY,
+        "joints": {
+            "type": "array",
+            "items": {
+                "type": "object", "title": "foxglove.JointState",
+                "properties": {"name": {"type": "string"}, "position": _NUM, "velocity": _NUM,
+                               "acceleration": _NUM, "effort": _NUM},
+            },
+        },
+        "control": {"type": "array", "items": {"type": ["number", "null"]}},
         "task_id": {"type": "integer"},
     },
 }
@@ -101,11 +106,18 @@ def write_mcap_shard(path: str | os.PathLike, meta: ShardMeta, batch: Trajectory
         order = sorted(((int(times[r][i]), r, i) for r in keep for i in range(L)))
         for ns, r, i in order:
             x, u = batch.X[r, i], batch.U[r, i]
+            joints = []
+            for j, name in enumerate(names):
+                joint = {"name": name, "position": x[pos[j]]}
+                if vel:
+                    joint["velocity"] = x[vel[j]]
+                if effort_is_u:
+                    joint["effort"] = u[j]
+                joints.append({k: (float(v) if k != "name" else v) for k, v in joint.items()
+                               if k == "name" or np.isfinite(v)})
             msg = {
                 "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
-                "name": names, "position": _floats(x[pos]), "velocity": _floats(x[vel]),
-                "effort": _floats(u) if effort_is_u else [], "control": _floats(u),
-                "task_id": int(batch.task_id[r]),
+                "joints": joints, "control": _floats(u), "task_id": int(batch.task_id[r]),
             }
             w.add_message(channels[r], log_time=ns, data=json.dumps(msg).encode(), publish_time=ns, sequence=i)
         w.finish()
@@ -134,10 +146,14 @@ def read_mcap_joint_states(path: str | os.PathLike) -> dict[int, dict[str, Any]]
                     continue
                 tid = int(channel.topic[len(TOPIC_PREFIX):])
                 d = json.loads(message.data)
-                acc = rows.setdefault(tid, {"t": [], "position": [], "velocity": [], "effort": [], "control": [], "name": d["name"]})
+                joints = d["joints"]
+                acc = rows.setdefault(tid, {"t": [], "position": [], "velocity": [], "effort": [], "control": [],
+                                            "name": [j["name"] for j in joints]})
                 acc["t"].append(d["timestamp"]["sec"] + d["timestamp"]["nsec"] * 1e-9)
-                for k in ("position", "velocity", "effort", "control"):
-                    acc[k].append(d[k])
+                for k in ("position", "velocity", "effort"):
+                    present = any(k in j for j in joints)
+                    acc[k].append([j.get(k) for j in joints] if present else [])
+                acc["control"].append(d["control"])
     except FileNotFoundError as exc:
         raise ShardError(path, "no such file") from exc
     except (McapError, OSError, ValueError, KeyError, TypeError, struct.error, EOFError) as exc:

@@ -425,7 +425,8 @@ def test_mcap_round_trip(tmp_path):
         summary = make_reader(f).get_summary()
     assert {c.topic for c in summary.channels.values()} == {f"/trajectory/{i}" for i in range(N)}
     (schema,) = summary.schemas.values()
-    assert schema.encoding == "jsonschema" and json.loads(schema.data)["properties"]["position"]
+    assert schema.encoding == "jsonschema" and schema.name == "foxglove.JointStates"
+    assert "position" in json.loads(schema.data)["properties"]["joints"]["items"]["properties"]
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
     assert summary.statistics.message_count == N * L_T
     assert summarize(path)["trajectories"] == N
