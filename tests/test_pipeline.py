@@ -83,32 +83,37 @@ def test_rerun_does_not_recompute_and_corrupt_shard_is_recomputed(tmp_path, tiny
 
 
 def test_killed_worker_is_retried_and_nothing_is_lost(tmp_path, tiny_config):
-    cfg_path, _ = tiny_config(gtl={"n_tasks": 24, "shard_size": 4})
+    n, size = 48, 4
+    cfg_path, _ = tiny_config(gtl={"n_tasks": n, "shard_size": size}, problem={"intervals": 50})
     rd, cfg = open_run(tmp_path / "run", cfg_path)
     problem = cfg.make_problem()
-    ids, tau = sample_tasks(problem.task_space, 24, 0, 0)
+    ids, tau = sample_tasks(problem.task_space, n, 0, 0)
     shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
     from orchestrator.dispatch import ShardJob
 
-    jobs = [ShardJob(i, str(s), str(rd.trajectories_dir(0) / s.name), 4) for i, s in enumerate(shards)]
-    pools = []
+    jobs = [ShardJob(i, str(s), str(rd.trajectories_dir(0) / s.name), size) for i, s in enumerate(shards)]
+    pools, killed = [], []
 
     def factory():
         pools.append(make_executor("process", 2))
         return pools[-1]
 
     def killer():
-        while not pools or not getattr(pools[0], "_processes", None):
-            time.sleep(0.05)
-        time.sleep(1.5)  # workers are busy solving by now
+        # as soon as the first shard has landed the workers are warm and the rest are in flight
+        deadline = time.time() + 120
+        while not rd.shards(0, "trajectories") and time.time() < deadline:
+            time.sleep(0.01)
         pid = next(iter(pools[0]._processes))
         os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
 
     threading.Thread(target=killer, daemon=True).start()
     reports = dispatch_shards(factory, jobs, cfg.problem, rd, 0, show_progress=False)
-    assert len(pools) == 2  # the broken pool was replaced once
+    assert killed and len(pools) == 2  # the broken pool was replaced once
     assert len(reports) == len(jobs)
     assert len(rd.shards(0, "trajectories")) == len(jobs)
+    total = sum(read_trajectory_shard(rd.trajectories_dir(0) / s.name)[1].task_id.size for s in shards)
+    assert total == n
 
 
 def test_cli_solve_inspect_worker(tmp_path, tiny_config):
