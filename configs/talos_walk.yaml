@@ -33,3 +33,29 @@ problem:
     tol: 1.0e-6
     acceptable_tol: 1.0e-4
     max_iter: 500
+gtl:
+  method: gtl0
+  n_tasks: 200           # ~1 CPU s per cold solve: 200 tasks take ~2 min on 2 cores
+  shard_size: 25
+  rho: 1.0
+  gamma: 1.0
+  seed: 0
+network:
+  n_hidden_layers: 1
+  hidden_size: 200
+  n_up: 5
+  kernel_size: 5
+training:
+  epochs: 300
+  batch_size: 32
+  lr: 0.001
+  patience: 40
+  seed: 0
+  num_threads: 0
+execution:
+  executor: process
+  workers: 0
+evaluation:
+  n_tasks: 50
+  seed: 10000
+  thresholds: [0.01, 0.05]

@@ -229,9 +229,11 @@ class ProblemSolver:
     def _warm_solver(self):
         if self._warm is None:
             opts = {**self._base_opts}
+            # Adaptive mu from a primal-dual warm start: Talos walking warm median 0.25 CPU s vs 0.42 s
+            # with the monotone strategy that cold starts prefer (benchmarks/bench_walk.py).
             opts["ipopt"] = {**opts["ipopt"], "warm_start_init_point": "yes", "mu_init": 1e-4,
                              "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                             "warm_start_slack_bound_push": 1e-6}
+                             "warm_start_slack_bound_push": 1e-6, "mu_strategy": "adaptive"}
             self._warm = ca.nlpsol("gtl_warm", "ipopt", self._nlp, opts)
         return self._warm
 
