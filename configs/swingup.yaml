@@ -5,10 +5,13 @@ problem:
   L_T: 200               # samples per trajectory (what the network outputs)
   task_space:            # [low, high]; uniform sampling
     pole_mass: [0.2, 0.4]        # kg
-    pole_length: [0.45, 0.6]     # m
-    T_min: [1.4, 1.7]            # s
-    T_max: [1.9, 2.3]            # s (kept inside one pump-count regime: a few switching surfaces, not a patchwork)
+    pole_length: [0.5, 0.6]      # m
+    T_min: [1.4, 1.7]            # s (inactive: the optimum takes all the time it may, T = T_max)
+    T_max: [1.8, 2.0]            # s
     initial_angle: [-0.5, 0.5]   # rad; the swing direction flips at 0
+    # These ranges keep one pump-count regime (200/200 sampled optima swing once; with T_max up to 2.3 s
+    # and pole_length down to 0.45 m, 17% pumped twice, a second switching surface the network
+    # averaged over: median error 1.1 rad there). What is left is the switching surface at theta0 = 0.
   force_max: 20.0
   track_half_length: 1.5
 gtl:

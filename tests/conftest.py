@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 TINY_SWINGUP = {
     "problem": {
-        "name": "swingup", "intervals": 20, "L_T": 64,
+        "name": "swingup", "intervals": 30, "L_T": 200,  # 20 intervals: interpolated ODE residual above the validator's 5%
         "task_space": {"pole_mass": [0.2, 0.4], "pole_length": [0.45, 0.6], "T_min": [1.4, 1.7],
                        "T_max": [1.9, 2.3], "initial_angle": [-0.5, 0.5]},
     },

@@ -63,6 +63,37 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     # the warm start was used: training of iteration 1 started from W^0
     assert json.loads(rd.training_path(1).read_text())["warm_start"] is True
 
+    # held-out evaluation: every iteration, the data-size control, paired bootstrap comparisons
+    ev = json.loads(_gtl("evaluate", "--run-dir", run_dir, "--json").stdout)
+    models = {r["model"] for r in ev["rows"]}
+    assert models == {"regression", "gtl0_iter1", f"regression_control_{2 * n}tasks"}
+    assert {r["vs"] for r in ev["rows"]} == {"original", "guided"}
+    for r in ev["rows"]:
+        assert r["n"] == cfg["evaluation"]["n_tasks"] and 0 <= r["frac_above_0.01"] <= 1 and r["mean"] > 0
+    assert {(c["a"], c["errors"]) for c in ev["comparisons"]} == {("gtl0_iter1", "vs_original"),
+                                                                  ("gtl0_iter1", "vs_guided")}
+    assert all(c["low"] <= c["diff"] <= c["high"] for c in ev["comparisons"])
+    # a second evaluation reuses every solve (nothing new lands in the manifest)
+    before = len(rd.shards())
+    _gtl("evaluate", "--run-dir", run_dir, "--json")
+    assert len(rd.shards()) == before
+
+    fig = run_dir / "eval.png"
+    _gtl("plot", "--run-dir", run_dir, "--out", fig)
+    assert fig.stat().st_size > 10_000
+    val = json.loads(_gtl("validate", rd.trajectories_dir(0), "--json").stdout)
+    assert val["n"] == n and val["pass_fraction"] == 1.0
+    tau_args = []
+    for name, v in zip(meta1.param_names, traj1.tau[0]):
+        tau_args += ["--tau", f"{name}={v}"]
+    pred = json.loads(_gtl("predict", "--checkpoint", rd.checkpoint_path(1), *tau_args, "--json").stdout)
+    assert np.asarray(pred["X"]).shape == (cfg["problem"]["L_T"], 4)
+    from gtl_pipeline.training import load_checkpoint
+
+    X_ref, T_ref = load_checkpoint(rd.checkpoint_path(1))[0].predict(traj1.tau[:1])
+    np.testing.assert_allclose(pred["X"], X_ref[0], rtol=1e-6, atol=1e-9)
+    assert pred["T"] == pytest.approx(T_ref[0])
+
 
 def test_rerun_does_not_recompute_and_corrupt_shard_is_recomputed(tmp_path, tiny_config):
     cfg_path, _ = tiny_config()

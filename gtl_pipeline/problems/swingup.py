@@ -30,7 +30,7 @@ SUPPORTED_TASK_SPACE = {
     "initial_angle": TaskParameter("initial_angle", -1.5, 1.5, "rad", "initial pole angle (0 = hanging)"),
 }
 # ... and the ones used where it says nothing: one pump-count regime, one switching surface (theta0 = 0).
-DEFAULT_RANGES = {"pole_mass": [0.2, 0.4], "pole_length": [0.45, 0.6], "T_min": [1.4, 1.7], "T_max": [1.9, 2.3],
+DEFAULT_RANGES = {"pole_mass": [0.2, 0.4], "pole_length": [0.5, 0.6], "T_min": [1.4, 1.7], "T_max": [1.8, 2.0],
                   "initial_angle": [-0.5, 0.5]}
 
 OPTIONS = {
