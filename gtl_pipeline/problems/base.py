@@ -180,7 +180,8 @@ class Problem(ABC):
 
     @property
     def position_names(self) -> list[str]:
-        return [self.state_names[i] for i in self.error_channels]
+        """Generalised positions (the rest of the state is their velocities, in the same order)."""
+        return self.state_names[: self.p // 2]
 
     def build(self) -> "ProblemSolver":
         return ProblemSolver(self)

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 
 @dataclass
@@ -58,3 +58,24 @@ class ValidationReport:
             return "passed"
         return "failed: " + ", ".join(f"{k}={self.violations[k]:.3g} (limit {self.limits[k]:.3g})"
                                       for k in self.failed_checks)
+
+
+class Tolerances:
+    """Mixin for the frozen tolerance dataclasses: built from a plain dict (a config), unknown names rejected."""
+
+    kind = "validation"
+
+    @classmethod
+    def from_dict(cls, d):
+        if d is None:
+            return cls()
+        if isinstance(d, cls):
+            return d
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown {cls.kind} tolerance {unknown[0]!r} (allowed: {', '.join(sorted(names))})")
+        return cls(**dict(d))
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -25,12 +25,12 @@ the samples (``NAME``) and its RMS over the samples (``NAME_rms``); ``details`` 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 
-from .report import ValidationReport
+from .report import Tolerances, ValidationReport
 
 G = 9.81
 
@@ -39,7 +39,8 @@ DEFAULT_CONSTANTS = {"cart_mass": 1.0, "force_max": 20.0, "track_half_length": 1
 
 
 @dataclass(frozen=True)
-class SwingupTolerances:
+class SwingupTolerances(Tolerances):
+    kind = "swingup"
     # residuals relative to the velocity / acceleration scale (see module doc): the max over the
     # samples (catches a local error; HS solutions reach ~0.02 where the force saturates, since the
     # control is quadratic between knots) and the RMS over the samples (catches a global model error)
@@ -56,21 +57,6 @@ class SwingupTolerances:
     force_bound: float = 0.5                # N above force_max
     track_bound: float = 2e-3               # m beyond track_half_length
     duration: float = 1e-6                  # s outside [T_min, T_max]
-
-    @classmethod
-    def from_dict(cls, d) -> "SwingupTolerances":
-        if d is None:
-            return cls()
-        if isinstance(d, cls):
-            return d
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown swingup tolerance {unknown[0]!r} (allowed: {', '.join(sorted(names))})")
-        return cls(**dict(d))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def cartpole_accelerations(X: np.ndarray, u: np.ndarray, m: float, l: float, M: float) -> np.ndarray:

@@ -38,7 +38,7 @@ Derivative scheme (documented contract of this module)
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import numpy as np
@@ -47,13 +47,14 @@ import pinocchio as pin
 from gtl_pipeline.robots import (LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH,
                                  SOLE_HALF_WIDTH, mirror_joints)
 
-from .report import ValidationReport
+from .report import Tolerances, ValidationReport
 
 N_JOINTS = 12
 
 
 @dataclass(frozen=True)
-class WalkingTolerances:
+class WalkingTolerances(Tolerances):
+    kind = "walking"
     """Physical thresholds and the tolerance of every named check (SI units).
 
     Physical thresholds: ``friction_mu``, ``min_normal_force`` [N], ``cop_margin`` [m] (the CoP must
@@ -102,21 +103,6 @@ class WalkingTolerances:
     impact_periodicity: float = 5e-3
     impact_impulse: float = 1e-3
     trailing_foot_lift: float = 1e-3
-
-    @classmethod
-    def from_dict(cls, d: Mapping | None) -> "WalkingTolerances":
-        if d is None:
-            return cls()
-        if isinstance(d, cls):
-            return d
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown walking tolerance {unknown[0]!r} (allowed: {', '.join(sorted(names))})")
-        return cls(**dict(d))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 # --------------------------------------------------------------------------------------------------
