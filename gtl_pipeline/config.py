@@ -60,6 +60,9 @@ class GTLConfig:
     alpha: float = 0.0
     seed: int = 0
     warm_start_from_targets: bool = True
+    # How many of the latest iterations' solutions W^k is trained on: 1 = only iteration k (the
+    # paper's GTL-0, warm-started from W^{k-1}); 0 = all iterations so far (nothing solved is wasted).
+    train_window: int = 1
 
     def __post_init__(self):
         check(self.method in ("gtl0", "gtl"), "method", f"must be 'gtl0' or 'gtl', got {self.method!r}")
@@ -69,6 +72,8 @@ class GTLConfig:
         check(self.gamma > 0, "gamma", f"must be > 0, got {self.gamma!r}")
         check(0 <= self.alpha <= 10, "alpha", f"must be in [0, 10], got {self.alpha!r}")
         check(self.method != "gtl0" or self.alpha == 0, "alpha", "GTL-0 has alpha = 0 by definition")
+        check(isinstance(self.train_window, int) and self.train_window >= 0, "train_window",
+              f"must be an integer >= 0 (0 = all iterations), got {self.train_window!r}")
 
 
 @dataclass(frozen=True)

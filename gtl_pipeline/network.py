@@ -77,6 +77,8 @@ class NetworkConfig:
     kernel_size: int = 5
     activation: str = "elu"
     upsample_mode: str = "linear"
+    padding_mode: str = "replicate"  # Conv1d padding at the sequence ends: 'zeros' or 'replicate'
+    crop: str = "center"  # which L_T of the L0 * 2^N_up decoded samples are kept: 'center' or 'start'
 
     def __post_init__(self) -> None:
         _check_int("n_hidden_layers", self.n_hidden_layers, 1, 16)
@@ -89,6 +91,10 @@ class NetworkConfig:
             raise ValueError(
                 f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}"
             )
+        if self.crop not in ("center", "start"):
+            raise ValueError(f"crop must be 'center' or 'start', got {self.crop!r}")
+        if self.padding_mode not in ("zeros", "replicate"):
+            raise ValueError(f"padding_mode must be 'zeros' or 'replicate', got {self.padding_mode!r}")
         if self.upsample_mode not in UPSAMPLE_MODES:
             raise ValueError(
                 f"upsample_mode must be one of {list(UPSAMPLE_MODES)}, got {self.upsample_mode!r}"
@@ -140,6 +146,10 @@ class TrajectoryNet(nn.Module):
         self.n_channels = chans[0]  # N_ch
         self.L0 = math.ceil(self.L_T / 2**config.n_up)
         self.L_up = self.L0 * 2**config.n_up  # length before cropping
+        # Padding distorts the first and last few decoded samples; a centred crop leaves them outside
+        # the trajectory. Measured on the swing-up (1000 tasks): the error at t = 0 was most of the
+        # norm-inf error with zero padding and a start crop (median 0.24 rad at t = 0).
+        self.crop_start = (self.L_up - self.L_T) // 2 if config.crop == "center" else 0
 
         layers: list[nn.Module] = []
         width = self.m
@@ -159,7 +169,8 @@ class TrajectoryNet(nn.Module):
                     mode=config.upsample_mode,
                     **({"align_corners": False} if config.upsample_mode == "linear" else {}),
                 ),
-                nn.Conv1d(chans[i], chans[i + 1], config.kernel_size, padding="same"),
+                nn.Conv1d(chans[i], chans[i + 1], config.kernel_size, padding="same",
+                          padding_mode=config.padding_mode),
             ]
             if not last:
                 step.append(act())
@@ -230,7 +241,7 @@ class TrajectoryNet(nn.Module):
         """Normalised tau [B, m] -> normalised (X [B, L_T, p], T [B]); what the loss sees."""
         h = self.hidden(tau_n)
         z = self.project(h).view(-1, self.n_channels, self.L0)
-        x = self.decoder(z)[:, :, : self.L_T]  # crop [B, p, L0 * 2**N_up] -> [B, p, L_T]
+        x = self.decoder(z)[:, :, self.crop_start: self.crop_start + self.L_T]  # [B, p, L_up] -> [B, p, L_T]
         return x.transpose(1, 2), self.t_head(h).squeeze(-1)
 
     def forward(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

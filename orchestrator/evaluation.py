@@ -19,7 +19,7 @@ import numpy as np
 
 from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors
 from orchestrator.iteration import (load_trajectories, open_run, sample_tasks, set_torch_threads, solve_stage,
-                                    write_tasks)
+                                    training_targets, write_tasks)
 from orchestrator.sampling import EVALUATION_ITERATION
 from storage import RunDir
 from storage.atomic import atomic_write_bytes
@@ -46,15 +46,15 @@ def _control_model(rd, cfg, problem, k_max: int, show_progress=True):
     for k in range(1, k_max + 1):
         ids, tau = sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k)
         parts.append(_solved(rd, cfg, problem, f"control_originals_iter_{k:03d}", ids, tau, show_progress=show_progress))
+    n_seen = sum(len(p) for p in parts)  # tasks seen, as GTL-0 counts them (failed solves included)
     if path.exists():
-        return load_checkpoint(path)[0], sum(len(p) for p in parts)
-    tau = np.concatenate([p.tau[p.outcome != "failed"] for p in parts])
-    X = np.concatenate([p.X[p.outcome != "failed"] for p in parts])
-    T = np.concatenate([p.T[p.outcome != "failed"] for p in parts])
+        return load_checkpoint(path)[0], n_seen
+    tau, X, T, _ = training_targets(parts)
     set_torch_threads(cfg)
     res = train(tau, X, T, cfg.training, cfg.network)
-    save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": int(len(tau))})
-    return res.net, len(tau)
+    save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen,
+                                    "param_names": problem.task_space.names, "state_names": problem.state_names})
+    return res.net, n_seen
 
 
 def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> dict:

@@ -106,18 +106,29 @@ def set_torch_threads(cfg: RunConfig) -> None:
     torch.set_num_threads(os.cpu_count() or 1)
 
 
+def training_targets(batches: list[TrajectoryBatch]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(tau, X + Lambda_X, T + Lambda_T) of the successful solves of several batches, and the failure count."""
+    tau, X, T, n_failed = [], [], [], 0
+    for data in batches:
+        ok = data.outcome != "failed"
+        n_failed += int((~ok).sum())
+        lam_X = data.lam_X[ok] if data.lam_X is not None else 0.0  # full GTL: fit the shifted solutions
+        lam_T = data.lam_T[ok] if data.lam_T is not None else 0.0
+        tau.append(data.tau[ok])
+        X.append(data.X[ok] + lam_X)
+        T.append(data.T[ok] + lam_T)
+    return np.concatenate(tau), np.concatenate(X), np.concatenate(T), n_failed
+
+
 def train_stage(rd: RunDir, cfg: RunConfig, problem, k: int, show_progress=True) -> dict:
-    """Fit W^k on iteration k's successful solves (X + Lambda_X, T + Lambda_T), warm-started from W^{k-1}."""
+    """Fit W^k on the successful solves of the last `gtl.train_window` iterations, warm-started from W^{k-1}."""
     from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
 
     set_torch_threads(cfg)
-    data = load_trajectories(rd, k)
-    ok = data.outcome != "failed"
-    if ok.sum() < 2:
-        raise RuntimeError(f"iteration {k}: only {int(ok.sum())} successful solves; nothing to train on")
-    X, T = data.X[ok], data.T[ok]
-    if data.lam_X is not None:  # full GTL: the network is fitted to the solutions shifted by the multipliers
-        X, T = X + data.lam_X[ok], T + data.lam_T[ok]
+    first = 0 if cfg.gtl.train_window == 0 else max(0, k - cfg.gtl.train_window + 1)
+    tau, X, T, n_failed = training_targets([load_trajectories(rd, j) for j in range(first, k + 1)])
+    if len(tau) < 2:
+        raise RuntimeError(f"iteration {k}: only {len(tau)} successful solves; nothing to train on")
     init_state = None
     if k > 0:
         prev, _ = load_checkpoint(rd.checkpoint_path(k - 1))
@@ -133,12 +144,13 @@ def train_stage(rd: RunDir, cfg: RunConfig, problem, k: int, show_progress=True)
             bar.update(1)
             bar.set_postfix({key: f"{v:.3g}" for key, v in info.items() if key.endswith("loss")})
 
-    result = train(data.tau[ok], X, T, cfg.training, cfg.network, init_state=init_state, progress=progress)
+    result = train(tau, X, T, cfg.training, cfg.network, init_state=init_state, progress=progress)
     if bar is not None:
         bar.close()
     summary = {"iteration": k, "n_train": result.n_train, "n_val": result.n_val, "best_epoch": result.best_epoch,
                "best_val_loss": float(result.best_val_loss), "wall_time_s": float(result.wall_time_s),
-               "n_failed_excluded": int((~ok).sum()), "warm_start": init_state is not None}
+               "n_failed_excluded": n_failed, "warm_start": init_state is not None,
+               "trained_on_iterations": list(range(first, k + 1))}
     save_checkpoint(rd.checkpoint_path(k), result.net,
                     {"problem": problem.name, "state_names": problem.state_names,
                      "param_names": problem.task_space.names, "iteration": k, "training": summary})

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -73,14 +74,15 @@ def test_decoder_channels_paper_size():
     assert decoder_channels(24, 5) == [192, 96, 48, 24, 24, 24]
 
 
-def test_crop_keeps_first_L_T_samples():
+@pytest.mark.parametrize("crop, start", [("start", 0), ("center", 1)])
+def test_crop_keeps_L_T_samples(crop, start):
     torch.manual_seed(0)
-    net = TrajectoryNet(2, 3, 37, small(3))
+    net = TrajectoryNet(2, 3, 37, dataclasses.replace(small(3), crop=crop))
     tau = torch.randn(4, 2)
     full = net.decoder(net.features(tau))
     Xn, _ = net.forward_normalised(tau)
     assert full.shape[-1] == 40
-    torch.testing.assert_close(Xn, full[:, :, :37].transpose(1, 2))
+    torch.testing.assert_close(Xn, full[:, :, start:start + 37].transpose(1, 2))
 
 
 @pytest.mark.parametrize(

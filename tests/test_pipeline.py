@@ -1,4 +1,5 @@
 """End to end on the swing-up problem, every layer real: process pool, Ipopt, Parquet/MCAP, torch."""
+import dataclasses
 import json
 import os
 import signal
@@ -14,7 +15,7 @@ import pytest
 
 from orchestrator.dispatch import dispatch_shards
 from orchestrator.executors import make_executor
-from orchestrator.iteration import open_run, run_iteration, solve_stage, write_tasks
+from orchestrator.iteration import open_run, run_iteration, solve_stage, train_stage, write_tasks
 from orchestrator.sampling import sample_tasks
 from storage import RunDir, read_mcap_joint_states, read_task_shard, read_trajectory_shard, summarize
 from workers.solve_shard import solve_shard
@@ -60,8 +61,10 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     assert rows == (2 * n, 2)
     summary = summarize(run_dir)
     assert summary["checksums"]["mismatched"] == [] and summary["checksums"]["unrecorded"] == []
-    # the warm start was used: training of iteration 1 started from W^0
-    assert json.loads(rd.training_path(1).read_text())["warm_start"] is True
+    # the warm start was used: training of iteration 1 started from W^0, on iteration 1's solutions only
+    training = json.loads(rd.training_path(1).read_text())
+    assert training["warm_start"] is True and training["trained_on_iterations"] == [1]
+    assert training["n_train"] + training["n_val"] == n
 
     # held-out evaluation: every iteration, the data-size control, paired bootstrap comparisons
     ev = json.loads(_gtl("evaluate", "--run-dir", run_dir, "--json").stdout)
@@ -93,6 +96,12 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     X_ref, T_ref = load_checkpoint(rd.checkpoint_path(1))[0].predict(traj1.tau[:1])
     np.testing.assert_allclose(pred["X"], X_ref[0], rtol=1e-6, atol=1e-9)
     assert pred["T"] == pytest.approx(T_ref[0])
+
+    # train_window = 0: W^1 refitted on every iteration's solutions
+    _, run_cfg = open_run(run_dir)
+    wide = dataclasses.replace(run_cfg, gtl=dataclasses.replace(run_cfg.gtl, train_window=0))
+    summary = train_stage(rd, wide, run_cfg.make_problem(), 1, show_progress=False)
+    assert summary["trained_on_iterations"] == [0, 1] and summary["n_train"] + summary["n_val"] == 2 * n
 
 
 def test_rerun_does_not_recompute_and_corrupt_shard_is_recomputed(tmp_path, tiny_config):

@@ -27,13 +27,16 @@ from storage import (ShardError, ShardMeta, TrajectoryBatch, read_task_shard, re
 _SOLVERS: dict[str, tuple[Problem, ProblemSolver]] = {}
 
 
-def solver_for(problem_config: dict) -> tuple[Problem, ProblemSolver]:
-    """The per-process solver cache: the NLP is built once per worker, not once per task."""
+def solver_for(problem_config: dict) -> tuple[Problem, ProblemSolver, float]:
+    """The per-process solver cache: the NLP is built once per worker, not once per task.
+
+    Returns the build time the first time (0.0 afterwards), so reports add up to what was paid."""
     key = json.dumps(problem_config, sort_keys=True)
-    if key not in _SOLVERS:
-        problem = make_problem(problem_config)
-        _SOLVERS[key] = (problem, problem.build())
-    return _SOLVERS[key]
+    if key in _SOLVERS:
+        return (*_SOLVERS[key], 0.0)
+    problem = make_problem(problem_config)
+    _SOLVERS[key] = (problem, problem.build())
+    return (*_SOLVERS[key], _SOLVERS[key][1].build_time_s)
 
 
 def shard_meta(problem: Problem, iteration: int, rho: float = 0.0, gamma: float = 1.0) -> ShardMeta:
@@ -90,17 +93,17 @@ def result_row(task_id: int, tau, res: SolveResult, Z_X=None, Z_T=None, lam_X=No
     return row
 
 
-def _existing_output(out: Path, task_ids: np.ndarray) -> TrajectoryBatch | None:
+def _existing_output(out: Path, task_ids: np.ndarray) -> tuple[ShardMeta, TrajectoryBatch] | None:
     """A finished output for exactly these tasks, or None. A corrupt file is moved aside, not deleted."""
     if not out.exists():
         return None
     try:
-        _, batch = read_trajectory_shard(out)
+        meta, batch = read_trajectory_shard(out)
     except ShardError:
         out.rename(out.with_name(f"{out.name}.corrupt-{int(time.time())}"))
         return None
     if np.array_equal(np.sort(batch.task_id), np.sort(task_ids)):
-        return batch
+        return meta, batch
     raise ShardError(out, "exists but holds other tasks than its task shard; refusing to overwrite it")
 
 
@@ -117,16 +120,15 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     tmeta, tasks = read_task_shard(task_shard)
     existing = _existing_output(out, tasks.task_id)
     if existing is not None:
+        meta, batch = existing
         if write_mcap and not out.with_suffix(".mcap").exists():
-            write_mcap_shard(out.with_suffix(".mcap"), read_trajectory_shard(out)[0], existing)
-        return ShardReport(str(task_shard), str(out), len(existing), counts_of(existing.outcome), 0.0,
+            write_mcap_shard(out.with_suffix(".mcap"), meta, batch)
+        return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome), 0.0,
                            time.perf_counter() - t_wall, 0.0, reused=True)
-    problem, solver = solver_for(problem_config)
+    problem, solver, build_s = solver_for(problem_config)
     if tmeta.param_names != problem.task_space.names:
         raise ShardError(task_shard, f"task parameters {tmeta.param_names} do not match problem "
                                      f"{problem.name}'s {problem.task_space.names}")
-    build_s = solver.build_time_s if not getattr(solver, "_reported_build", False) else 0.0
-    solver._reported_build = True
     rows = []
     for i, task_id in enumerate(tasks.task_id):
         pick = lambda a: None if a is None else a[i]  # noqa: E731
