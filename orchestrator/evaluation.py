@@ -75,7 +75,9 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
         models.append((f"regression_control_{n_seen}tasks", net, None))
     ch = problem.error_channels
     ok_orig = originals.outcome != "failed"
-    rows, errors = [], {}
+    from gtl_pipeline.validation import validate_batch
+
+    rows, errors, feasibility = [], {}, {}
     for name, net, k in models:
         Z_X, Z_T = net.predict(tau)
         guided = _solved(rd, cfg, problem, f"guided_{name}", ids, tau, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho,
@@ -85,9 +87,12 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
         e_guided = np.where(ok_g, norm_inf_error(Z_X, guided.X, ch), np.nan)
         errors[name] = {"vs_original": e_orig, "vs_guided": e_guided}
         cost_ratio = guided.cost[ok_g & ok_orig] / originals.cost[ok_g & ok_orig]
+        # Is the prediction itself physically feasible? (independent re-check: Pinocchio / numpy)
+        feas = validate_batch(problem.name, problem.task_space.names, tau, Z_X, Z_T, problem_config=cfg.problem)
+        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"]}
         for ref, e in (("original", e_orig), ("guided", e_guided)):
             s = summarize_errors(e[np.isfinite(e)], ev.thresholds)
-            rows.append({"model": name, "iteration": k, "vs": ref, **s})
+            rows.append({"model": name, "iteration": k, "vs": ref, **s, "prediction_feasible": feas["pass_fraction"]})
         rows[-1]["guided_cost_over_optimal_median"] = float(np.median(cost_ratio)) if cost_ratio.size else float("nan")
         rows[-1]["guided_failed"] = int((~ok_g).sum())
     comparisons = []
@@ -102,7 +107,8 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
                                     **{k: float(v) for k, v in ci.items()}, "n": int(both.sum())})
     result = {"run_dir": str(rd.root), "problem": problem.name, "n_test": int(ev.n_tasks),
               "error_channels": [problem.state_names[i] for i in ch], "rho": cfg.gtl.rho,
-              "original_failed": int((~ok_orig).sum()), "rows": rows, "comparisons": comparisons}
+              "original_failed": int((~ok_orig).sum()), "rows": rows, "comparisons": comparisons,
+              "prediction_feasibility": feasibility}
     out = rd.evaluation_dir() / "results.json"
     atomic_write_bytes(out, json.dumps(result, indent=1, default=float).encode())
     np.savez(rd.evaluation_dir() / "errors.npz",
@@ -112,7 +118,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
 
 def format_evaluation(result: dict) -> str:
     thr = [k for k in result["rows"][0] if k.startswith("frac_above_")]
-    cols = ["model", "vs", "n", "mean", "median", "mode", *thr]
+    cols = ["model", "vs", "n", "mean", "median", "mode", *thr, "prediction_feasible"]
     lines = [f"problem {result['problem']}, {result['n_test']} held-out tasks, norm-inf error on "
              f"{', '.join(result['error_channels'])}, rho = {result['rho']}", format_table(result["rows"], cols), "",
              "paired bootstrap (a - b, 95% CI):"]

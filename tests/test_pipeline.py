@@ -71,6 +71,7 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     models = {r["model"] for r in ev["rows"]}
     assert models == {"regression", "gtl0_iter1", f"regression_control_{2 * n}tasks"}
     assert {r["vs"] for r in ev["rows"]} == {"original", "guided"}
+    assert set(ev["prediction_feasibility"]) == models  # every prediction re-checked for feasibility
     for r in ev["rows"]:
         assert r["n"] == cfg["evaluation"]["n_tasks"] and 0 <= r["frac_above_0.01"] <= 1 and r["mean"] > 0
     assert {(c["a"], c["errors"]) for c in ev["comparisons"]} == {("gtl0_iter1", "vs_original"),
