@@ -155,12 +155,18 @@ def solve_shard_cmd(shard, out, config_path):
 @click.option("--iteration", "k", required=True, type=click.IntRange(0, None))
 @_fail_cleanly
 def train(run_dir, k):
-    """(Re)train W^k on iteration k's stored trajectories and publish the next targets."""
+    """(Re)train W^k on iteration k's stored trajectories and republish the targets of iteration k+1."""
     from orchestrator.iteration import open_run, publish_targets, train_stage
 
     rd, cfg = open_run(run_dir)
+    if rd.iteration_state(k + 1) is not None:
+        raise UserError(f"iteration {k + 1} already solved W^{k}'s targets; retraining W^{k} would orphan them "
+                        f"(start a new run directory instead)")
     problem = cfg.make_problem()
     summary = train_stage(rd, cfg, problem, k)
+    old = rd.targets_dir(k)
+    if old.exists():  # targets of the previous W^k: kept aside, never overwritten
+        old.rename(old.with_name(f"targets.stale-{time.strftime('%Y%m%dT%H%M%S')}"))
     publish_targets(rd, cfg, problem, k)
     _echo_json(summary)
 

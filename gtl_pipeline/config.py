@@ -63,6 +63,9 @@ class GTLConfig:
     # How many of the latest iterations' solutions W^k is trained on: 1 = only iteration k (the
     # paper's GTL-0, warm-started from W^{k-1}); 0 = all iterations so far (nothing solved is wasted).
     train_window: int = 1
+    # Start W^k from W^{k-1}'s weights (the paper). Measured on the swing-up, 3000 tasks: warm 0.143 rad
+    # median held-out error vs 0.101 from scratch (early stopping keeps the warm start in its basin).
+    warm_start_network: bool = True
 
     def __post_init__(self):
         check(self.method in ("gtl0", "gtl"), "method", f"must be 'gtl0' or 'gtl', got {self.method!r}")

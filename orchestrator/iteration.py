@@ -130,7 +130,7 @@ def train_stage(rd: RunDir, cfg: RunConfig, problem, k: int, show_progress=True)
     if len(tau) < 2:
         raise RuntimeError(f"iteration {k}: only {len(tau)} successful solves; nothing to train on")
     init_state = None
-    if k > 0:
+    if k > 0 and cfg.gtl.warm_start_network:
         prev, _ = load_checkpoint(rd.checkpoint_path(k - 1))
         init_state = prev.state_dict()
     bar = None

@@ -98,6 +98,11 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     np.testing.assert_allclose(pred["X"], X_ref[0], rtol=1e-6, atol=1e-9)
     assert pred["T"] == pytest.approx(T_ref[0])
 
+    # retraining: W^0's targets were solved by iteration 1, so W^0 is frozen; W^1 may be retrained
+    assert _gtl("train", "--run-dir", run_dir, "--iteration", 0, check=False).returncode == 2
+    _gtl("train", "--run-dir", run_dir, "--iteration", 1)
+    assert list(rd.iteration_dir(1).glob("targets.stale-*")) and (rd.targets_dir(1) / "shard_00000.parquet").exists()
+
     # train_window = 0: W^1 refitted on every iteration's solutions
     _, run_cfg = open_run(run_dir)
     wide = dataclasses.replace(run_cfg, gtl=dataclasses.replace(run_cfg.gtl, train_window=0))
