@@ -1,5 +1,5 @@
 # gtl-pipeline: `make test` and `make iteration` work on a fresh machine (Python 3.11, pip, gcc).
-PYTHON ?= python3.11
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 CONFIG ?= configs/swingup.yaml
@@ -9,7 +9,7 @@ STAMP   = $(VENV)/.installed
 .PHONY: setup test iteration evaluate inspect bench clean-venv
 
 $(BIN)/python:
-	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) (or PYTHON=python3)"; exit 1; }
+	@test -n "$(PYTHON)" || { echo "need python3.11 (or PYTHON=...)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
