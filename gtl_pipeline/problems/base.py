@@ -37,6 +37,15 @@ def outcome_of(status: str) -> str:
     return "failed"
 
 
+def merge_options(problem_name: str, defaults: dict, config: dict | None) -> dict:
+    """The config's `problem:` section over the problem's defaults; an unknown key names the field."""
+    config = dict(config or {})
+    unknown = sorted(set(config) - set(defaults))
+    if unknown:
+        raise ConfigError(f"problem.{unknown[0]}: unknown key for {problem_name} (allowed: {', '.join(defaults)})")
+    return {**defaults, **config}
+
+
 @dataclass(frozen=True)
 class TaskParameter:
     name: str

@@ -16,8 +16,8 @@ import math
 import casadi as ca
 import numpy as np
 
-from gtl_pipeline.config import ConfigError, check
-from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription
+from gtl_pipeline.config import check
+from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 
 G = 9.81
 
@@ -56,11 +56,7 @@ class SwingUpProblem(Problem):
     name = "swingup"
 
     def __init__(self, config: dict | None = None):
-        config = dict(config or {})
-        unknown = sorted(set(config) - set(OPTIONS))
-        if unknown:
-            raise ConfigError(f"problem.{unknown[0]}: unknown key for swingup (allowed: {', '.join(OPTIONS)})")
-        opts = {**OPTIONS, **config}
+        opts = merge_options(self.name, OPTIONS, config)
         check(isinstance(opts["intervals"], int) and 4 <= opts["intervals"] <= 500, "problem.intervals",
               f"must be an integer in [4, 500], got {opts['intervals']!r}")
         check(isinstance(opts["L_T"], int) and 8 <= opts["L_T"] <= 2000, "problem.L_T",

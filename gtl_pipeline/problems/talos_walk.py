@@ -28,8 +28,8 @@ import math
 import casadi as ca
 import numpy as np
 
-from gtl_pipeline.config import ConfigError, check
-from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription
+from gtl_pipeline.config import check
+from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.casadi_dynamics import (
     SymbolicModel, _cross, _mv, rot_to_quat, se3_act_motion, se3_actinv_force, se3_inv, se3_mul,
@@ -94,11 +94,7 @@ class TalosWalkProblem(Problem):
     name = "talos_walk"
 
     def __init__(self, config: dict | None = None):
-        config = dict(config or {})
-        unknown = sorted(set(config) - set(OPTIONS))
-        if unknown:
-            raise ConfigError(f"problem.{unknown[0]}: unknown key for talos_walk (allowed: {', '.join(OPTIONS)})")
-        opts = {**OPTIONS, **config}
+        opts = merge_options(self.name, OPTIONS, config)
         check(opts["name"] == self.name, "problem.name", f"expected {self.name!r}")
         self.N = _as_int(opts, "knots", 4, 200)
         self.L_T = _as_int(opts, "L_T", 8, 4000)
