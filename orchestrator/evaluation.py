@@ -22,7 +22,7 @@ from orchestrator.iteration import (load_trajectories, open_run, sample_tasks, s
                                     training_targets, write_tasks)
 from orchestrator.sampling import EVALUATION_ITERATION
 from storage import RunDir
-from storage.atomic import atomic_write_bytes
+from storage.atomic import atomic_write_bytes, sha256_file
 
 EV = EVALUATION_ITERATION
 
@@ -39,7 +39,7 @@ def _solved(rd, cfg, problem, name, ids, tau, Z_X=None, Z_T=None, rho=0.0, show_
 
 def _control_model(rd, cfg, problem, k_max: int, show_progress=True):
     """Regression on original optima of the (k_max+1) * N tasks that GTL-0 saw up to iteration k_max."""
-    from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
+    from gtl_pipeline.training import save_checkpoint, train
 
     path = rd.evaluation_dir() / f"control_regression_upto_{k_max:03d}.pt"
     parts = [load_trajectories(rd, 0)]
@@ -48,13 +48,13 @@ def _control_model(rd, cfg, problem, k_max: int, show_progress=True):
         parts.append(_solved(rd, cfg, problem, f"control_originals_iter_{k:03d}", ids, tau, show_progress=show_progress))
     n_seen = sum(len(p) for p in parts)  # tasks seen, as GTL-0 counts them (failed solves included)
     if path.exists():
-        return load_checkpoint(path)[0], n_seen
+        return path, n_seen
     tau, X, T, _ = training_targets(parts)
     set_torch_threads(cfg)
     res = train(tau, X, T, cfg.training, cfg.network)
     save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen,
                                     "param_names": problem.task_space.names, "state_names": problem.state_names})
-    return res.net, n_seen
+    return path, n_seen
 
 
 def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> dict:
@@ -68,19 +68,21 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
         raise RuntimeError(f"{rd.root}: no completed iteration to evaluate")
     ids, tau = sample_tasks(problem.task_space, ev.n_tasks, ev.seed, EV)
     originals = _solved(rd, cfg, problem, "originals", ids, tau, show_progress=show_progress)
-    models = [(("regression" if k == 0 else f"gtl0_iter{k}"), load_checkpoint(rd.checkpoint_path(k))[0], k)
-              for k in iterations]
+    models = [(("regression" if k == 0 else f"gtl0_iter{k}"), rd.checkpoint_path(k), k) for k in iterations]
     if control and iterations[-1] > 0:
-        net, n_seen = _control_model(rd, cfg, problem, iterations[-1], show_progress)
-        models.append((f"regression_control_{n_seen}tasks", net, None))
+        path, n_seen = _control_model(rd, cfg, problem, iterations[-1], show_progress)
+        models.append((f"regression_control_{n_seen}tasks", path, None))
     ch = problem.error_channels
     ok_orig = originals.outcome != "failed"
     from gtl_pipeline.validation import validate_batch
 
     rows, errors, feasibility = [], {}, {}
-    for name, net, k in models:
-        Z_X, Z_T = net.predict(tau)
-        guided = _solved(rd, cfg, problem, f"guided_{name}", ids, tau, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho,
+    for name, path, k in models:
+        Z_X, Z_T = load_checkpoint(path)[0].predict(tau)
+        # The folder is keyed by the checkpoint's checksum: a retrained network gets fresh guided
+        # solves instead of silently reusing those of its predecessor.
+        key = sha256_file(path)[:10]
+        guided = _solved(rd, cfg, problem, f"guided_{name}_{key}", ids, tau, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho,
                          show_progress=show_progress)
         ok_g = guided.outcome != "failed"
         e_orig = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
