@@ -180,3 +180,29 @@ def test_cli_solve_inspect_worker(tmp_path, tiny_config):
     bad.write_bytes(b"not a parquet file")
     proc = _gtl("inspect", bad, check=False)
     assert proc.returncode == 2 and "bad.parquet" in proc.stderr
+
+
+def test_walking_shards_through_the_cli(tmp_path):
+    """The walking problem through the same worker / storage / validation path (reduced size)."""
+    import yaml
+
+    cfg = yaml.safe_load(open("configs/talos_walk.yaml"))
+    cfg["problem"].update(knots=8, L_T=50)
+    cfg["gtl"].update(n_tasks=2, shard_size=2)
+    cfg["network"].update(n_up=3, hidden_size=16)
+    cfg["execution"] = {"executor": "serial"}
+    path = tmp_path / "walk.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "walk"
+    res = json.loads(_gtl("solve", "--config", path, "--tasks", 2, "--out", out, "--json").stdout)
+    assert res["rows"] == 2 and res["outcome"].get("solved", 0) + res["outcome"].get("acceptable", 0) == 2
+    meta, batch = read_trajectory_shard(out / "iter_000/trajectories/shard_00000.parquet")
+    assert meta.state_names[0] == "leg_left_1_joint" and batch.X.shape == (2, 50, 24)
+    assert {k: v.shape for k, v in batch.extras.items()} == {"base_q": (2, 50, 7), "base_v": (2, 50, 6),
+                                                            "stance_wrench": (2, 50, 6)}
+    mc = read_mcap_joint_states(out / "iter_000/trajectories/shard_00000.mcap")
+    first = next(iter(mc.values()))
+    assert first["position"].shape == (50, 12) and first["effort"].shape == (50, 12)  # 12 torques = efforts
+    val = json.loads(_gtl("validate", out, "--json").stdout)
+    checks = set(val["shards"][0]["trajectories"][0]["violations"])
+    assert {"landing_position", "periodicity", "cop", "friction", "torque_limit"} <= checks

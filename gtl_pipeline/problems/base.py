@@ -26,9 +26,6 @@ import numpy as np
 
 from gtl_pipeline.config import ConfigError, check
 
-OUTCOMES = ("solved", "acceptable", "failed")
-
-
 def outcome_of(status: str) -> str:
     if status == "Solve_Succeeded":
         return "solved"
@@ -314,11 +311,3 @@ class ProblemSolver:
         return SolveResult(X=nan, T=math.nan, U=np.full((pb.L_T, pb.q), np.nan), status=status, outcome="failed",
                            iterations=-1, solve_time_s=cpu, wall_time_s=wall, cost=math.nan,
                            guide_distance=math.nan, start=start, extras=extras)
-
-    def evaluate_guided_terms(self, X, T, Z_X, Z_T, lam_X=None, lam_T=None, gamma=1.0) -> float:
-        """D for given arrays (numpy), e.g. to log rho * D / J for a stored solution."""
-        pb = self.problem
-        lam_X = np.zeros_like(X) if lam_X is None else lam_X
-        lam_T = 0.0 if lam_T is None else lam_T
-        dev = (X - Z_X + lam_X) / np.asarray(pb.channel_scales)
-        return float(np.sum(dev**2) / pb.L_T + ((gamma * (T - Z_T) + lam_T) / pb.T_scale) ** 2)
