@@ -69,6 +69,7 @@ class GTLConfig:
 
     def __post_init__(self):
         check(self.method in ("gtl0", "gtl"), "method", f"must be 'gtl0' or 'gtl', got {self.method!r}")
+        check(self.method == "gtl0", "method", "'gtl' (ADMM multipliers, alpha > 0) is not implemented yet; use 'gtl0'")
         check(isinstance(self.n_tasks, int) and self.n_tasks > 0, "n_tasks", f"must be a positive integer, got {self.n_tasks!r}")
         check(isinstance(self.shard_size, int) and self.shard_size > 0, "shard_size", f"must be a positive integer, got {self.shard_size!r}")
         check(self.rho >= 0, "rho", f"must be >= 0, got {self.rho!r}")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtl_pipeline.config import ConfigError, RunConfig, config_to_yaml, load_config, parse_config
+from gtl_pipeline.config import RunConfig, config_to_yaml, load_config, parse_config
 from orchestrator.dispatch import ShardJob, dispatch_shards
 from orchestrator.executors import make_executor
 from orchestrator.sampling import sample_tasks, shard_slices
@@ -182,8 +182,6 @@ def guidance_stats(batch: TrajectoryBatch, cost_scale: float, rho: float) -> dic
 def run_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True) -> dict:
     """Run the next iteration of the run (creating the run first if needed). Returns a summary."""
     rd, cfg = open_run(run_dir, config_path)
-    if cfg.gtl.method != "gtl0":
-        raise ConfigError("gtl.method: only 'gtl0' is implemented by `gtl iteration` so far")
     problem = cfg.make_problem()
     k = rd.next_iteration()
     t0 = time.perf_counter()

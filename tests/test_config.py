@@ -30,6 +30,7 @@ def _with(**changes):
     ({"training.lr": -1.0}, "training"),
     ({"execution.executor": "slurm"}, "execution.executor"),
     ({"gtl.rho": -1.0}, "gtl.rho"),
+    ({"gtl.method": "gtl"}, "gtl.method"),  # not implemented yet: refused before anything is written
 ])
 def test_bad_values_name_the_field(change, field):
     with pytest.raises(ConfigError) as exc:
