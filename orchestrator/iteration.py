@@ -18,7 +18,7 @@ from gtl_pipeline.config import RunConfig, config_to_yaml, load_config, parse_co
 from orchestrator.dispatch import ShardJob, dispatch_shards
 from orchestrator.executors import make_executor
 from orchestrator.sampling import sample_tasks, shard_slices
-from storage import RunDir, TaskBatch, TrajectoryBatch, read_task_shard, read_trajectory_shard, write_task_shard
+from storage import RunDir, TaskBatch, TrajectoryBatch, read_shard_info, read_trajectory_shard, write_task_shard
 from storage.atomic import atomic_write_bytes
 from workers.solve_shard import shard_meta
 
@@ -85,7 +85,7 @@ def solve_stage(rd: RunDir, cfg: RunConfig, problem, k: int, task_shards: list[P
             continue
         rd.prepare_shard(k, "trajectories", out)
         rd.prepare_shard(k, "mcap", out.with_suffix(".mcap"))
-        jobs.append(ShardJob(i, str(ts), str(out), read_task_shard(ts)[1].task_id.size))
+        jobs.append(ShardJob(i, str(ts), str(out), read_shard_info(ts)["rows"]))  # footer only: no Z tensors read
     return dispatch_shards(_executor_factory(cfg), jobs, cfg.problem, rd, k,
                            warm_from_targets=cfg.gtl.warm_start_from_targets, show_progress=show_progress,
                            desc=desc or f"iter {k} solve")
