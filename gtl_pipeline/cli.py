@@ -46,7 +46,7 @@ def main():
 
 
 config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False),
-                          help="YAML config (default: configs/swingup.yaml).")
+                          help="YAML config (default: the default problem's configs/<name>.yaml).")
 
 
 @main.command()
@@ -56,17 +56,21 @@ config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=Fa
 @click.option("--no-progress", is_flag=True)
 @_fail_cleanly
 def run(config_path, run_dir, iterations, no_progress):
-    """Run ITERATIONS more GTL-0 iterations of a run (iteration 0 is Regression)."""
+    """Run ITERATIONS more iterations of a run's method (gtl.method; GTL-0's iteration 0 is Regression)."""
     from orchestrator.iteration import run as run_iterations
+    from orchestrator.methods.base import RunComplete
 
-    for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress):
-        _print_iteration(summary)
+    try:
+        for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress):
+            _print_iteration(summary)
+    except RunComplete as exc:
+        click.echo(str(exc))
 
 
 def _print_iteration(s: dict) -> None:
     g = s.get("guidance") or {}
     extra = f", rho*D/J median {g['median_rho_D_over_J']:.3g}" if g else ""
-    click.echo(f"iteration {s['iteration']} ({s['method']}): {s['counts']} starts {s['starts']}{extra}; "
+    click.echo(f"iteration {s['iteration']} ({s['label']}): {s['counts']} starts {s['starts']}{extra}; "
                f"solve {s['solve_wall_s']:.1f} s, train {s['train_wall_s']:.1f} s (best epoch "
                f"{s['train']['best_epoch']}, val loss {s['train']['best_val_loss']:.4g}) -> {s['run_dir']}")
 
@@ -79,8 +83,12 @@ def _print_iteration(s: dict) -> None:
 def iteration(config_path, run_dir, no_progress):
     """Run the next iteration of a run directory (what `make iteration` calls)."""
     from orchestrator.iteration import run_iteration
+    from orchestrator.methods.base import RunComplete
 
-    _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress))
+    try:
+        _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress))
+    except RunComplete as exc:
+        click.echo(str(exc))
 
 
 @main.command()
@@ -93,21 +101,23 @@ def iteration(config_path, run_dir, no_progress):
 def solve(config_path, n_tasks, out, seed, as_json):
     """Solve sampled tasks (original problems, no learning), write shards, summarise."""
     from gtl_pipeline.config import config_to_yaml, load_config
-    from orchestrator.iteration import solve_stage, write_tasks
     from orchestrator.sampling import sample_tasks
+    from orchestrator.stages import Context, TaskSet, check_run_config, solve_stage, write_tasks
     from storage import RunDir, summarize
 
     overrides = {"gtl.n_tasks": n_tasks}
     if seed is not None:
         overrides["gtl.seed"] = seed
     cfg = load_config(config_path, overrides)
+    check_run_config(cfg)
     problem = cfg.make_problem()
     rd = RunDir(out)
     rd.create(cfg.raw, config_to_yaml(cfg))
-    ids, tau = sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0)
+    ctx = Context(rd, cfg, problem, cfg.bundle, show_progress=not as_json)
+    tasks = TaskSet(*sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0))
     t0 = time.perf_counter()
-    shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
-    solve_stage(rd, cfg, problem, 0, shards, show_progress=not as_json)
+    shards = write_tasks(ctx, rd.shards_of(0, "tasks"), tasks, 0)
+    solve_stage(ctx, 0, shards)
     wall = time.perf_counter() - t0
     full = summarize(rd.trajectories_dir(0))
     if as_json:
@@ -156,18 +166,22 @@ def solve_shard_cmd(shard, out, config_path):
 @_fail_cleanly
 def train(run_dir, k):
     """(Re)train W^k on iteration k's stored trajectories and republish the targets of iteration k+1."""
-    from orchestrator.iteration import open_run, publish_targets, train_stage
+    from orchestrator.methods import get_method
+    from orchestrator.stages import open_run, publish_targets, train_stage
 
-    rd, cfg = open_run(run_dir)
+    ctx = open_run(run_dir)
+    rd, method = ctx.rd, get_method(ctx.cfg)
     if rd.iteration_state(k + 1) is not None:
         raise UserError(f"iteration {k + 1} already solved W^{k}'s targets; retraining W^{k} would orphan them "
                         f"(start a new run directory instead)")
-    problem = cfg.make_problem()
-    summary = train_stage(rd, cfg, problem, k)
+    for j in method.training_iterations(k):  # refuse corrupt data before spending any time
+        rd.shards_of(j, "trajectories").verified()
+    summary = train_stage(ctx, k, method.training_iterations(k), method.init_from(k))
     old = rd.targets_dir(k)
     if old.exists():  # targets of the previous W^k: kept aside, never overwritten
         old.rename(old.with_name(f"targets.stale-{time.strftime('%Y%m%dT%H%M%S')}"))
-    publish_targets(rd, cfg, problem, k)
+    if method.guided(k + 1):
+        publish_targets(ctx, k, method.tasks(ctx, k + 1), method.rho(k + 1))
     _echo_json(summary)
 
 
@@ -243,7 +257,7 @@ def plot(run_dir, shard, task_id, out):
     if bool(run_dir) == bool(shard):
         raise UserError("give exactly one of --run-dir or --shard")
     if run_dir:
-        from gtl_pipeline.plotting.run_figures import evaluation_figure
+        from orchestrator.evaluation import evaluation_figure
 
         fig = evaluation_figure(run_dir)
     else:
@@ -253,8 +267,7 @@ def plot(run_dir, shard, task_id, out):
 
 
 def _trajectory_figure(shard, task_id):
-    from matplotlib.figure import Figure
-
+    from gtl_pipeline.problems.registry import get_bundle
     from storage import read_trajectory_shard
 
     meta, batch = read_trajectory_shard(shard)
@@ -268,16 +281,11 @@ def _trajectory_figure(shard, task_id):
         if not hits.size:
             raise UserError(f"{shard}: no task {task_id}")
         i = int(hits[0])
-    tau = dict(zip(meta.param_names, batch.tau[i]))
-    if meta.problem == "talos_walk":
-        from gtl_pipeline.plotting import step_figure
-
-        return step_figure(batch.X[i], batch.T[i], tau, U=batch.U[i], extras={k: v[i] for k, v in batch.extras.items()})
-    from gtl_pipeline.plotting import plot_swingup
-
-    fig = Figure(figsize=(7, 3.5), layout="constrained")
-    plot_swingup(fig.subplots(), np.linspace(0, batch.T[i], meta.L_T), batch.X[i])
-    fig.suptitle(f"{meta.problem} task {int(batch.task_id[i])}: " + ", ".join(f"{k}={v:.3g}" for k, v in tau.items()),
+    tau = dict(zip(meta.param_names, batch.tau[i].tolist()))
+    fig = get_bundle(meta.problem).figure(batch.X[i], batch.T[i], tau, U=batch.U[i],
+                                          extras={k: v[i] for k, v in batch.extras.items()},
+                                          state_names=meta.state_names)
+    fig.suptitle(f"{meta.problem} task {int(batch.task_id[i])}: " + (fig._suptitle.get_text() if fig._suptitle else ""),
                  fontsize="small")
     return fig
 
@@ -287,8 +295,8 @@ def _trajectory_figure(shard, task_id):
 @click.option("--json", "as_json", is_flag=True)
 @_fail_cleanly
 def validate(path, as_json):
-    """Re-check stored or predicted trajectories numerically (Pinocchio for the robot, numpy for swing-up)."""
-    from gtl_pipeline.validation import validate_shard
+    """Re-check stored trajectories numerically, with the problem's own validator (independent of the NLP)."""
+    from orchestrator.validate import validate_shard
 
     paths = sorted(Path(path).rglob("shard_*.parquet")) if Path(path).is_dir() else [Path(path)]
     paths = [p for p in paths if "tasks" not in p.parts and "targets" not in p.parts]

@@ -12,19 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
+from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping
+
+__all__ = ["ConfigError", "check", "GTLConfig", "NetworkConfig", "TrainConfig", "ExecutionConfig",
+           "EvaluationConfig", "RunConfig", "parse_config", "load_config", "config_to_yaml"]
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-DEFAULT_CONFIG = CONFIG_DIR / "swingup.yaml"
-
-
-class ConfigError(ValueError):
-    """A config value is missing, unknown or out of range; the message starts with the field."""
-
-
-def check(cond: bool, field_name: str, msg: str) -> None:
-    if not cond:
-        raise ConfigError(f"{field_name}: {msg}")
 
 
 def build_dataclass(cls, data: dict | None, section: str):
@@ -33,9 +29,7 @@ def build_dataclass(cls, data: dict | None, section: str):
     ValueErrors raised by the dataclass' own validation are re-raised as ConfigError prefixed with
     the section, so `network.n_up: ...` tells the user where to look.
     """
-    data = dict(data or {})
-    if not isinstance(data, dict):
-        raise ConfigError(f"{section}: expected a mapping, got {type(data).__name__}")
+    data = check_mapping(section, data)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
@@ -50,15 +44,20 @@ def build_dataclass(cls, data: dict | None, section: str):
 
 @dataclass(frozen=True)
 class GTLConfig:
-    """The outer loop: how many tasks per iteration, how hard the guidance pulls."""
+    """The outer loop: which method, how many tasks per iteration, how hard the guidance pulls.
 
-    method: str = "gtl0"  # 'gtl0' (alpha = 0, resample tasks) or 'gtl' (multipliers, fixed tasks)
+    `method` names an entry of the orchestrator's method registry ('regression', 'gtl0'); the
+    orchestrator checks the name before anything is written (config parsing stays import-free).
+    """
+
+    method: str = "gtl0"
     n_tasks: int = 1000
     shard_size: int = 100
     rho: float = 1.0
     gamma: float = 1.0
     alpha: float = 0.0
     seed: int = 0
+    max_iterations: int = 100  # the method stops the run after this many iterations (or earlier, by its own rule)
     warm_start_from_targets: bool = True
     # How many of the latest iterations' solutions W^k is trained on: 1 = only iteration k (the
     # paper's GTL-0, warm-started from W^{k-1}); 0 = all iterations so far (nothing solved is wasted).
@@ -68,28 +67,132 @@ class GTLConfig:
     warm_start_network: bool = True
 
     def __post_init__(self):
-        check(self.method in ("gtl0", "gtl"), "method", f"must be 'gtl0' or 'gtl', got {self.method!r}")
-        check(self.method == "gtl0", "method", "'gtl' (ADMM multipliers, alpha > 0) is not implemented yet; use 'gtl0'")
-        check(isinstance(self.n_tasks, int) and self.n_tasks > 0, "n_tasks", f"must be a positive integer, got {self.n_tasks!r}")
-        check(isinstance(self.shard_size, int) and self.shard_size > 0, "shard_size", f"must be a positive integer, got {self.shard_size!r}")
-        check(self.rho >= 0, "rho", f"must be >= 0, got {self.rho!r}")
-        check(self.gamma > 0, "gamma", f"must be > 0, got {self.gamma!r}")
-        check(0 <= self.alpha <= 10, "alpha", f"must be in [0, 10], got {self.alpha!r}")
-        check(self.method != "gtl0" or self.alpha == 0, "alpha", "GTL-0 has alpha = 0 by definition")
-        check(isinstance(self.train_window, int) and self.train_window >= 0, "train_window",
-              f"must be an integer >= 0 (0 = all iterations), got {self.train_window!r}")
+        check(isinstance(self.method, str) and bool(self.method), "method", f"must be a method name, got {self.method!r}")
+        check_int("n_tasks", self.n_tasks, 1)
+        check_int("shard_size", self.shard_size, 1)
+        check_float("rho", self.rho, 0.0, 1e6)
+        check_float("gamma", self.gamma, 0.0, 1e6, low_open=True)
+        check_float("alpha", self.alpha, 0.0, 10.0)
+        check_int("seed", self.seed, 0, 2**63 - 1)
+        check_int("max_iterations", self.max_iterations, 1, 10_000)
+        check_int("train_window", self.train_window, 0)
+        for name in ("warm_start_from_targets", "warm_start_network"):
+            check(isinstance(getattr(self, name), bool), name, f"must be true or false, got {getattr(self, name)!r}")
+
+
+# Names of TrajectoryNet's activations (network.ACTIVATIONS maps them to torch modules).
+ACTIVATION_NAMES = ("elu", "tanh", "relu", "gelu", "silu", "softsign")
+UPSAMPLE_MODES = ("linear", "nearest")
+LR_SCHEDULES = ("none", "plateau")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Hyper-parameters of `network.TrajectoryNet` (paper notation in brackets).
+
+    n_hidden_layers [N_h], hidden_size [L_h], n_up [N_up], kernel_size [N_k] (odd, so that
+    'same' padding is symmetric), activation, upsample_mode ('linear' or 'nearest').
+    """
+
+    n_hidden_layers: int = 1
+    hidden_size: int = 200
+    n_up: int = 5
+    kernel_size: int = 5
+    activation: str = "elu"
+    upsample_mode: str = "linear"
+    padding_mode: str = "replicate"  # Conv1d padding at the sequence ends: 'zeros' or 'replicate'
+    crop: str = "center"  # which L_T of the L0 * 2^N_up decoded samples are kept: 'center' or 'start'
+
+    def __post_init__(self) -> None:
+        check_int("n_hidden_layers", self.n_hidden_layers, 1, 16)
+        check_int("hidden_size", self.hidden_size, 1, 65536)
+        check_int("n_up", self.n_up, 1, 10)
+        check_int("kernel_size", self.kernel_size, 1, 63)
+        check(self.kernel_size % 2 == 1, "kernel_size", f"must be odd, got {self.kernel_size}")
+        check_choice("activation", self.activation, ACTIVATION_NAMES)
+        check_choice("crop", self.crop, ("center", "start"))
+        check_choice("padding_mode", self.padding_mode, ("zeros", "replicate"))
+        check_choice("upsample_mode", self.upsample_mode, UPSAMPLE_MODES)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (int(v) if isinstance(v, np.integer) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"network.{sorted(unknown)[0]}: unknown NetworkConfig field")
+        return cls(**dict(d))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters.
+
+    `device`: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N'.
+    `lr_schedule`: 'plateau' (ReduceLROnPlateau on the monitored loss, with `lr_factor`,
+    `lr_patience`, `min_lr`) or 'none'. `min_delta`: an epoch counts as an improvement when
+    the monitored loss is below `best - min_delta`. `num_threads`: torch CPU threads during
+    training (restored afterwards); 0 leaves the setting alone.
+    """
+
+    epochs: int = 500
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    val_fraction: float = 0.1
+    patience: int = 50
+    min_delta: float = 0.0
+    seed: int = 0
+    gamma: float = 1.0
+    device: str = "auto"
+    lr_schedule: str = "plateau"
+    lr_factor: float = 0.5
+    lr_patience: int = 20
+    min_lr: float = 1e-5
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        check_int("epochs", self.epochs, 0, 10_000_000)
+        check_int("batch_size", self.batch_size, 1)
+        check_float("lr", self.lr, 0.0, low_open=True)
+        check_float("weight_decay", self.weight_decay, 0.0)
+        check_float("val_fraction", self.val_fraction, 0.0, 1.0, high_open=True)
+        check_int("patience", self.patience, 1)
+        check_float("min_delta", self.min_delta, 0.0)
+        check_int("seed", self.seed, 0, 2**63 - 1)
+        check_float("gamma", self.gamma, 0.0)
+        check(isinstance(self.device, str) and (self.device in ("auto", "cpu", "cuda") or (
+            self.device.startswith("cuda:") and self.device[5:].isdigit())),
+            "device", f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        check_choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        check_float("lr_factor", self.lr_factor, 0.0, 1.0, low_open=True, high_open=True)
+        check_int("lr_patience", self.lr_patience, 0)
+        check_float("min_lr", self.min_lr, 0.0)
+        check_int("num_threads", self.num_threads, 0, 1024)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
 class ExecutionConfig:
-    """Where workers run. 'process' is a local pool; cluster backends plug in behind the same Executor API."""
+    """Where workers run: a backend name of the orchestrator's executor registry, and its options.
 
-    executor: str = "process"  # 'process' | 'serial'
+    The orchestrator checks the name and the options before anything is written; `options` is passed
+    through to the backend (e.g. a Dask scheduler address).
+    """
+
+    executor: str = "local"
     workers: int = 0  # 0 = one per core
+    options: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        check(self.executor in ("process", "serial"), "executor", f"must be 'process' or 'serial', got {self.executor!r}")
-        check(isinstance(self.workers, int) and self.workers >= 0, "workers", f"must be >= 0, got {self.workers!r}")
+        check(isinstance(self.executor, str) and bool(self.executor), "executor",
+              f"must be a backend name, got {self.executor!r}")
+        check_int("workers", self.workers, 0, 100_000)
+        object.__setattr__(self, "options", check_mapping("options", self.options))
 
     @property
     def n_workers(self) -> int:
@@ -104,10 +207,13 @@ class EvaluationConfig:
     n_boot: int = 2000
 
     def __post_init__(self):
-        object.__setattr__(self, "thresholds", tuple(float(t) for t in self.thresholds))
-        check(isinstance(self.n_tasks, int) and self.n_tasks > 0, "n_tasks", f"must be a positive integer, got {self.n_tasks!r}")
-        check(all(t > 0 for t in self.thresholds), "thresholds", "must all be > 0")
-        check(self.n_boot >= 100, "n_boot", "must be >= 100")
+        check(isinstance(self.thresholds, (list, tuple)) and len(self.thresholds) > 0, "thresholds",
+              f"must be a list of positive numbers, got {self.thresholds!r}")
+        object.__setattr__(self, "thresholds", tuple(
+            check_float(f"thresholds[{i}]", t, 0.0, low_open=True) for i, t in enumerate(self.thresholds)))
+        check_int("n_tasks", self.n_tasks, 1)
+        check_int("seed", self.seed, 0, 2**63 - 1)
+        check_int("n_boot", self.n_boot, 100)
 
 
 @dataclass(frozen=True)
@@ -122,24 +228,32 @@ class RunConfig:
     source: str = ""
 
     def make_problem(self):
+        """The problem of the `problem:` section (its options checked by the problem itself)."""
         from gtl_pipeline.problems.registry import make_problem
 
         return make_problem(self.problem)
+
+    @property
+    def bundle(self):
+        """Everything the pipeline knows of the configured problem (see problems/registry.py)."""
+        from gtl_pipeline.problems.registry import get_bundle
+
+        return get_bundle(self.problem["name"])
 
 
 SECTIONS = ("problem", "gtl", "network", "training", "execution", "evaluation")
 
 
 def parse_config(raw: dict, source: str = "<dict>") -> RunConfig:
-    from gtl_pipeline.network import NetworkConfig
-    from gtl_pipeline.training import TrainConfig
-
     if not isinstance(raw, dict):
         raise ConfigError(f"<root>: expected a mapping at the top of {source}")
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(SECTIONS)})")
-    check("problem" in raw and isinstance(raw["problem"], dict), "problem", "section is required")
+    check("problem" in raw, "problem", "section is required")
+    check_mapping("problem", raw["problem"], allow_none=False)
+    for name in SECTIONS[1:]:
+        check_mapping(name, raw.get(name))
     # One gamma: the guided penalty (gtl.gamma) and the loss R_gamma (training.gamma) must agree.
     gamma = (raw.get("gtl") or {}).get("gamma", GTLConfig.gamma)
     train_section = dict(raw.get("training") or {})
@@ -161,14 +275,23 @@ def parse_config(raw: dict, source: str = "<dict>") -> RunConfig:
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> RunConfig:
-    path = Path(path) if path else DEFAULT_CONFIG
+    if not path:
+        from gtl_pipeline.problems.registry import DEFAULT_PROBLEM
+
+        path = CONFIG_DIR / f"{DEFAULT_PROBLEM}.yaml"
+    path = Path(path)
     if not path.exists():
         raise ConfigError(f"<file>: config file not found: {path}")
+    if not path.is_file():
+        raise ConfigError(f"<file>: {path} is not a file")
     try:
         raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"<file>: {path} is not valid YAML: {exc}") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"<file>: {path} is not a valid YAML config ({first})") from None
     raw = raw or {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"<root>: expected a mapping at the top of {path}, got {type(raw).__name__}")
     for dotted, value in (overrides or {}).items():
         section, _, key = dotted.partition(".")
         raw.setdefault(section, {})[key] = value

@@ -39,6 +39,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from gtl_pipeline.checks import check_int as _check_int
+from gtl_pipeline.config import ACTIVATION_NAMES, UPSAMPLE_MODES, NetworkConfig
+
 __all__ = ["ACTIVATIONS", "UPSAMPLE_MODES", "NetworkConfig", "TrajectoryNet"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -49,67 +52,10 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {
     "silu": nn.SiLU,
     "softsign": nn.Softsign,
 }
-UPSAMPLE_MODES = ("linear", "nearest")
+assert tuple(ACTIVATIONS) == ACTIVATION_NAMES, "config.ACTIVATION_NAMES must list network.ACTIVATIONS"
 
 # Standard deviations below this are treated as 1 (a constant channel is only shifted).
 _STD_FLOOR = 1e-8
-
-
-def _check_int(name: str, value: Any, low: int, high: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if not (low <= value <= high):
-        raise ValueError(f"{name} must be in [{low}, {high}], got {value}")
-
-
-@dataclass(frozen=True)
-class NetworkConfig:
-    """Hyper-parameters of :class:`TrajectoryNet` (paper notation in brackets).
-
-    n_hidden_layers [N_h], hidden_size [L_h], n_up [N_up], kernel_size [N_k] (odd, so that
-    'same' padding is symmetric), activation (one of ``ACTIVATIONS``), upsample_mode
-    ('linear' or 'nearest').
-    """
-
-    n_hidden_layers: int = 1
-    hidden_size: int = 200
-    n_up: int = 5
-    kernel_size: int = 5
-    activation: str = "elu"
-    upsample_mode: str = "linear"
-    padding_mode: str = "replicate"  # Conv1d padding at the sequence ends: 'zeros' or 'replicate'
-    crop: str = "center"  # which L_T of the L0 * 2^N_up decoded samples are kept: 'center' or 'start'
-
-    def __post_init__(self) -> None:
-        _check_int("n_hidden_layers", self.n_hidden_layers, 1, 16)
-        _check_int("hidden_size", self.hidden_size, 1, 65536)
-        _check_int("n_up", self.n_up, 1, 10)
-        _check_int("kernel_size", self.kernel_size, 1, 63)
-        if self.kernel_size % 2 != 1:
-            raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(
-                f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}"
-            )
-        if self.crop not in ("center", "start"):
-            raise ValueError(f"crop must be 'center' or 'start', got {self.crop!r}")
-        if self.padding_mode not in ("zeros", "replicate"):
-            raise ValueError(f"padding_mode must be 'zeros' or 'replicate', got {self.padding_mode!r}")
-        if self.upsample_mode not in UPSAMPLE_MODES:
-            raise ValueError(
-                f"upsample_mode must be one of {list(UPSAMPLE_MODES)}, got {self.upsample_mode!r}"
-            )
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (int(v) if isinstance(v, np.integer) else v) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "NetworkConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown NetworkConfig field(s): {sorted(unknown)}")
-        return cls(**dict(d))
 
 
 def decoder_channels(p: int, n_up: int) -> list[int]:

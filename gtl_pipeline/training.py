@@ -32,9 +32,7 @@ from __future__ import annotations
 import copy
 import math
 import os
-import tempfile
 import time
-from contextlib import suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -42,7 +40,10 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from .network import NetworkConfig, TrajectoryNet
+from storage.atomic import atomic_path
+
+from .config import NetworkConfig, TrainConfig
+from .network import TrajectoryNet
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -60,85 +61,6 @@ __all__ = [
 CHECKPOINT_FORMAT = "gtl-trajectory-net"
 CHECKPOINT_VERSION = 1
 _RESERVED_META = ("format", "format_version", "m", "p", "L_T", "net_config")
-LR_SCHEDULES = ("none", "plateau")
-
-
-def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if value < low or (high is not None and value > high):
-        hi = "inf" if high is None else high
-        raise ValueError(f"{name} must be in [{low}, {hi}], got {value}")
-
-
-def _check_float(
-    name: str, value: Any, low: float, high: float = math.inf, *, low_open=False, high_open=False
-) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    ok = math.isfinite(v) and (v > low if low_open else v >= low) and (
-        v < high if high_open else v <= high
-    )
-    if not ok:
-        lb = "(" if low_open else "["
-        rb = ")" if high_open else "]"
-        raise ValueError(f"{name} must be finite and in {lb}{low}, {high}{rb}, got {value}")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Training hyper-parameters.
-
-    ``device``: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N'.
-    ``lr_schedule``: 'plateau' (ReduceLROnPlateau on the monitored loss, with ``lr_factor``,
-    ``lr_patience``, ``min_lr``) or 'none'.  ``min_delta``: an epoch counts as an improvement when
-    the monitored loss is below ``best - min_delta``.  ``num_threads``: torch CPU threads during
-    training (restored afterwards); 0 leaves the setting alone.
-    """
-
-    epochs: int = 500
-    batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    val_fraction: float = 0.1
-    patience: int = 50
-    min_delta: float = 0.0
-    seed: int = 0
-    gamma: float = 1.0
-    device: str = "auto"
-    lr_schedule: str = "plateau"
-    lr_factor: float = 0.5
-    lr_patience: int = 20
-    min_lr: float = 1e-5
-    num_threads: int = 1
-
-    def __post_init__(self) -> None:
-        _check_int("epochs", self.epochs, 0, 10_000_000)
-        _check_int("batch_size", self.batch_size, 1)
-        _check_float("lr", self.lr, 0.0, low_open=True)
-        _check_float("weight_decay", self.weight_decay, 0.0)
-        _check_float("val_fraction", self.val_fraction, 0.0, 1.0, high_open=True)
-        _check_int("patience", self.patience, 1)
-        _check_float("min_delta", self.min_delta, 0.0)
-        _check_int("seed", self.seed, 0)
-        _check_float("gamma", self.gamma, 0.0)
-        if not isinstance(self.device, str) or not (
-            self.device in ("auto", "cpu", "cuda")
-            or (self.device.startswith("cuda:") and self.device[5:].isdigit())
-        ):
-            raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(
-                f"lr_schedule must be one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}"
-            )
-        _check_float("lr_factor", self.lr_factor, 0.0, 1.0, low_open=True, high_open=True)
-        _check_int("lr_patience", self.lr_patience, 0)
-        _check_float("min_lr", self.min_lr, 0.0)
-        _check_int("num_threads", self.num_threads, 0, 1024)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass
@@ -426,18 +348,8 @@ def save_checkpoint(path: str | os.PathLike, net: TrajectoryNet, extra: Mapping[
         "extra": _to_plain(dict(extra), "extra"),
     }
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 

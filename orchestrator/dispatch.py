@@ -1,20 +1,20 @@
-"""Send shard jobs to an executor, record finished shards in the manifest as they land.
+"""Send shard jobs to an executor; hand each finished shard to the caller as it lands.
 
-Each finished shard is recorded immediately, so a crash later loses nothing already computed. A
-worker that dies (killed, out of memory) breaks a process pool: the shards it took down are resent
-once on a fresh executor; shards that still fail are reported by name, after all others landed.
+The caller (a stage) records each shard in the manifest from `on_done`, so a crash later loses
+nothing already computed. A worker that dies (killed, out of memory) is reported by the backend as a
+worker loss: the shards it took down are resent once on a fresh executor; shards that still fail are
+reported by name, after all others landed.
 """
 from __future__ import annotations
 
 from collections import Counter
-from concurrent.futures import Executor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from typing import Callable
 
 from tqdm import tqdm
 
-from storage import RunDir
+from orchestrator.executors import Backend
 from workers.solve_shard import solve_shard
 
 
@@ -30,20 +30,21 @@ class DispatchError(RuntimeError):
     """Some shards could not be solved; the others are recorded."""
 
 
-def dispatch_shards(make_executor: Callable[[], Executor], jobs: list[ShardJob], problem_config: dict,
-                    run_dir: RunDir, iteration: int, warm_from_targets: bool = True, retries: int = 1,
-                    show_progress: bool = True, desc: str = "solve") -> list[dict]:
+def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict,
+                    on_done: Callable[[ShardJob, dict], None], warm_from_targets: bool = True,
+                    retries: int = 1, show_progress: bool = True, desc: str = "solve") -> list[dict]:
+    """Solve `jobs` on `backend`; `on_done(job, report)` runs in this process for every finished shard."""
     counts: Counter = Counter()
     reports: list[dict] = []
     total = sum(j.rows for j in jobs)
-    bar = tqdm(total=total, desc=desc, unit="task", disable=not show_progress, dynamic_ncols=True)
+    bar = tqdm(total=total, desc=desc, unit="task", disable=not show_progress or not jobs, dynamic_ncols=True)
     pending = list(jobs)
     errors: dict[int, str] = {}
-    for attempt in range(retries + 1):
+    for _attempt in range(retries + 1):
         if not pending:
             break
-        broken: list[ShardJob] = []
-        executor = make_executor()
+        lost: list[ShardJob] = []
+        executor = backend.create()
         try:
             futures = {executor.submit(solve_shard, j.task_shard, j.output, problem_config, warm_from_targets): j
                        for j in pending}
@@ -51,25 +52,22 @@ def dispatch_shards(make_executor: Callable[[], Executor], jobs: list[ShardJob],
                 job = futures[fut]
                 try:
                     rep = fut.result().to_dict()
-                except BrokenProcessPool as exc:
-                    broken.append(job)
-                    errors[job.index] = f"worker died: {exc}"
-                    continue
                 except Exception as exc:  # noqa: BLE001 - one bad shard must not lose the others
-                    errors[job.index] = f"{type(exc).__name__}: {exc}"
+                    if backend.is_worker_loss(exc):
+                        lost.append(job)
+                        errors[job.index] = f"worker lost: {type(exc).__name__}: {exc}"
+                    else:
+                        errors[job.index] = f"{type(exc).__name__}: {exc}"
                     continue
                 errors.pop(job.index, None)
-                run_dir.record_shard(iteration, "trajectories", rep["output"], rep["rows"],
-                                     extra={"counts": rep["counts"], "cpu_s": rep["cpu_s"], "wall_s": rep["wall_s"]})
-                mcap = rep["output"].rsplit(".", 1)[0] + ".mcap"
-                run_dir.record_shard(iteration, "mcap", mcap, rep["rows"])
+                on_done(job, rep)
                 reports.append(rep)
                 counts.update(rep["counts"])
                 bar.update(rep["rows"])
                 bar.set_postfix({k: counts.get(k, 0) for k in ("solved", "acceptable", "failed")})
         finally:
-            executor.shutdown(wait=True, cancel_futures=True)
-        pending = broken
+            backend.shutdown(executor)
+        pending = lost
     bar.close()
     if errors:
         lines = "\n".join(f"  shard {i:05d}: {msg}" for i, msg in sorted(errors.items()))

@@ -12,44 +12,46 @@ what is missing.
 """
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 
 from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors
-from orchestrator.iteration import (load_trajectories, open_run, sample_tasks, set_torch_threads, solve_stage,
-                                    training_targets, write_tasks)
-from orchestrator.sampling import EVALUATION_ITERATION
-from storage import RunDir
+from orchestrator.methods import get_method
+from orchestrator.sampling import EVALUATION_ITERATION, sample_tasks
+from orchestrator.stages import Context, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage, write_tasks
+from orchestrator.validate import validate_predictions
 from storage.atomic import atomic_write_bytes, sha256_file
 
 EV = EVALUATION_ITERATION
 
 
-def _solved(rd, cfg, problem, name, ids, tau, Z_X=None, Z_T=None, rho=0.0, show_progress=True):
-    """Task shards + solutions under evaluation/<name>/ (idempotent)."""
-    base = rd.evaluation_dir() / name
-    shards = write_tasks(rd, cfg, problem, base / "tasks", EV, ids, tau, Z_X=Z_X, Z_T=Z_T, rho=rho)
-    solve_stage(rd, cfg, problem, EV, shards, show_progress, out_dir=base / "trajectories", desc=f"eval {name}")
-    batch = load_trajectories(rd, EV, base / "trajectories")
-    order = np.argsort(batch.task_id)
-    return batch.select(order)
+def _solved(ctx: Context, name: str, tasks: TaskSet, Z_X=None, Z_T=None, rho=0.0):
+    """Task shards + solutions under evaluation/<name>/ (idempotent), sorted by task id."""
+    folder = ctx.rd.evaluation_shards(name, "tasks", EV)
+    out = ctx.rd.evaluation_shards(name, "trajectories", EV)
+    shards = write_tasks(ctx, folder, tasks, EV, Z_X=Z_X, Z_T=Z_T, rho=rho)
+    solve_stage(ctx, EV, shards, out=out, desc=f"eval {name}")
+    batch = out.read_trajectories()
+    return batch.select(np.argsort(batch.task_id))
 
 
-def _control_model(rd, cfg, problem, k_max: int, show_progress=True):
+def _control_model(ctx: Context, k_max: int):
     """Regression on original optima of the (k_max+1) * N tasks that GTL-0 saw up to iteration k_max."""
     from gtl_pipeline.training import save_checkpoint, train
 
+    rd, cfg, problem = ctx.rd, ctx.cfg, ctx.problem
     path = rd.evaluation_dir() / f"control_regression_upto_{k_max:03d}.pt"
-    parts = [load_trajectories(rd, 0)]
+    parts = [rd.shards_of(0, "trajectories").read_trajectories()]
     for k in range(1, k_max + 1):
-        ids, tau = sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k)
-        parts.append(_solved(rd, cfg, problem, f"control_originals_iter_{k:03d}", ids, tau, show_progress=show_progress))
+        tasks = TaskSet(*sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k))
+        parts.append(_solved(ctx, f"control_originals_iter_{k:03d}", tasks))
     n_seen = sum(len(p) for p in parts)  # tasks seen, as GTL-0 counts them (failed solves included)
     if path.exists():
         return path, n_seen
-    tau, X, T, _ = training_targets(parts)
+    tau, X, T, _ = fit_targets(parts)
     set_torch_threads(cfg)
     res = train(tau, X, T, cfg.training, cfg.network)
     save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen,
@@ -60,21 +62,22 @@ def _control_model(rd, cfg, problem, k_max: int, show_progress=True):
 def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> dict:
     from gtl_pipeline.training import load_checkpoint
 
-    rd, cfg = open_run(run_dir)
-    problem = cfg.make_problem()
+    ctx = open_run(run_dir, show_progress=show_progress)
+    rd, cfg, problem, bundle = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle
+    method = get_method(cfg)
     ev = cfg.evaluation
     iterations = rd.completed_iterations()
     if not iterations:
         raise RuntimeError(f"{rd.root}: no completed iteration to evaluate")
-    ids, tau = sample_tasks(problem.task_space, ev.n_tasks, ev.seed, EV)
-    originals = _solved(rd, cfg, problem, "originals", ids, tau, show_progress=show_progress)
-    models = [(("regression" if k == 0 else f"gtl0_iter{k}"), rd.checkpoint_path(k), k) for k in iterations]
-    if control and iterations[-1] > 0:
-        path, n_seen = _control_model(rd, cfg, problem, iterations[-1], show_progress)
+    test = TaskSet(*sample_tasks(problem.task_space, ev.n_tasks, ev.seed, EV))
+    tau = test.tau
+    originals = _solved(ctx, "originals", test)
+    models = [(method.label(k), rd.checkpoint(k), k) for k in iterations]
+    if control and iterations[-1] > 0 and method.guided(iterations[-1]):
+        path, n_seen = _control_model(ctx, iterations[-1])
         models.append((f"regression_control_{n_seen}tasks", path, None))
-    ch = problem.error_channels
+    ch = bundle.error_indices(problem)
     ok_orig = originals.outcome != "failed"
-    from gtl_pipeline.validation import validate_batch
 
     rows, errors, feasibility = [], {}, {}
     for name, path, k in models:
@@ -82,15 +85,14 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
         # The folder is keyed by the checkpoint's checksum: a retrained network gets fresh guided
         # solves instead of silently reusing those of its predecessor.
         key = sha256_file(path)[:10]
-        guided = _solved(rd, cfg, problem, f"guided_{name}_{key}", ids, tau, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho,
-                         show_progress=show_progress)
+        guided = _solved(ctx, f"guided_{name}_{key}", test, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
         ok_g = guided.outcome != "failed"
         e_orig = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
         e_guided = np.where(ok_g, norm_inf_error(Z_X, guided.X, ch), np.nan)
         errors[name] = {"vs_original": e_orig, "vs_guided": e_guided}
         cost_ratio = guided.cost[ok_g & ok_orig] / originals.cost[ok_g & ok_orig]
-        # Is the prediction itself physically feasible? (independent re-check: Pinocchio / numpy)
-        feas = validate_batch(problem.name, problem.task_space.names, tau, Z_X, Z_T, problem_config=cfg.problem)
+        # Is the prediction itself physically feasible? (independent re-check, when the problem has one)
+        feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
         feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"]}
         for ref, e in (("original", e_orig), ("guided", e_guided)):
             s = summarize_errors(e[np.isfinite(e)], ev.thresholds)
@@ -107,22 +109,54 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
                 ci = paired_bootstrap_ci(a[both], b[both], statistic=stat, n_boot=ev.n_boot, seed=ev.seed)
                 comparisons.append({"a": last, "b": other, "errors": ref, "statistic": stat,
                                     **{k: float(v) for k, v in ci.items()}, "n": int(both.sum())})
-    result = {"run_dir": str(rd.root), "problem": problem.name, "n_test": int(ev.n_tasks),
-              "error_channels": [problem.state_names[i] for i in ch], "rho": cfg.gtl.rho,
-              "original_failed": int((~ok_orig).sum()), "rows": rows, "comparisons": comparisons,
-              "prediction_feasibility": feasibility}
+    result = {"run_dir": str(rd.root), "problem": problem.name, "method": method.name, "n_test": int(ev.n_tasks),
+              "error_channels": bundle.error_channel_names(problem), "error_unit": bundle.metric.unit,
+              "rho": cfg.gtl.rho, "original_failed": int((~ok_orig).sum()), "rows": rows,
+              "comparisons": comparisons, "prediction_feasibility": feasibility,
+              "models": {name: (None if k is None else int(k)) for name, _, k in models}}
     out = rd.evaluation_dir() / "results.json"
     atomic_write_bytes(out, json.dumps(result, indent=1, default=float).encode())
-    np.savez(rd.evaluation_dir() / "errors.npz",
-             **{f"{m}__{r}": v for m, d in errors.items() for r, v in d.items()})
+    buf = io.BytesIO()
+    np.savez(buf, **{f"{m}__{r}": v for m, d in errors.items() for r, v in d.items()})
+    atomic_write_bytes(rd.evaluation_dir() / "errors.npz", buf.getvalue())
     return result
+
+
+def evaluation_figure(run_dir, n_examples: int = 3):
+    """The run's evaluation figure (plotting.run_figures) from what `gtl evaluate` stored."""
+    from gtl_pipeline.plotting.run_figures import evaluation_figure as draw
+    from gtl_pipeline.training import load_checkpoint
+
+    ctx = open_run(run_dir, show_progress=False)
+    rd, problem, bundle = ctx.rd, ctx.problem, ctx.bundle
+    errors_path, results_path = rd.evaluation_dir() / "errors.npz", rd.evaluation_dir() / "results.json"
+    if not errors_path.exists() or not results_path.exists():
+        raise FileNotFoundError(f"{errors_path}: run `gtl evaluate --run-dir {run_dir}` first")
+    npz = np.load(errors_path)
+    models = list(dict.fromkeys(k.split("__")[0] for k in npz.files))
+    errors = {m: {"vs_original": npz[f"{m}__vs_original"], "vs_guided": npz[f"{m}__vs_guided"]} for m in models}
+    originals = rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
+    originals = originals.select(np.argsort(originals.task_id))
+    ch = bundle.error_indices(problem)[0]
+    picks = np.linspace(0, len(originals) - 1, n_examples).astype(int)
+    iters = json.loads(results_path.read_text()).get("models", {})
+    trained = [(m, k) for m, k in iters.items() if k is not None]
+    nets = dict([trained[0], trained[-1]]) if trained else {}
+    preds = {name: load_checkpoint(rd.checkpoint(k))[0].predict(originals.tau[picks]) for name, k in nets.items()}
+    examples = []
+    for j, i in enumerate(picks):
+        examples.append({"t": np.linspace(0, originals.T[i], problem.L_T), "x": originals.X[i, :, ch],
+                         "predictions": {name: (np.linspace(0, T[j], problem.L_T), X[j, :, ch])
+                                         for name, (X, T) in preds.items()}})
+    return draw(errors, examples, threshold=ctx.cfg.evaluation.thresholds[0], unit=bundle.metric.unit,
+                channel_name=problem.state_names[ch], title=f"{problem.name}: {Path(run_dir).name}")
 
 
 def format_evaluation(result: dict) -> str:
     thr = [k for k in result["rows"][0] if k.startswith("frac_above_")]
     cols = ["model", "vs", "n", "mean", "median", "mode", *thr, "prediction_feasible"]
     lines = [f"problem {result['problem']}, {result['n_test']} held-out tasks, norm-inf error on "
-             f"{', '.join(result['error_channels'])}, rho = {result['rho']}", format_table(result["rows"], cols), "",
+             f"{', '.join(result['error_channels'])} [{result.get('error_unit', '')}], rho = {result['rho']}", format_table(result["rows"], cols), "",
              "paired bootstrap (a - b, 95% CI):"]
     for c in result["comparisons"]:
         lines.append(f"  {c['statistic']:>6} {c['errors']:<12} {c['a']} - {c['b']}: {c['diff']:+.4g} "

@@ -26,3 +26,7 @@ class OverwriteError(ShardError, FileExistsError):
 
 class RunDirError(StorageError):
     """The run directory or its manifest is inconsistent with the request."""
+
+
+class CorruptShardError(ShardError):
+    """A finished file no longer matches the checksum the manifest recorded for it (never read it)."""

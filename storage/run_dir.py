@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .atomic import atomic_write_bytes, sha256_file
-from .errors import RunDirError
+from .errors import CorruptShardError, RunDirError
 
 MANIFEST = "manifest.json"
 CONFIG_YAML = "config.yaml"
@@ -71,10 +71,29 @@ class RunDir:
 
     def shard_path(self, k: int, kind: str, index: int, ext: str = "parquet") -> Path:
         """e.g. shard_path(0, 'trajectories', 3, 'mcap') -> iter_000/trajectories/shard_00003.mcap"""
+        return self.shards_of(k, kind).path(index).with_suffix(f".{ext}")
+
+    def shards_of(self, k: int, kind: str) -> "ShardFolder":
+        """The task, trajectory or target shards of iteration k (targets of k are the tasks of k+1)."""
         folder = {"tasks": self.tasks_dir, "trajectories": self.trajectories_dir, "targets": self.targets_dir}
         if kind not in folder:
             raise RunDirError(f"shard kind {kind!r}: expected one of {sorted(folder)}")
-        return folder[kind](k) / f"{self.shard_name(index)}.{ext}"
+        return ShardFolder(self, k, kind, folder[kind](k))
+
+    def evaluation_shards(self, name: str, kind: str, iteration: int) -> "ShardFolder":
+        """Shards of one evaluation set (e.g. 'originals'): evaluation/<name>/<kind>/."""
+        if kind not in ("tasks", "trajectories"):
+            raise RunDirError(f"evaluation shard kind {kind!r}: expected tasks or trajectories")
+        return ShardFolder(self, iteration, kind, self.evaluation_dir() / name / kind)
+
+    def checkpoint(self, k: int, verify: bool = True) -> Path:
+        """W^k's checkpoint, verified against the manifest (a run without an entry predates it)."""
+        path = self.checkpoint_path(k)
+        if not path.is_file():
+            raise RunDirError(f"{path}: no checkpoint of iteration {k} (train it first)")
+        if verify:
+            self.verify(path, required=False)
+        return path
 
     @property
     def manifest_path(self) -> Path:
@@ -190,6 +209,24 @@ class RunDir:
             os.replace(full, full.with_name(f"{full.name}.stale-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"))
         return True
 
+    def verify(self, path: str | os.PathLike, required: bool = True) -> dict[str, Any] | None:
+        """Check a finished file against its manifest entry before anyone reads it.
+
+        Raises CorruptShardError when size or sha256 differ (a flipped byte, a truncation), or when
+        `required` and the file was never recorded. Returns the entry."""
+        entry = self.shard_entry(path)
+        full = self.root / self._relative(path)
+        if entry is None:
+            if required:
+                raise CorruptShardError(full, "is not recorded in the manifest (unfinished, or written by hand)")
+            return None
+        if not full.is_file():
+            raise CorruptShardError(full, "is recorded in the manifest but missing")
+        if full.stat().st_size != entry["bytes"] or sha256_file(full) != entry["sha256"]:
+            raise CorruptShardError(full, f"checksum differs from the manifest's (recorded {entry['time']}); "
+                                          "the file is corrupt: the next `gtl iteration` moves it aside and recomputes it")
+        return entry
+
     def shards(self, iteration: int | None = None, kind: str | None = None) -> dict[str, dict[str, Any]]:
         """Manifest entries (relative path -> entry), optionally filtered."""
         return {rel: e for rel, e in self.load()["shards"].items()
@@ -223,3 +260,78 @@ class RunDir:
         while k in done:
             k += 1
         return k
+
+
+class ShardFolder:
+    """One folder of numbered shards, recorded in the manifest under (iteration, kind).
+
+    The only place that names shard files: `path(i)` is the Parquet file, `mcap_path(i)` its
+    Foxglove side file. `recorded()` lists what the manifest says is finished, so a half-written or
+    foreign file in the folder is never read; `verified()` checks each file's checksum first.
+    """
+
+    def __init__(self, run_dir: RunDir, iteration: int, kind: str, folder: Path):
+        self.run_dir, self.iteration, self.kind, self.folder = run_dir, int(iteration), kind, Path(folder)
+
+    def __repr__(self) -> str:
+        return f"ShardFolder({self.folder}, iteration={self.iteration}, kind={self.kind!r})"
+
+    def path(self, index: int) -> Path:
+        return self.folder / f"{RunDir.shard_name(index)}.parquet"
+
+    @staticmethod
+    def mcap_path_of(parquet: str | os.PathLike) -> Path:
+        return Path(parquet).with_suffix(".mcap")
+
+    def mcap_path(self, index: int) -> Path:
+        return self.mcap_path_of(self.path(index))
+
+    def is_complete(self, index: int) -> bool:
+        return self.run_dir.shard_is_complete(self.iteration, self.kind, self.path(index))
+
+    def mcap_is_complete(self, index: int) -> bool:
+        return self.run_dir.shard_is_complete(self.iteration, "mcap", self.mcap_path(index))
+
+    def prepare(self, index: int) -> bool:
+        """True if shard `index` must be (re)computed; a stale file is moved aside first."""
+        return self.run_dir.prepare_shard(self.iteration, self.kind, self.path(index))
+
+    def prepare_mcap(self, index: int) -> bool:
+        return self.run_dir.prepare_shard(self.iteration, "mcap", self.mcap_path(index))
+
+    def record(self, path: str | os.PathLike, rows: int, extra: dict[str, Any] | None = None) -> None:
+        self.run_dir.record_shard(self.iteration, self.kind, path, rows, extra=extra)
+
+    def record_mcap(self, parquet: str | os.PathLike, rows: int) -> None:
+        self.run_dir.record_shard(self.iteration, "mcap", self.mcap_path_of(parquet), rows)
+
+    def recorded(self) -> list[Path]:
+        """Finished shards of this folder according to the manifest, in index order."""
+        prefix = self.run_dir._relative(self.folder) + "/"
+        rels = [rel for rel, e in self.run_dir.load()["shards"].items()
+                if rel.startswith(prefix) and "/" not in rel[len(prefix):] and e["kind"] == self.kind
+                and e["iteration"] == self.iteration]
+        return sorted(self.run_dir.root / rel for rel in rels)
+
+    def verified(self) -> list[Path]:
+        """`recorded()`, each checked against its checksum (CorruptShardError names the first bad file)."""
+        paths = self.recorded()
+        for p in paths:
+            self.run_dir.verify(p)
+        return paths
+
+    def read_trajectories(self):
+        """Every finished trajectory shard of the folder, verified, as one TrajectoryBatch."""
+        from .batches import TrajectoryBatch
+        from .parquet_shards import read_trajectory_shard
+
+        paths = self.verified()
+        if not paths:
+            raise RunDirError(f"{self.folder}: no finished trajectory shards")
+        return TrajectoryBatch.concat([read_trajectory_shard(p)[1] for p in paths])
+
+    def read_tasks(self):
+        """Every finished task (or target) shard of the folder, verified: [(meta, TaskBatch)]."""
+        from .parquet_shards import read_task_shard
+
+        return [read_task_shard(p) for p in self.verified()]

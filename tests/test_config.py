@@ -6,6 +6,7 @@ import pytest
 import yaml
 
 from gtl_pipeline.config import ConfigError, load_config, parse_config
+from orchestrator.stages import check_run_config
 from tests.conftest import ROOT, TINY_SWINGUP
 
 
@@ -28,13 +29,17 @@ def _with(**changes):
     ({"problem.intervals": 1}, "problem.intervals"),
     ({"network.n_up": 0}, "network"),
     ({"training.lr": -1.0}, "training"),
-    ({"execution.executor": "slurm"}, "execution.executor"),
+    ({"execution.executor": "nonexistent"}, "execution.executor"),
+    ({"execution.options": {"scheduler": "tcp://x:1"}}, "execution.options.scheduler"),  # not a local option
     ({"gtl.rho": -1.0}, "gtl.rho"),
-    ({"gtl.method": "gtl"}, "gtl.method"),  # not implemented yet: refused before anything is written
+    ({"gtl.method": "nonexistent"}, "gtl.method"),
+    ({"gtl.alpha": 0.5}, "gtl.alpha"),  # GTL-0 has alpha = 0
 ])
 def test_bad_values_name_the_field(change, field):
+    """Parsing checks shapes and ranges; registry names (method, executor) are checked by the
+    orchestrator, also before anything is written."""
     with pytest.raises(ConfigError) as exc:
-        parse_config(_with(**change))
+        check_run_config(parse_config(_with(**change)))
     assert str(exc.value).startswith(field), str(exc.value)
 
 

@@ -13,10 +13,12 @@ import duckdb
 import numpy as np
 import pytest
 
+from gtl_pipeline.config import ExecutionConfig
 from orchestrator.dispatch import dispatch_shards
-from orchestrator.executors import make_executor
-from orchestrator.iteration import open_run, run_iteration, solve_stage, train_stage, write_tasks
+from orchestrator.executors import make_backend
+from orchestrator.iteration import run_iteration
 from orchestrator.sampling import sample_tasks
+from orchestrator.stages import TaskSet, open_run, solve_stage, train_stage, write_tasks
 from storage import RunDir, read_mcap_joint_states, read_task_shard, read_trajectory_shard, summarize
 from workers.solve_shard import solve_shard
 
@@ -35,7 +37,7 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     run_dir = tmp_path / "run"
     s0 = run_iteration(run_dir, cfg_path, show_progress=False)
     s1 = run_iteration(run_dir, show_progress=False)
-    assert (s0["iteration"], s0["method"], s1["iteration"], s1["method"]) == (0, "regression", 1, "gtl0")
+    assert (s0["iteration"], s0["label"], s1["iteration"], s1["label"]) == (0, "regression", 1, "gtl0_iter1")
     rd = RunDir(run_dir)
     assert rd.completed_iterations() == [0, 1]
     n = cfg["gtl"]["n_tasks"]
@@ -104,25 +106,27 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     assert list(rd.iteration_dir(1).glob("targets.stale-*")) and (rd.targets_dir(1) / "shard_00000.parquet").exists()
 
     # train_window = 0: W^1 refitted on every iteration's solutions
-    _, run_cfg = open_run(run_dir)
-    wide = dataclasses.replace(run_cfg, gtl=dataclasses.replace(run_cfg.gtl, train_window=0))
-    summary = train_stage(rd, wide, run_cfg.make_problem(), 1, show_progress=False)
+    from orchestrator.methods import get_method
+
+    ctx = open_run(run_dir, show_progress=False)
+    wide = dataclasses.replace(ctx.cfg, gtl=dataclasses.replace(ctx.cfg.gtl, train_window=0))
+    summary = train_stage(ctx, 1, get_method(wide).training_iterations(1))
     assert summary["trained_on_iterations"] == [0, 1] and summary["n_train"] + summary["n_val"] == 2 * n
 
 
 def test_rerun_does_not_recompute_and_corrupt_shard_is_recomputed(tmp_path, tiny_config):
     cfg_path, _ = tiny_config()
-    rd, cfg = open_run(tmp_path / "run", cfg_path)
-    problem = cfg.make_problem()
-    ids, tau = sample_tasks(problem.task_space, 12, 0, 0)
-    shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
-    assert len(solve_stage(rd, cfg, problem, 0, shards, show_progress=False)) == 2
+    ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)
+    rd = ctx.rd
+    tasks = TaskSet(*sample_tasks(ctx.problem.task_space, 12, 0, 0))
+    shards = write_tasks(ctx, rd.shards_of(0, "tasks"), tasks, 0)
+    assert len(solve_stage(ctx, 0, shards)) == 2
     out = rd.trajectories_dir(0) / "shard_00001.parquet"
     before = out.stat().st_mtime_ns
-    assert solve_stage(rd, cfg, problem, 0, shards, show_progress=False) == []  # nothing to do
+    assert solve_stage(ctx, 0, shards) == []  # nothing to do
     assert out.stat().st_mtime_ns == before
     out.write_bytes(out.read_bytes()[:100])  # corrupt it
-    reports = solve_stage(rd, cfg, problem, 0, shards, show_progress=False)
+    reports = solve_stage(ctx, 0, shards)
     assert [r["output"] for r in reports] == [str(out)]
     assert read_trajectory_shard(out)[1].task_id.size == 6
     assert list(out.parent.glob("shard_00001.parquet.stale-*"))  # the bad file was kept aside, not lost
@@ -131,18 +135,22 @@ def test_rerun_does_not_recompute_and_corrupt_shard_is_recomputed(tmp_path, tiny
 def test_killed_worker_is_retried_and_nothing_is_lost(tmp_path, tiny_config):
     n, size = 48, 4
     cfg_path, _ = tiny_config(gtl={"n_tasks": n, "shard_size": size}, problem={"intervals": 50})
-    rd, cfg = open_run(tmp_path / "run", cfg_path)
-    problem = cfg.make_problem()
-    ids, tau = sample_tasks(problem.task_space, n, 0, 0)
-    shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
+    ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)
+    rd, cfg = ctx.rd, ctx.cfg
+    shards = write_tasks(ctx, rd.shards_of(0, "tasks"), TaskSet(*sample_tasks(ctx.problem.task_space, n, 0, 0)), 0)
     from orchestrator.dispatch import ShardJob
 
-    jobs = [ShardJob(i, str(s), str(rd.trajectories_dir(0) / s.name), size) for i, s in enumerate(shards)]
+    out = rd.shards_of(0, "trajectories")
+    jobs = [ShardJob(i, str(s), str(out.path(i)), size) for i, s in enumerate(shards)]
     pools, killed = [], []
+    backend = make_backend(ExecutionConfig(executor="local", workers=2))
+    create = backend.create
 
     def factory():
-        pools.append(make_executor("process", 2))
+        pools.append(create())
         return pools[-1]
+
+    backend.create = factory
 
     def killer():
         # as soon as the first shard has landed the workers are warm and the rest are in flight
@@ -154,7 +162,8 @@ def test_killed_worker_is_retried_and_nothing_is_lost(tmp_path, tiny_config):
         killed.append(pid)
 
     threading.Thread(target=killer, daemon=True).start()
-    reports = dispatch_shards(factory, jobs, cfg.problem, rd, 0, show_progress=False)
+    reports = dispatch_shards(backend, jobs, cfg.problem, lambda job, rep: out.record(rep["output"], rep["rows"]),
+                              show_progress=False)
     assert killed and len(pools) == 2  # the broken pool was replaced once
     assert len(reports) == len(jobs)
     assert len(rd.shards(0, "trajectories")) == len(jobs)

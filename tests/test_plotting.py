@@ -12,8 +12,10 @@ import pytest  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from gtl_pipeline.plotting import (plot_error_histogram, plot_joint_angles, plot_prediction_vs_reference,  # noqa: E402
-                                   plot_sagittal_stick_figure, plot_states, plot_swingup, step_figure)
+from gtl_pipeline.plotting import plot_error_histogram, plot_prediction_vs_reference, plot_states  # noqa: E402
+from gtl_pipeline.problems.swingup.figures import plot_swingup  # noqa: E402
+from gtl_pipeline.problems.talos_walk.figures import (plot_joint_angles, plot_sagittal_stick_figure,  # noqa: E402
+                                                      step_figure)
 
 
 def _saved(fig, path):
@@ -91,16 +93,16 @@ def test_swingup(tmp_path, traj):
 
 @pytest.fixture(scope="module")
 def step():
-    from gtl_pipeline.validation import ModelCache
-    from gtl_pipeline.validation.synthetic import walking_reference
+    from gtl_pipeline.robots.legs_model import ModelCache
+    from gtl_pipeline.problems.talos_walk.synthetic import walking_reference
 
     cache = ModelCache()
-    return cache, walking_reference(cache.get({}), L_T=21, T=0.8)
+    return cache, walking_reference(cache.get(), L_T=21, T=0.8)
 
 
 def test_walking_figures(tmp_path, step):
     cache, ref = step
-    wm = cache.get({})
+    wm = cache.get()
     fig = Figure()
     ax1, ax2 = fig.subplots(1, 2)
     lines = plot_joint_angles(ax1, ref.t, ref.X)

@@ -1,4 +1,4 @@
-"""Problem dispatch, tolerance overrides and whole-shard validation through the storage package."""
+"""Validators found through bundles, tolerance overrides and whole-shard validation (orchestrator.validate)."""
 from __future__ import annotations
 
 import json
@@ -7,15 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from gtl_pipeline.validation import (ModelCache, SwingupTolerances, WalkingTolerances, tolerances_for,
-                                     validate_arrays, validate_batch, validate_shard)
-from gtl_pipeline.validation.api import find_run_config
-from gtl_pipeline.validation.swingup import simulate_cartpole
-from gtl_pipeline.validation.synthetic import walking_reference
+from gtl_pipeline.problems.registry import get_bundle
+from gtl_pipeline.problems.swingup.validator import SwingupTolerances, simulate_cartpole
+from gtl_pipeline.problems.talos_walk.synthetic import walking_reference
+from gtl_pipeline.problems.talos_walk.validator import WalkingTolerances
+from gtl_pipeline.validation import validate_arrays, validate_batch
+from orchestrator.validate import find_run_config, validate_shard
 from storage import ShardMeta, TrajectoryBatch, write_trajectory_shard
 
-SW_NAMES = ["pole_mass", "pole_length", "T_min", "T_max", "initial_angle"]
-WALK_NAMES = ["step_length", "step_width", "clearance", "T_min", "T_max", "thigh_scale", "shank_scale", "payload_mass"]
+SW_NAMES = get_bundle("swingup").make_problem().task_space.names
+WALK_NAMES = get_bundle("talos_walk").make_problem().task_space.names
+SW = get_bundle("swingup").get_validator()
+WALK = get_bundle("talos_walk").get_validator()
 
 
 def _row(i, tau, X, U, T, outcome="solved", extras=None):
@@ -39,8 +42,10 @@ def swingup_shard(tmp_path_factory):
                      state_names=["cart_x", "pole_theta", "cart_x_vel", "pole_theta_vel"],
                      control_names=["cart_force"], L_T=100, iteration=0)
     rows = [_row(0, tau, X, U, 2.0), _row(1, tau, X, U + 2.0, 2.0), _row(2, tau, X, U, 2.0, outcome="failed")]
+    from storage import RunDir
+
     run = tmp_path_factory.mktemp("run")
-    (run / "config.yaml").write_text("problem:\n  name: swingup\n  force_max: 20.0\n  cart_mass: 1.0\n")
+    RunDir(run).create({"problem": {"name": "swingup", "force_max": 20.0, "cart_mass": 1.0}}, "")
     path = run / "iter_000" / "trajectories" / "shard_00000.parquet"
     path.parent.mkdir(parents=True)
     write_trajectory_shard(path, meta, TrajectoryBatch.from_rows(meta, rows))
@@ -73,8 +78,8 @@ def test_run_config_is_found_and_used(swingup_shard, tmp_path):
 
 @pytest.fixture(scope="module")
 def walk():
-    cache = ModelCache()
-    return cache, walking_reference(cache.get({}), L_T=21, T=0.8)
+    cache = WALK.model_cache
+    return cache, walking_reference(cache.get(), L_T=21, T=0.8)
 
 
 def test_validate_shard_walking(walk, tmp_path):
@@ -91,33 +96,31 @@ def test_validate_shard_walking(walk, tmp_path):
     rows = [_row(0, tau, ref.X, ref.U, ref.T, extras=ref.extras), _row(1, tau, ref.X, U_bad, ref.T, extras=ref.extras)]
     path = tmp_path / "shard.parquet"
     write_trajectory_shard(path, meta, TrajectoryBatch.from_rows(meta, rows))
-    out = validate_shard(path, tolerances={"periodicity": None}, model_cache=cache)
+    out = validate_shard(path, tolerances={"periodicity": None})
     json.dumps(out)
     assert out["pass_fraction"] == 0.5
     assert out["trajectories"][1]["failed"] == ["inverse_dynamics_joints"]
     assert out["worst"]["inverse_dynamics_joints"] == pytest.approx(10.0, abs=0.5)
 
 
-def test_validate_arrays_dispatch(walk):
+def test_validate_arrays_with_each_validator(walk):
     cache, ref = walk
     tau = [ref.tau[n] for n in WALK_NAMES]
-    rep = validate_arrays("talos_walk", WALK_NAMES, tau, ref.X, ref.T, tolerances={"periodicity": None}, model_cache=cache)
+    rep = validate_arrays(WALK, WALK_NAMES, tau, ref.X, ref.T, tolerances={"periodicity": None})
     assert rep.passed, rep.summary()
     X, U = _swingup_upright()
-    rep = validate_arrays("swingup", SW_NAMES, [0.5, 0.6, 1.0, 3.0, 0.3], X, 2.0, U)
+    rep = validate_arrays(SW, SW_NAMES, [0.5, 0.6, 1.0, 3.0, 0.3], X, 2.0, U)
     assert rep.failed_checks == ["final_state"]
-    with pytest.raises(ValueError, match="no validator"):
-        validate_arrays("pendulum", SW_NAMES, [0.5, 0.6, 1.0, 3.0, 0.3], X, 2.0)
     with pytest.raises(ValueError, match="parameter names"):
-        validate_arrays("swingup", SW_NAMES[:3], [0.5, 0.6, 1.0, 3.0, 0.3], X, 2.0)
+        validate_arrays(SW, SW_NAMES[:3], [0.5, 0.6, 1.0, 3.0, 0.3], X, 2.0)
 
 
-def test_tolerances_for():
-    assert tolerances_for("swingup") == SwingupTolerances()
-    t = tolerances_for("talos_walk", {"cop": 0.01}, problem_config={"friction_mu": 0.5})
+def test_tolerances_from_defaults_config_and_overrides():
+    assert SW.tolerances() == SwingupTolerances()
+    t = WALK.tolerances({"friction_mu": 0.5}, {"cop": 0.01})
     assert isinstance(t, WalkingTolerances) and t.cop == 0.01 and t.friction_mu == 0.5
     with pytest.raises(ValueError, match="unknown walking tolerance 'cpo'"):
-        tolerances_for("talos_walk", {"cpo": 0.01})
+        WALK.tolerances(None, {"cpo": 0.01})
 
 
 def test_validate_batch_of_predictions(walk):
@@ -125,8 +128,7 @@ def test_validate_batch_of_predictions(walk):
     tau = np.array([[ref.tau[n] for n in WALK_NAMES]] * 2)
     X = np.stack([ref.X, ref.X])
     X[1, :, 4] -= 0.3  # leaning far forward: CoP outside the sole
-    out = validate_batch("talos_walk", WALK_NAMES, tau, X, [ref.T, ref.T], tolerances={"periodicity": None},
-                         model_cache=cache)
+    out = validate_batch(WALK, WALK_NAMES, tau, X, [ref.T, ref.T], tolerances={"periodicity": None})
     json.dumps(out)
     assert out["n"] == 2 and out["pass_fraction"] == 0.5
     assert "cop" in out["reports"][1]["failed"] and out["failed_checks"]["cop"] == 1

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from gtl_pipeline.validation import SwingupTolerances, validate_swingup_trajectory
-from gtl_pipeline.validation.swingup import cartpole_accelerations, simulate_cartpole
+from gtl_pipeline.problems.swingup.validator import SwingupTolerances, validate_swingup_trajectory
+from gtl_pipeline.problems.swingup.validator import cartpole_accelerations, simulate_cartpole
 
 TAU = {"pole_mass": 0.5, "pole_length": 0.6, "T_min": 1.0, "T_max": 3.0, "initial_angle": 0.3}
 

@@ -8,9 +8,10 @@ import pinocchio as pin
 import pytest
 
 from gtl_pipeline.robots import load_talos_legs, mirror_joints
-from gtl_pipeline.validation import ModelCache, WalkingTolerances, stance_dynamics, validate_walking_trajectory
-from gtl_pipeline.validation.synthetic import walking_reference
-from gtl_pipeline.validation.walking import plastic_impact
+from gtl_pipeline.problems.talos_walk.validator import WalkingTolerances, morphology, stance_dynamics, validate_walking_trajectory
+from gtl_pipeline.robots.legs_model import ModelCache
+from gtl_pipeline.problems.talos_walk.synthetic import walking_reference
+from gtl_pipeline.problems.talos_walk.validator import plastic_impact
 
 # The synthetic step is not periodic (its COM stays over the stance foot): periodicity is tested apart.
 TOL = WalkingTolerances(periodicity=None)
@@ -23,7 +24,7 @@ def cache():
 
 @pytest.fixture(scope="module")
 def ref(cache):
-    return walking_reference(cache.get({}), L_T=41, T=0.8, step_length=0.1, step_width=0.17, clearance=0.05)
+    return walking_reference(cache.get(), L_T=41, T=0.8, step_length=0.1, step_width=0.17, clearance=0.05)
 
 
 def test_consistent_stored_step_passes(cache, ref):
@@ -52,7 +53,7 @@ def test_prediction_only_passes_and_skips_stored_checks(cache, ref):
 def test_implied_wrench_matches_pinocchio_contact_dynamics(cache, ref):
     """Independent check of the 18x18 split: forward dynamics with the implied torques and a rigid
     6D contact must reproduce the accelerations and the wrench."""
-    wm = cache.get({})
+    wm = cache.get()
     sd = stance_dynamics(wm, ref.X, ref.T)
     for k in (0, 13, 40):
         tau_full = np.zeros(wm.model.nv)
@@ -114,7 +115,7 @@ def test_cop_outside_the_sole_fails(cache, ref):
 
 def test_pulling_on_the_ground_fails(cache, ref):
     X = ref.X.copy()
-    wm = cache.get({})
+    wm = cache.get()
     # a fast vertical bounce of the whole body: the knee accelerates the pelvis downwards at > g
     t = np.linspace(0, ref.T, len(X))
     w = 2 * np.pi * 6
@@ -175,9 +176,9 @@ def test_model_cache_per_morphology():
         return load_talos_legs(**kw)
 
     c = ModelCache(loader)
-    a = c.get({"thigh_scale": 1.0, "step_length": 0.1})
-    assert c.get({"thigh_scale": 1.0, "step_length": 0.2}) is a
-    b = c.get({"thigh_scale": 1.1, "payload_mass": 5.0})
+    a = c.get(**morphology({"thigh_scale": 1.0, "step_length": 0.1}))
+    assert c.get(**morphology({"thigh_scale": 1.0, "step_length": 0.2})) is a
+    b = c.get(**morphology({"thigh_scale": 1.1, "payload_mass": 5.0}))
     assert b is not a and len(c) == 2 and len(calls) == 2
     assert calls[1] == {"thigh_scale": 1.1, "shank_scale": 1.0, "payload_kg": 5.0}
     assert b.mass == pytest.approx(a.mass + 5.0)
@@ -194,7 +195,7 @@ def test_scaled_morphology_changes_the_verdict(cache, ref):
 def test_plastic_impact(cache, ref):
     """The post-impact velocity stops the right sole, the impulse acts through it only and the impact
     dissipates energy (the M-metric projection of v- onto J_R v = 0)."""
-    wm = cache.get({})
+    wm = cache.get()
     sd = stance_dynamics(wm, ref.X, ref.T)
     # a landing with some downward velocity: add a vertical base velocity to the last state
     q, vm = sd.q[-1], sd.v[-1].copy()
@@ -210,7 +211,7 @@ def test_plastic_impact(cache, ref):
 
 
 def test_impact_periodicity_check(cache, ref):
-    wm = cache.get({})
+    wm = cache.get()
     sd = stance_dynamics(wm, ref.X, ref.T)
     vp, _ = plastic_impact(wm, sd.q[-1], sd.v[-1])
     tol = dataclasses.replace(TOL, periodicity=1e-3)

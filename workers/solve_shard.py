@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gtl_pipeline.problems.base import Problem, ProblemSolver, SolveResult
+from gtl_pipeline.problems.base import Problem, SolveResult
 from gtl_pipeline.problems.registry import make_problem
-from storage import (ShardError, ShardMeta, TrajectoryBatch, read_task_shard, read_trajectory_shard,
+from gtl_pipeline.problems.solver import ProblemSolver
+from storage import (ShardError, ShardFolder, ShardMeta, TrajectoryBatch, read_task_shard, read_trajectory_shard,
                      write_mcap_shard, write_trajectory_shard)
 
 _SOLVERS: dict[str, tuple[Problem, ProblemSolver]] = {}
@@ -37,15 +38,6 @@ def solver_for(problem_config: dict) -> tuple[Problem, ProblemSolver, float]:
     problem = make_problem(problem_config)
     _SOLVERS[key] = (problem, problem.build())
     return (*_SOLVERS[key], _SOLVERS[key][1].build_time_s)
-
-
-def shard_meta(problem: Problem, iteration: int, rho: float = 0.0, gamma: float = 1.0) -> ShardMeta:
-    return ShardMeta(
-        problem=problem.name, param_names=problem.task_space.names, param_units=problem.task_space.units,
-        state_names=problem.state_names, control_names=problem.control_names, L_T=problem.L_T,
-        iteration=iteration, extra_names=dict(problem.extra_names), rho=rho, gamma=gamma,
-        position_names=problem.position_names,
-    )
 
 
 @dataclass
@@ -121,8 +113,8 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     existing = _existing_output(out, tasks.task_id)
     if existing is not None:
         meta, batch = existing
-        if write_mcap and not out.with_suffix(".mcap").exists():
-            write_mcap_shard(out.with_suffix(".mcap"), meta, batch)
+        if write_mcap and not ShardFolder.mcap_path_of(out).exists():
+            write_mcap_shard(ShardFolder.mcap_path_of(out), meta, batch)
         return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome), 0.0,
                            time.perf_counter() - t_wall, 0.0, reused=True)
     problem, solver, build_s = solver_for(problem_config)
@@ -137,11 +129,11 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
         rows.append(result_row(task_id, tasks.tau[i], res, Z_X, Z_T, lam_X, lam_T))
         if progress is not None:
             progress(res.outcome)
-    meta = shard_meta(problem, tmeta.iteration, tmeta.rho, tmeta.gamma)
+    meta = ShardMeta(**problem.describe(), iteration=tmeta.iteration, rho=tmeta.rho, gamma=tmeta.gamma)
     batch = TrajectoryBatch.from_rows(meta, rows)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_trajectory_shard(out, meta, batch)
     if write_mcap:
-        write_mcap_shard(out.with_suffix(".mcap"), meta, batch)
+        write_mcap_shard(ShardFolder.mcap_path_of(out), meta, batch)
     return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome),
                        time.process_time() - t_cpu, time.perf_counter() - t_wall, build_s)

@@ -87,3 +87,17 @@ def plot_error_histogram(ax: Axes, errors_by_method: Mapping[str, np.ndarray], t
         line = ax.axvline(threshold, color="k", ls=":", lw=1.2)
     ax.legend(loc="best", fontsize="small")
     return {"hist": hists, "threshold": line}
+
+
+def trajectory_figure(X, T, tau: Mapping[str, float], state_names: Sequence[str] | None = None,
+                      title: str = ""):
+    """A new Figure of every state against time (for problems whose bundle has no figure of its own)."""
+    from matplotlib.figure import Figure
+
+    X = np.asarray(X, float)
+    names = list(state_names) if state_names is not None else [f"x{c}" for c in range(X.shape[1])]
+    fig = Figure(figsize=(7, 3.5), layout="constrained")
+    plot_states(fig.subplots(), np.linspace(0.0, float(T), X.shape[0]), X, range(X.shape[1]), names)
+    fig.axes[0].legend(fontsize="small")
+    fig.suptitle(f"{title} " + ", ".join(f"{k}={v:.3g}" for k, v in tau.items()), fontsize="small")
+    return fig

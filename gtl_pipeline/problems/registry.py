@@ -1,25 +1,82 @@
-"""Problem name -> class. A new problem registers here and gets the whole pipeline for free."""
+"""Problem name -> bundle. A new problem is one module with a `ProblemBundle` and one registration.
+
+Built-in problems are listed below. Other problems register from their own module with
+`register(bundle)`; so that worker processes (a spawned pool, Dask workers, Slurm jobs) find them too,
+the registering module is added to the `GTL_PROBLEM_PLUGINS` environment variable (comma-separated
+modules, imported on a lookup miss), which child processes inherit. Installed packages can also
+declare bundles under the entry-point group `gtl_pipeline.problems`.
+"""
 from __future__ import annotations
 
 import importlib
+import os
+from importlib.metadata import entry_points
 
-from gtl_pipeline.config import ConfigError
+from gtl_pipeline.checks import ConfigError, check_mapping
 
-PROBLEMS = {
-    "swingup": "gtl_pipeline.problems.swingup:SwingUpProblem",
-    "talos_walk": "gtl_pipeline.problems.talos_walk:TalosWalkProblem",
+from .bundle import ProblemBundle, resolve
+
+BUILTIN = {
+    "swingup": "gtl_pipeline.problems.swingup:BUNDLE",
+    "talos_walk": "gtl_pipeline.problems.talos_walk:BUNDLE",
 }
+DEFAULT_PROBLEM = "swingup"  # what `configs/<name>.yaml` a bare `gtl` command uses
+PLUGIN_ENV = "GTL_PROBLEM_PLUGINS"
+ENTRY_POINT_GROUP = "gtl_pipeline.problems"
+
+_REGISTRY: dict[str, ProblemBundle] = {}
+
+
+def register(bundle: ProblemBundle, module: str | None = None) -> ProblemBundle:
+    """Register a bundle (idempotent). `module` (default: the module of the bundle's problem class,
+    when it is given as a "module:Class" string) is exported to child processes via GTL_PROBLEM_PLUGINS."""
+    old = _REGISTRY.get(bundle.name)
+    if old is not None and old != bundle:
+        raise ValueError(f"problem {bundle.name!r} is already registered with another bundle")
+    _REGISTRY[bundle.name] = bundle
+    module = module or (bundle.problem.partition(":")[0] if isinstance(bundle.problem, str) else None)
+    if module and bundle.name not in BUILTIN:
+        mods = [m for m in os.environ.get(PLUGIN_ENV, "").split(",") if m]
+        if module not in mods:
+            os.environ[PLUGIN_ENV] = ",".join([*mods, module])
+    return bundle
+
+
+def _load_plugins() -> None:
+    for module in [m.strip() for m in os.environ.get(PLUGIN_ENV, "").split(",") if m.strip()]:
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ConfigError(f"problem.name: {PLUGIN_ENV} names {module!r}, which cannot be imported ({exc})") from None
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name not in _REGISTRY:
+            register(resolve(ep.value))
+
+
+def names() -> list[str]:
+    """Every problem that can be named in a config."""
+    _load_plugins()
+    return sorted(set(BUILTIN) | set(_REGISTRY))
+
+
+def get_bundle(name: str) -> ProblemBundle:
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    if name in BUILTIN:
+        return register(resolve(BUILTIN[name]))
+    _load_plugins()
+    if name not in _REGISTRY:
+        raise ConfigError(f"problem.name: unknown problem {name!r} (known: {', '.join(names())})")
+    return _REGISTRY[name]
 
 
 def problem_class(name: str):
-    if name not in PROBLEMS:
-        raise ConfigError(f"problem.name: unknown problem {name!r} (known: {', '.join(PROBLEMS)})")
-    module, _, cls = PROBLEMS[name].partition(":")
-    return getattr(importlib.import_module(module), cls)
+    return get_bundle(name).problem_class()
 
 
 def make_problem(section: dict):
     """Build a problem from the `problem:` section of a config (validated by the problem itself)."""
-    if not isinstance(section, dict) or "name" not in section:
-        raise ConfigError("problem.name: required")
-    return problem_class(section["name"])(section)
+    section = check_mapping("problem", section, allow_none=False)
+    if not isinstance(section.get("name"), str):
+        raise ConfigError(f"problem.name: required, a problem name (known: {', '.join(names())})")
+    return get_bundle(section["name"]).make_problem(section)

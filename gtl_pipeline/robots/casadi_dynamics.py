@@ -25,19 +25,19 @@ from . import talos
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
 
-def _cross(a, b):
+def cross(a, b):
     return ca.vertcat(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _mv(R, x):
+def mv(R, x):
     return ca.vertcat(*[R[i, 0] * x[0] + R[i, 1] * x[1] + R[i, 2] * x[2] for i in range(3)])
 
 
-def _mtv(R, x):
+def mtv(R, x):
     return ca.vertcat(*[R[0, i] * x[0] + R[1, i] * x[1] + R[2, i] * x[2] for i in range(3)])
 
 
-def _mm(A, B):
+def mm(A, B):
     return ca.mtimes(A, B)
 
 
@@ -75,48 +75,48 @@ def rot_to_quat(R):
 # SE3 = (R, p); Motion = (v, w); Force = (f, n)
 def se3_act_motion(M, m):
     R, p = M
-    w = _mv(R, m[1])
-    return (_mv(R, m[0]) + _cross(p, w), w)
+    w = mv(R, m[1])
+    return (mv(R, m[0]) + cross(p, w), w)
 
 
 def se3_actinv_motion(M, m):
     R, p = M
-    return (_mtv(R, m[0] - _cross(p, m[1])), _mtv(R, m[1]))
+    return (mtv(R, m[0] - cross(p, m[1])), mtv(R, m[1]))
 
 
 def se3_act_force(M, f):
     R, p = M
-    ff = _mv(R, f[0])
-    return (ff, _mv(R, f[1]) + _cross(p, ff))
+    ff = mv(R, f[0])
+    return (ff, mv(R, f[1]) + cross(p, ff))
 
 
 def se3_actinv_force(M, f):
     R, p = M
-    return (_mtv(R, f[0]), _mtv(R, f[1] - _cross(p, f[0])))
+    return (mtv(R, f[0]), mtv(R, f[1] - cross(p, f[0])))
 
 
 def se3_mul(A, B):
-    return (_mm(A[0], B[0]), A[1] + _mv(A[0], B[1]))
+    return (mm(A[0], B[0]), A[1] + mv(A[0], B[1]))
 
 
 def se3_inv(M):
     R, p = M
-    return (R.T, -_mtv(R, p))
+    return (R.T, -mtv(R, p))
 
 
 def motion_cross_motion(a, b):
-    return (_cross(a[1], b[0]) + _cross(a[0], b[1]), _cross(a[1], b[1]))
+    return (cross(a[1], b[0]) + cross(a[0], b[1]), cross(a[1], b[1]))
 
 
 def motion_cross_force(m, f):
-    return (_cross(m[1], f[0]), _cross(m[1], f[1]) + _cross(m[0], f[0]))
+    return (cross(m[1], f[0]), cross(m[1], f[1]) + cross(m[0], f[0]))
 
 
 def inertia_apply(m, c, Ic, mot):
     """Spatial inertia (mass m, COM c, rotational inertia about the COM Ic) times a motion."""
     v, w = mot
-    f = m * (v - _cross(c, w))
-    return (f, _mv(Ic, w) + _cross(c, f))
+    f = m * (v - cross(c, w))
+    return (f, mv(Ic, w) + cross(c, f))
 
 
 def _vec(x):
@@ -222,7 +222,7 @@ class SymbolicModel:
             return base_M
         P = self._placement(i, morph)
         Rq = _rot_axis(J.axis, qj[J.idx_v - 6])
-        return (_mm(P[0], Rq), P[1])
+        return (mm(P[0], Rq), P[1])
 
     def forward_kinematics(self, q, morph=None, base=None):
         """List of oMi (R, p) for joints 0..njoints-1 (index 0: universe = identity)."""
@@ -234,14 +234,14 @@ class SymbolicModel:
             oM.append(liMi if J.parent == 0 else se3_mul(oM[J.parent], liMi))
         return oM
 
-    def _frame(self, name):
+    def frame_of(self, name):
         j, R, p = self.frames[name]
         return j, (ca.DM(R), ca.DM(p))
 
     def frame_placement(self, q, frame, morph=None, base=None, oM=None):
         """oMf = (R, p) of a frame."""
         oM = oM if oM is not None else self.forward_kinematics(q, morph, base)
-        j, jMf = self._frame(frame)
+        j, jMf = self.frame_of(frame)
         return se3_mul(oM[j], jMf)
 
     def relative_placement(self, qj, frame, morph=None):
@@ -253,14 +253,14 @@ class SymbolicModel:
         tot, acc = 0, 0
         for i in range(1, self.njoints):
             for m, c, _ in self._inertias(i, morph):
-                acc = acc + m * (oM[i][1] + _mv(oM[i][0], c))
+                acc = acc + m * (oM[i][1] + mv(oM[i][0], c))
                 tot = tot + m
         return acc / tot
 
     def frame_jacobian(self, q, frame, morph=None, base=None, reference="LOCAL"):
         """6 x nv frame Jacobian (LOCAL or LOCAL_WORLD_ALIGNED), like pinocchio.computeFrameJacobian."""
         oM = self.forward_kinematics(q, morph, base)
-        j, jMf = self._frame(frame)
+        j, jMf = self.frame_of(frame)
         oMf = se3_mul(oM[j], jMf)
         support = []
         k = j
@@ -282,7 +282,7 @@ class SymbolicModel:
                 if reference == "LOCAL":
                     ml = se3_actinv_motion(oMf, mw)
                 else:  # LOCAL_WORLD_ALIGNED
-                    ml = (mw[0] - _cross(oMf[1], mw[1]), mw[1])
+                    ml = (mw[0] - cross(oMf[1], mw[1]), mw[1])
                 cols[col] = ca.vertcat(ml[0], ml[1])
         return ca.horzcat(*cols)
 
@@ -323,7 +323,7 @@ class SymbolicModel:
     def frame_motion(self, fp, frame):
         """(velocity, spatial acceleration) of a frame, LOCAL, from a forward pass ``fp``."""
         _, _, vel, acc = fp
-        j, jMf = self._frame(frame)
+        j, jMf = self.frame_of(frame)
         vf = se3_actinv_motion(jMf, vel[j])
         af = se3_actinv_motion(jMf, acc[j])
         return ca.vertcat(vf[0], vf[1]), ca.vertcat(af[0], af[1])
@@ -343,7 +343,7 @@ class SymbolicModel:
                 fi = t if fi is None else (fi[0] + t[0], fi[1] + t[1])
             f[i] = fi
         for name, w in (fext or {}).items():
-            j, jMf = self._frame(name)
+            j, jMf = self.frame_of(name)
             w = _vec(w) if not isinstance(w, (ca.SX, ca.MX, ca.DM)) else w
             fj = se3_act_force(jMf, (w[0:3], w[3:6]))
             f[j] = (f[j][0] - fj[0], f[j][1] - fj[1])

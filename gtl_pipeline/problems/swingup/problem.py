@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import math
 
-import casadi as ca
 import numpy as np
 
-from gtl_pipeline.config import check
+from gtl_pipeline.checks import check, check_float, check_int
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 
-G = 9.81
+G = 9.81  # m/s^2, shared with the validator next to this file
 
 # The ranges a config may choose from ...
 SUPPORTED_TASK_SPACE = {
@@ -41,9 +40,8 @@ OPTIONS = {
 }
 
 
-def cartpole_dynamics(x, u, m_pole, length, m_cart):
-    """Point-mass pole on a cart (theta = 0 hanging down). Works on casadi and numpy values."""
-    sin, cos = (ca.sin, ca.cos) if isinstance(x, (ca.SX, ca.MX)) else (np.sin, np.cos)
+def cartpole_dynamics(x, u, m_pole, length, m_cart, sin=np.sin, cos=np.cos):
+    """Point-mass pole on a cart (theta = 0 hanging down): numpy by default, CasADi with its sin/cos."""
     _, th, dx, dth = x[0], x[1], x[2], x[3]
     s, c = sin(th), cos(th)
     den = m_cart + m_pole * s**2
@@ -57,14 +55,14 @@ class SwingUpProblem(Problem):
 
     def __init__(self, config: dict | None = None):
         opts = merge_options(self.name, OPTIONS, config)
-        check(isinstance(opts["intervals"], int) and 4 <= opts["intervals"] <= 500, "problem.intervals",
-              f"must be an integer in [4, 500], got {opts['intervals']!r}")
-        check(isinstance(opts["L_T"], int) and 8 <= opts["L_T"] <= 2000, "problem.L_T",
-              f"must be an integer in [8, 2000], got {opts['L_T']!r}")
+        check_int("problem.intervals", opts["intervals"], 4, 500)
+        check_int("problem.L_T", opts["L_T"], 8, 2000)
         for key in ("cart_mass", "force_max", "track_half_length", "T_scale", "cost_scale"):
-            check(float(opts[key]) > 0, f"problem.{key}", f"must be > 0, got {opts[key]!r}")
-        check(len(opts["channel_scales"]) == 4 and all(s > 0 for s in opts["channel_scales"]),
-              "problem.channel_scales", "must be 4 positive numbers")
+            check_float(f"problem.{key}", opts[key], 0.0, 1e9, low_open=True)
+        cs = opts["channel_scales"]
+        check(isinstance(cs, (list, tuple)) and len(cs) == 4, "problem.channel_scales", "must be 4 positive numbers")
+        for i, v in enumerate(cs):
+            check_float(f"problem.channel_scales[{i}]", v, 0.0, 1e9, low_open=True)
         self.task_space = TaskSpace.from_config(SUPPORTED_TASK_SPACE, {**DEFAULT_RANGES, **(opts["task_space"] or {})},
                                                 "problem.task_space")
         lo = dict(zip(self.task_space.names, self.task_space.low))
@@ -76,13 +74,13 @@ class SwingUpProblem(Problem):
         self.L_T = opts["L_T"]
         self.state_names = ["cart_x", "pole_theta", "cart_x_vel", "pole_theta_vel"]
         self.control_names = ["cart_force"]
-        self.error_channels = [1]  # the norm-inf metric is on the pole angle, in rad
         self.channel_scales = np.asarray(opts["channel_scales"], float)
         self.T_scale = float(opts["T_scale"])
         self.cost_scale = float(opts["cost_scale"])
 
     # ---- layout of w: knots x (N+1, 4), mids x (N, 4), knot u (N+1), mid u (N), T ----
     def _split(self, w):
+        import casadi as ca
         N = self.N
         i = 0
         xk = ca.reshape(w[i:i + 4 * (N + 1)], 4, N + 1); i += 4 * (N + 1)
@@ -105,6 +103,7 @@ class SwingUpProblem(Problem):
         return k, s - k
 
     def transcribe(self) -> Transcription:
+        import casadi as ca
         N = self.N
         w = ca.SX.sym("w", self.n_w)
         tau = ca.SX.sym("tau", self.task_space.m)
@@ -115,7 +114,7 @@ class SwingUpProblem(Problem):
         h = T / N
 
         def f(x, u):
-            return ca.vertcat(*cartpole_dynamics(x, u, m_pole, length, m_cart))
+            return ca.vertcat(*cartpole_dynamics(x, u, m_pole, length, m_cart, ca.sin, ca.cos))
 
         fk = [f(xk[:, k], uk[k]) for k in range(N + 1)]
         g, J = [], 0

@@ -30,12 +30,13 @@ from typing import Mapping
 
 import numpy as np
 
-from .report import Tolerances, ValidationReport
+from gtl_pipeline.validation.base import Validator
+from gtl_pipeline.validation.report import Tolerances, ValidationReport
 
-G = 9.81
+from .problem import G, OPTIONS
 
-# Problem constants that are not task parameters (defaults of gtl_pipeline.problems.swingup).
-DEFAULT_CONSTANTS = {"cart_mass": 1.0, "force_max": 20.0, "track_half_length": 1.5}
+# Problem constants that are not task parameters (the problem's defaults; a run's config overrides them).
+DEFAULT_CONSTANTS = {k: OPTIONS[k] for k in ("cart_mass", "force_max", "track_half_length")}
 
 
 @dataclass(frozen=True)
@@ -150,3 +151,15 @@ def validate_swingup_trajectory(tau: Mapping[str, float], X, T, U=None, constant
     details["final_theta"] = float(th_end)
     limits = {k: getattr(tol, k) for k in viol}
     return ValidationReport.from_checks(viol, limits, details)
+
+
+class SwingupValidator(Validator):
+    """The swing-up's validator for the pipeline (problem constants come from the run's config)."""
+
+    tolerances_cls = SwingupTolerances
+
+    def check(self, tau, X, T, U=None, extras=None, *, tol, problem_config=None) -> ValidationReport:
+        return validate_swingup_trajectory(tau, X, T, U, constants=problem_config, tol=tol)
+
+
+VALIDATOR = SwingupValidator()

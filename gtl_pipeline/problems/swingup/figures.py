@@ -24,3 +24,13 @@ def plot_swingup(ax: Axes, t, X, label: str | None = None, **style):
     ax2.set_ylabel("cart x [m]")
     ax.legend(handles=[l_th, l_x], loc="best", fontsize="small")
     return l_th, l_x, ax2
+
+
+def trajectory_figure(X, T, tau, U=None, extras=None):
+    """The bundle's figure of one stored or predicted swing-up (`gtl plot --shard`)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 3.5), layout="constrained")
+    plot_swingup(fig.subplots(), np.linspace(0, float(T), len(X)), X)
+    fig.suptitle(", ".join(f"{k}={v:.3g}" for k, v in tau.items()), fontsize="small")
+    return fig

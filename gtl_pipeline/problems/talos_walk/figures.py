@@ -13,7 +13,9 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from gtl_pipeline.robots import LEG_JOINT_NAMES, SOLE_HALF_LENGTH
-from gtl_pipeline.validation.walking import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
+from gtl_pipeline.robots.legs_model import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
+
+from .validator import morphology
 
 
 def _short(name: str) -> str:
@@ -115,7 +117,7 @@ def step_figure(X, T, tau: Mapping[str, float] | None = None, model=None, U=None
     T = float(T)
     tau = dict(tau or {})
     if model is None:
-        model = (model_cache or ModelCache()).get(tau)
+        model = (model_cache or ModelCache()).get(**morphology(tau or {}))
     base_q = None if not extras or extras.get("base_q") is None else extras["base_q"]
     fig = Figure(figsize=figsize, layout="constrained")
     ax_stick, ax_q = fig.subplots(1, 2, width_ratios=[1.0, 1.3])
@@ -134,3 +136,8 @@ def step_figure(X, T, tau: Mapping[str, float] | None = None, model=None, U=None
     if title:
         fig.suptitle(title, fontsize="medium")
     return fig
+
+
+def trajectory_figure(X, T, tau: Mapping[str, float], U=None, extras=None) -> Figure:
+    """The bundle's figure of one stored or predicted step (`gtl plot --shard`)."""
+    return step_figure(X, T, tau, U=U, extras=extras)

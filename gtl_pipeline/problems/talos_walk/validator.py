@@ -1,6 +1,6 @@
 """Independent Pinocchio re-check of a Talos walking step (stored solution or network prediction).
 
-Conventions (see ``gtl_pipeline.problems.talos_walk``): ``X [L_T, 24]`` = 12 leg joint positions
+Conventions (see ``problem.py`` next to this file): ``X [L_T, 24]`` = 12 leg joint positions
 then 12 joint velocities (``LEG_JOINT_NAMES`` order) at the uniform times ``t_k = k T / (L_T - 1)``;
 single support on the LEFT foot, flat and fixed, world frame = left sole frame at the origin; the
 right foot lifts from ``(-step_length, -step_width, 0)`` and lands flat at ``(+step_length,
@@ -39,17 +39,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Mapping
+from typing import Mapping
 
 import numpy as np
 import pinocchio as pin
 
-from gtl_pipeline.robots import (LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH,
-                                 SOLE_HALF_WIDTH, mirror_joints)
-
-from .report import Tolerances, ValidationReport
-
-N_JOINTS = 12
+from gtl_pipeline.robots import SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, mirror_joints
+from gtl_pipeline.robots.legs_model import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
+from gtl_pipeline.validation.base import Validator
+from gtl_pipeline.validation.report import Tolerances, ValidationReport
 
 
 @dataclass(frozen=True)
@@ -106,97 +104,6 @@ class WalkingTolerances(Tolerances):
 
 
 # --------------------------------------------------------------------------------------------------
-# Models (cached per morphology: building and reducing the URDF takes ~0.1-0.5 s)
-# --------------------------------------------------------------------------------------------------
-
-MORPHOLOGY_PARAMS = {"thigh_scale": ("thigh_scale", 1.0), "shank_scale": ("shank_scale", 1.0),
-                     "payload_mass": ("payload_kg", 0.0), "payload_kg": ("payload_kg", 0.0),
-                     "payload": ("payload_kg", 0.0)}
-
-
-def morphology_from_tau(tau: Mapping[str, float]) -> dict[str, float]:
-    """The keyword arguments of ``load_talos_legs`` implied by the task (defaults when absent)."""
-    out = {"thigh_scale": 1.0, "shank_scale": 1.0, "payload_kg": 0.0}
-    for name, (kw, _) in MORPHOLOGY_PARAMS.items():
-        if name in tau:
-            out[kw] = float(tau[name])
-    return out
-
-
-def _default_loader(**kw) -> pin.Model:
-    from gtl_pipeline.robots import load_talos_legs
-
-    return load_talos_legs(**kw)
-
-
-class WalkingModel:
-    """A Pinocchio model of the legs plus what the checks need (ids, limits, data)."""
-
-    def __init__(self, model: pin.Model):
-        self.model = model
-        self.data = model.createData()
-        if model.nq != 7 + N_JOINTS or model.nv != 6 + N_JOINTS:
-            raise ValueError(f"expected a free-flyer model with 12 joints, got nq={model.nq}, nv={model.nv}")
-        self.left = model.getFrameId(LEFT_SOLE_FRAME)
-        self.right = model.getFrameId(RIGHT_SOLE_FRAME)
-        for name, fid in ((LEFT_SOLE_FRAME, self.left), (RIGHT_SOLE_FRAME, self.right)):
-            if fid >= model.nframes:
-                raise ValueError(f"frame {name!r} not in the model")
-        jids = [model.getJointId(n) for n in LEG_JOINT_NAMES]
-        if any(j >= model.njoints for j in jids):
-            missing = [n for n, j in zip(LEG_JOINT_NAMES, jids) if j >= model.njoints]
-            raise ValueError(f"joints {missing} not in the model")
-        self.idx_q = np.array([model.joints[j].idx_q for j in jids])
-        self.idx_v = np.array([model.joints[j].idx_v for j in jids])
-        self.q_lower = np.asarray(model.lowerPositionLimit)[self.idx_q].copy()
-        self.q_upper = np.asarray(model.upperPositionLimit)[self.idx_q].copy()
-        self.v_limit = np.asarray(model.velocityLimit)[self.idx_v].copy()
-        self.tau_limit = np.asarray(model.effortLimit)[self.idx_v].copy()
-        self.mass = float(sum(model.inertias[i].mass for i in range(model.njoints)))
-
-    def full_q(self, base_q: np.ndarray, qj: np.ndarray) -> np.ndarray:
-        q = np.zeros(self.model.nq)
-        q[:7] = base_q
-        q[self.idx_q] = qj
-        return q
-
-    def full_v(self, base_v: np.ndarray, vj: np.ndarray) -> np.ndarray:
-        v = np.zeros(self.model.nv)
-        v[:6] = base_v
-        v[self.idx_v] = vj
-        return v
-
-
-class ModelCache:
-    """Pinocchio models keyed by morphology (thigh scale, shank scale, payload)."""
-
-    def __init__(self, loader: Callable[..., pin.Model] | None = None, maxsize: int = 64):
-        self.loader = loader or _default_loader
-        self.maxsize = maxsize
-        self._models: dict[tuple, WalkingModel] = {}
-
-    @staticmethod
-    def key(morph: Mapping[str, float]) -> tuple:
-        return tuple(round(float(morph[k]), 9) for k in ("thigh_scale", "shank_scale", "payload_kg"))
-
-    def get(self, tau: Mapping[str, float] | None = None, **morph) -> WalkingModel:
-        m = morphology_from_tau(tau or {})
-        m.update(morph)
-        k = self.key(m)
-        if k not in self._models:
-            if len(self._models) >= self.maxsize:
-                self._models.pop(next(iter(self._models)))
-            self._models[k] = WalkingModel(self.loader(thigh_scale=k[0], shank_scale=k[1], payload_kg=k[2]))
-        return self._models[k]
-
-    def __len__(self):
-        return len(self._models)
-
-
-_IDENTITY_BASE = np.array([0.0, 0, 0, 0, 0, 0, 1])
-
-
-# --------------------------------------------------------------------------------------------------
 # Whole-body reconstruction from the joint samples
 # --------------------------------------------------------------------------------------------------
 
@@ -212,14 +119,6 @@ class StanceDynamics:
     wrench: np.ndarray     # [L_T, 6] implied stance wrench (left sole frame)
     rnea: np.ndarray       # [L_T, 18] M a + h
     jac: np.ndarray        # [L_T, 6, 18] LOCAL left sole Jacobian
-
-
-def base_pose_from_stance(wm: WalkingModel, qj: np.ndarray) -> np.ndarray:
-    """Free-flyer configuration (xyz, quat xyzw) that puts the left sole flat at the origin."""
-    model, data = wm.model, wm.data
-    q = wm.full_q(_IDENTITY_BASE, qj)
-    pin.framesForwardKinematics(model, data, q)
-    return pin.SE3ToXYZQUAT(data.oMf[wm.left].inverse())
 
 
 def stance_dynamics(wm: WalkingModel, X: np.ndarray, T: float) -> StanceDynamics:
@@ -327,11 +226,17 @@ def _rot_angle(R: np.ndarray) -> float:
     return float(np.linalg.norm(pin.log3(R)))
 
 
-def _task_value(tau: Mapping, *names, default=None):
-    for n in names:
-        if n in tau:
-            return float(tau[n])
-    return default
+# Task parameters (names of the problem's task space) -> keyword of talos.load_talos_legs.
+MORPHOLOGY_PARAMS = {"thigh_scale": "thigh_scale", "shank_scale": "shank_scale", "payload_mass": "payload_kg"}
+
+
+def morphology(tau: Mapping[str, float]) -> dict[str, float]:
+    """The morphology of a task, read by the task space's own parameter names."""
+    return {kw: float(tau[name]) for name, kw in MORPHOLOGY_PARAMS.items() if name in tau}
+
+
+def _task_value(tau: Mapping, name: str):
+    return float(tau[name]) if name in tau else None
 
 
 def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str, float], X, T,
@@ -341,13 +246,13 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
 
     Works for a stored solution (X, T, U, extras) and for a network prediction (X and T only): the
     checks that need U / base_q / base_v / stance_wrench are only run when those are given.
-    ``tau`` maps task parameter names to values (step_length, step_width, clearance, T_min, T_max,
-    thigh_scale, shank_scale, payload_mass; absent ones skip their check or take the nominal
-    morphology).
+    ``tau`` maps the task space's parameter names to values (step_length, step_width, clearance,
+    T_min, T_max, thigh_scale, shank_scale, payload_mass); a name absent from ``tau`` skips its check
+    or takes the nominal morphology.
     """
     tol = WalkingTolerances.from_dict(tol)
     cache = model_cache if model_cache is not None else ModelCache()
-    wm = cache.get(tau)
+    wm = cache.get(**morphology(tau))
     X = np.asarray(X, dtype=float)
     T = float(np.asarray(T).reshape(()))
     extras = dict(extras or {})
@@ -433,7 +338,7 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
     z_mid = float(np.interp(0.5 * T, sd.t, z))
     details["swing_height_mid"] = z_mid
     details["swing_height_max"] = float(z.max())
-    clearance = _task_value(tau, "clearance", "swing_clearance", "step_height")
+    clearance = _task_value(tau, "clearance")
     if clearance is not None:
         viol["clearance"] = max(0.0, clearance - z_mid)
     lowest = min(float(sole_corners(M, hl, hw)[:, 2].min()) for M in Mr)
@@ -447,7 +352,7 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
         details.update(imp["details"])
 
     # duration
-    T_min, T_max = _task_value(tau, "T_min", "t_min"), _task_value(tau, "T_max", "t_max")
+    T_min, T_max = _task_value(tau, "T_min"), _task_value(tau, "T_max")
     if T_min is not None or T_max is not None:
         lo = T_min if T_min is not None else -math.inf
         hi = T_max if T_max is not None else math.inf
@@ -455,3 +360,30 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
 
     limits = {k: getattr(tol, k) for k in viol}
     return ValidationReport.from_checks(viol, limits, details)
+
+
+class WalkingValidator(Validator):
+    """The walking step's validator for the pipeline, with one model cache per process.
+
+    Only the physical friction coefficient is taken over from the problem config: the NLP's
+    min_normal_force (50 N) and cop_margin (2 cm) are robustness margins; validation checks the
+    physical limits (WalkingTolerances).
+    """
+
+    tolerances_cls = WalkingTolerances
+    config_tolerances = {"friction_mu": "friction_mu"}
+
+    def __init__(self, model_cache: ModelCache | None = None):
+        self._cache = model_cache
+
+    @property
+    def model_cache(self) -> ModelCache:
+        if self._cache is None:
+            self._cache = ModelCache()
+        return self._cache
+
+    def check(self, tau, X, T, U=None, extras=None, *, tol, problem_config=None) -> ValidationReport:
+        return validate_walking_trajectory(self.model_cache, tau, X, T, U, extras, tol=tol)
+
+
+VALIDATOR = WalkingValidator()

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from .walking import N_JOINTS, WalkingModel
+from gtl_pipeline.robots import half_sitting
+from gtl_pipeline.robots.legs_model import N_JOINTS, WalkingModel
 
-HALF_SITTING_LEG = np.array([0.0, 0.0, -0.411354, 0.859395, -0.448041, 0.0] * 2)
 
 
 @dataclass
@@ -86,7 +86,7 @@ def walking_reference(wm: WalkingModel, L_T: int = 41, T: float = 0.8, step_leng
     s = tf / T
     x = -step_length + 2 * step_length * _min_jerk(s)
     z = clearance * (4 * s * (1 - s)) ** 2
-    q = wm.full_q(np.array([0.0, 0.0, base_height, 0, 0, 0, 1]), HALF_SITTING_LEG)
+    q = wm.full_q(np.array([0.0, 0.0, base_height, 0, 0, 0, 1]), half_sitting())
     Qf = np.zeros((n_f, model.nq))
     for k in range(n_f):
         target = pin.SE3(np.eye(3), np.array([x[k], -step_width, z[k]]))

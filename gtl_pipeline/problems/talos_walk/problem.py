@@ -25,15 +25,11 @@ from __future__ import annotations
 
 import math
 
-import casadi as ca
 import numpy as np
 
 from gtl_pipeline.config import check
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 from gtl_pipeline.robots import talos
-from gtl_pipeline.robots.casadi_dynamics import (
-    SymbolicModel, _cross, _mv, rot_to_quat, se3_act_motion, se3_actinv_force, se3_inv, se3_mul,
-)
 from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS, mirror_joints_casadi
 
 NJ = 12
@@ -130,7 +126,6 @@ class TalosWalkProblem(Problem):
         self.opts = opts
         self.state_names = list(talos.LEG_JOINT_NAMES) + [f"{n}_vel" for n in talos.LEG_JOINT_NAMES]
         self.control_names = [f"{n}_torque" for n in talos.LEG_JOINT_NAMES]
-        self.error_channels = list(range(NJ))
         self.channel_scales = np.asarray(cs, float)
         self.T_scale = float(opts["T_scale"])
         self.cost_scale = float(opts["cost_scale"])
@@ -154,6 +149,7 @@ class TalosWalkProblem(Problem):
         return (self.N + 1) * self.PER_KNOT + 1 + 18 + 6
 
     def _split(self, w):
+        import casadi as ca
         N, P = self.N, self.PER_KNOT
         K = ca.reshape(w[: (N + 1) * P], P, N + 1)
         i = (N + 1) * P
@@ -172,6 +168,7 @@ class TalosWalkProblem(Problem):
         return k, s - k
 
     def symbolic_model(self) -> SymbolicModel:
+        from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
         if self._sym is None:
             self._sym = SymbolicModel()
         return self._sym
@@ -183,6 +180,8 @@ class TalosWalkProblem(Problem):
 
     def _functions(self) -> dict:
         """Per-knot / impact / per-sample CasADi Functions (called on SX slices: fast graph building)."""
+        import casadi as ca
+        from gtl_pipeline.robots.casadi_dynamics import cross, mv, rot_to_quat, se3_act_motion, se3_actinv_force, se3_inv, se3_mul
         sm = self.symbolic_model()
         LF, RF = talos.LEFT_SOLE_FRAME, talos.RIGHT_SOLE_FRAME
         hl, hw = talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH
@@ -196,11 +195,11 @@ class TalosWalkProblem(Problem):
         tau_all = sm.rnea(q, vfull, afull, morph, fext={LF: f}, base=oMb, fp=fp)
         vl, al = sm.frame_motion(fp, LF)
         al = al - ca.DM([0, 0, sm.gravity, 0, 0, 0])  # the forward pass starts from a_0 = -gravity
-        jR, jMr = sm._frame(RF)
+        jR, jMr = sm.frame_of(RF)
         oMr = se3_mul(fp[0][jR], jMr)
         vr, _ = sm.frame_motion(fp, RF)
-        cz = ca.vertcat(*[(oMr[1] + _mv(oMr[0], c))[2] for c in corners])
-        cvz = ca.vertcat(*[(_mv(oMr[0], vr[0:3] + _cross(vr[3:6], c)))[2] for c in corners])
+        cz = ca.vertcat(*[(oMr[1] + mv(oMr[0], c))[2] for c in corners])
+        cvz = ca.vertcat(*[(mv(oMr[0], vr[0:3] + cross(vr[3:6], c)))[2] for c in corners])
         Rb = oMb[0]
         knot = ca.Function("knot", [q, v, a, vb, ab, f, morph],
                            [tau_all[:6], vl, al, tau_all[6:], oMr[1], ca.vec(oMr[0]), cz, cvz, vr,
@@ -232,6 +231,7 @@ class TalosWalkProblem(Problem):
 
     # ------------------------------------------------------------------ transcription
     def transcribe(self) -> Transcription:
+        import casadi as ca
         sm = self.symbolic_model()
         o = self.opts
         N = self.N
@@ -380,6 +380,7 @@ class TalosWalkProblem(Problem):
 
     def guess_from_trajectory(self, tau, X, T) -> np.ndarray:
         """Resample an L_T-sample trajectory on the knots (accelerations by differentiation)."""
+        import casadi as ca
         t = self.task_space.as_dict(tau)
         T = float(np.clip(T, t["T_min"], t["T_max"]))
         X = np.asarray(X, float)

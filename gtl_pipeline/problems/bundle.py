@@ -1,0 +1,90 @@
+"""A problem bundle: everything the pipeline needs of one problem, registered once.
+
+Stages never switch on a problem's name: they ask its bundle for the problem (the NLP builder), its
+validator (or none), the unit and channels of its error metric and its figures. Heavy parts are
+named as "module:attribute" strings and imported on first use, so parsing a config (which looks a
+bundle up) imports no solver, no Pinocchio model and no matplotlib.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+
+def resolve(ref: str | Callable | type) -> Any:
+    """A "package.module:attribute" reference, imported; anything else is returned as is."""
+    if not isinstance(ref, str):
+        return ref
+    module, sep, attr = ref.partition(":")
+    if not sep:
+        raise ValueError(f"{ref!r}: expected 'package.module:attribute'")
+    obj = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+@dataclass(frozen=True)
+class ErrorMetric:
+    """The norm-inf metric of a problem: which states it runs over, in which unit.
+
+    `channels` are state names; None means the generalised positions (the first half of the state).
+    """
+
+    unit: str = "rad"
+    channels: tuple[str, ...] | None = None
+
+    def indices(self, state_names: list[str]) -> list[int]:
+        names = list(self.channels) if self.channels is not None else state_names[: len(state_names) // 2]
+        missing = [n for n in names if n not in state_names]
+        if missing:
+            raise ValueError(f"error metric channels {missing} are not states ({state_names})")
+        return [state_names.index(n) for n in names]
+
+
+@dataclass(frozen=True)
+class ProblemBundle:
+    """One registration per problem.
+
+    problem:   "module:Class" of a `problems.base.Problem` subclass, built from the config's `problem:`
+               section (the class checks its own options and names the field on error).
+    validator: "module:attribute" of a `validation.Validator` instance, or None (the pipeline then
+               reports feasibility as not checked instead of failing).
+    metric:    the error metric's unit and channels.
+    trajectory_figure: "module:function" f(X, T, tau: dict, U=None, extras=None) -> matplotlib Figure,
+               or None (a generic per-state figure is drawn).
+    """
+
+    name: str
+    problem: str | type
+    validator: str | Any | None = None
+    metric: ErrorMetric = ErrorMetric()
+    trajectory_figure: str | Callable | None = None
+    doc: str = ""
+
+    def problem_class(self) -> type:
+        return resolve(self.problem)
+
+    def make_problem(self, section: Mapping | None = None):
+        return self.problem_class()(dict(section or {"name": self.name}))
+
+    def get_validator(self):
+        """The validator, or None when the problem has none."""
+        return None if self.validator is None else resolve(self.validator)
+
+    def error_indices(self, problem) -> list[int]:
+        return self.metric.indices(list(problem.state_names))
+
+    def error_channel_names(self, problem) -> list[str]:
+        return [problem.state_names[i] for i in self.error_indices(problem)]
+
+    def figure(self, X: np.ndarray, T: float, tau: Mapping[str, float], U=None, extras=None, state_names=None):
+        """The problem's figure of one trajectory (a generic state plot without one)."""
+        if self.trajectory_figure is not None:
+            return resolve(self.trajectory_figure)(X, T, tau, U=U, extras=extras)
+        from gtl_pipeline.plotting.core import trajectory_figure
+
+        return trajectory_figure(X, T, tau, state_names=state_names, title=self.name)

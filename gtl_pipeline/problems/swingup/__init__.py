@@ -1,0 +1,15 @@
+"""Cart-pole swing-up: the fast problem (tens of ms per solve) with a switching surface at theta0 = 0."""
+from gtl_pipeline.problems.bundle import ErrorMetric, ProblemBundle
+
+from .problem import G, OPTIONS, SwingUpProblem, cartpole_dynamics
+
+BUNDLE = ProblemBundle(
+    name="swingup",
+    problem="gtl_pipeline.problems.swingup.problem:SwingUpProblem",
+    validator="gtl_pipeline.problems.swingup.validator:VALIDATOR",
+    metric=ErrorMetric(unit="rad", channels=("pole_theta",)),
+    trajectory_figure="gtl_pipeline.problems.swingup.figures:trajectory_figure",
+    doc=__doc__,
+)
+
+__all__ = ["BUNDLE", "G", "OPTIONS", "SwingUpProblem", "cartpole_dynamics"]

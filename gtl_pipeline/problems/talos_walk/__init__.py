@@ -1,0 +1,15 @@
+"""Periodic flat-foot walking of Talos' legs (12 joints), morphology in the task."""
+from gtl_pipeline.problems.bundle import ErrorMetric, ProblemBundle
+
+from .problem import OPTIONS, TalosWalkProblem
+
+BUNDLE = ProblemBundle(
+    name="talos_walk",
+    problem="gtl_pipeline.problems.talos_walk.problem:TalosWalkProblem",
+    validator="gtl_pipeline.problems.talos_walk.validator:VALIDATOR",
+    metric=ErrorMetric(unit="rad", channels=None),  # the 12 joint positions
+    trajectory_figure="gtl_pipeline.problems.talos_walk.figures:trajectory_figure",
+    doc=__doc__,
+)
+
+__all__ = ["BUNDLE", "OPTIONS", "TalosWalkProblem"]

@@ -1,0 +1,59 @@
+"""The method interface (see the package docstring) and the iteration loop every method shares."""
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+
+from gtl_pipeline.checks import ConfigError
+
+
+class Method(ABC):
+    """Decides what iteration k does; `orchestrator.iteration.run_iteration` runs the stages."""
+
+    name: str
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.gtl = cfg.gtl
+
+    def check_config(self) -> None:
+        """Refuse settings that contradict the method (raise ConfigError naming the field)."""
+
+    @abstractmethod
+    def tasks(self, ctx, k: int):
+        """The TaskSet iteration k solves (ids, tau, multipliers); may read earlier iterations."""
+
+    def guided(self, k: int) -> bool:
+        """Whether iteration k solves the guided problem with targets Z = W^{k-1}(tau)."""
+        return False
+
+    def rho(self, k: int) -> float:
+        return self.gtl.rho if self.guided(k) else 0.0
+
+    @abstractmethod
+    def training_iterations(self, k: int) -> list[int]:
+        """The iterations whose solutions W^k is fitted on."""
+
+    def init_from(self, k: int) -> int | None:
+        """The iteration whose network W^k starts from (None: from scratch)."""
+        return None
+
+    def should_stop(self, ctx, k: int) -> bool:
+        """After iteration k: is the run finished? (default: after gtl.max_iterations iterations)"""
+        return k + 1 >= self.gtl.max_iterations
+
+    def label(self, k: int) -> str:
+        """Name of W^k in evaluations and figures."""
+        return "regression" if k == 0 else f"{self.name}_iter{k}"
+
+    def summary(self, ctx, k: int) -> dict:
+        """Method-specific numbers recorded with iteration k (e.g. multiplier change)."""
+        return {}
+
+
+class RunComplete(ConfigError):
+    """The method said stop: no further iteration is run (not an error of the run)."""
+
+
+def now() -> float:
+    return time.perf_counter()
