@@ -23,7 +23,7 @@ from typing import Callable, ClassVar
 
 import numpy as np
 
-from gtl_pipeline.checks import ConfigError, check
+from gtl_pipeline.checks import ConfigError, check, is_number
 
 def outcome_of(status: str) -> str:
     if status == "Solve_Succeeded":
@@ -87,8 +87,8 @@ class TaskSpace:
     @classmethod
     def from_config(cls, defaults: dict[str, TaskParameter], ranges: dict | None, section: str) -> "TaskSpace":
         """Override the default ranges of the named parameters; unknown names and low > high are errors."""
-        ranges = ranges or {}
-        check(isinstance(ranges, dict), section, "must be a mapping name -> [low, high]")
+        ranges = {} if ranges is None else ranges
+        check(isinstance(ranges, dict), section, f"must be a mapping name -> [low, high], got {ranges!r}")
         unknown = sorted(set(ranges) - set(defaults))
         if unknown:
             raise ConfigError(f"{section}.{unknown[0]}: unknown task parameter (known: {', '.join(defaults)})")
@@ -98,6 +98,7 @@ class TaskSpace:
                 rng = ranges[name]
                 fld = f"{section}.{name}"
                 check(isinstance(rng, (list, tuple)) and len(rng) == 2, fld, f"must be a [low, high] pair, got {rng!r}")
+                check(all(is_number(v) for v in rng), fld, f"bounds must be numbers, got {rng!r}")
                 lo, hi = (float(v) for v in rng)
                 check(math.isfinite(lo) and math.isfinite(hi), fld, "bounds must be finite")
                 check(lo <= hi, fld, f"low ({lo}) > high ({hi})")

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from gtl_pipeline.checks import check, check_float, check_int
+from gtl_pipeline.checks import check, check_float, check_int, check_mapping
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 
 G = 9.81  # m/s^2, shared with the validator next to this file
@@ -63,8 +63,8 @@ class SwingUpProblem(Problem):
         check(isinstance(cs, (list, tuple)) and len(cs) == 4, "problem.channel_scales", "must be 4 positive numbers")
         for i, v in enumerate(cs):
             check_float(f"problem.channel_scales[{i}]", v, 0.0, 1e9, low_open=True)
-        self.task_space = TaskSpace.from_config(SUPPORTED_TASK_SPACE, {**DEFAULT_RANGES, **(opts["task_space"] or {})},
-                                                "problem.task_space")
+        ranges = check_mapping("problem.task_space", opts["task_space"])  # None: the default ranges
+        self.task_space = TaskSpace.from_config(SUPPORTED_TASK_SPACE, {**DEFAULT_RANGES, **ranges}, "problem.task_space")
         lo = dict(zip(self.task_space.names, self.task_space.low))
         hi = dict(zip(self.task_space.names, self.task_space.high))
         check(hi["T_min"] <= lo["T_max"], "problem.task_space.T_min",
