@@ -6,6 +6,8 @@ import yaml
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from tests import point_mass_problem  # noqa: E402,F401 - registers the test-only problem (tests/point_mass_problem.py)
+
 ROOT = Path(__file__).resolve().parent.parent
 
 TINY_SWINGUP = {

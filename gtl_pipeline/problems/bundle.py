@@ -8,7 +8,7 @@ bundle up) imports no solver, no Pinocchio model and no matplotlib.
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -45,7 +45,7 @@ class ErrorMetric:
         return [state_names.index(n) for n in names]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ProblemBundle:
     """One registration per problem.
 
@@ -56,6 +56,7 @@ class ProblemBundle:
     metric:    the error metric's unit and channels.
     trajectory_figure: "module:function" f(X, T, tau: dict, U=None, extras=None) -> matplotlib Figure,
                or None (a generic per-state figure is drawn).
+    smoke_options: problem options of a tiny instance, for the contract test and smoke runs.
     """
 
     name: str
@@ -63,6 +64,9 @@ class ProblemBundle:
     validator: str | Any | None = None
     metric: ErrorMetric = ErrorMetric()
     trajectory_figure: str | Callable | None = None
+    # Options of a tiny instance (few knots, few samples): what the contract test over every problem
+    # and quick smoke runs use, so a new problem needs no test code of its own to be checked end to end.
+    smoke_options: Mapping[str, Any] = field(default_factory=dict)
     doc: str = ""
 
     def problem_class(self) -> type:

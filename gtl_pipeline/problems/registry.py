@@ -31,7 +31,7 @@ def register(bundle: ProblemBundle, module: str | None = None) -> ProblemBundle:
     """Register a bundle (idempotent). `module` (default: the module of the bundle's problem class,
     when it is given as a "module:Class" string) is exported to child processes via GTL_PROBLEM_PLUGINS."""
     old = _REGISTRY.get(bundle.name)
-    if old is not None and old != bundle:
+    if old is not None and old is not bundle and old.problem != bundle.problem:
         raise ValueError(f"problem {bundle.name!r} is already registered with another bundle")
     _REGISTRY[bundle.name] = bundle
     module = module or (bundle.problem.partition(":")[0] if isinstance(bundle.problem, str) else None)

@@ -9,6 +9,7 @@ BUNDLE = ProblemBundle(
     validator="gtl_pipeline.problems.swingup.validator:VALIDATOR",
     metric=ErrorMetric(unit="rad", channels=("pole_theta",)),
     trajectory_figure="gtl_pipeline.problems.swingup.figures:trajectory_figure",
+    smoke_options={"intervals": 30, "L_T": 64},
     doc=__doc__,
 )
 

@@ -9,6 +9,7 @@ BUNDLE = ProblemBundle(
     validator="gtl_pipeline.problems.talos_walk.validator:VALIDATOR",
     metric=ErrorMetric(unit="rad", channels=None),  # the 12 joint positions
     trajectory_figure="gtl_pipeline.problems.talos_walk.figures:trajectory_figure",
+    smoke_options={"knots": 8, "L_T": 50},
     doc=__doc__,
 )
 
