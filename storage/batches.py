@@ -205,7 +205,13 @@ class TaskBatch(_Batch):
         return self
 
 
-_ROW_SCALARS = ("T", "status", "outcome", "start", "iterations", "solve_time_s", "wall_time_s", "cost", "guide_distance")
+# The per-trajectory scalar columns of a trajectory shard, in storage order, with their numpy dtype:
+# the one list that batches, Parquet shards and summaries derive theirs from.
+SCALAR_COLUMNS: dict[str, Any] = {
+    "T": np.float64, "status": str, "outcome": str, "start": str, "iterations": np.int64,
+    "solve_time_s": np.float64, "wall_time_s": np.float64, "cost": np.float64, "guide_distance": np.float64,
+}
+_ROW_SCALARS = tuple(SCALAR_COLUMNS)
 _ROW_REQUIRED = ("task_id", "tau", "X", "U") + _ROW_SCALARS
 _ROW_OPTIONAL = ("Z_X", "Z_T", "lam_X", "lam_T")
 
@@ -235,11 +241,8 @@ class TrajectoryBatch(_Batch):
     extras: dict[str, np.ndarray] = field(default_factory=dict)
 
     _SPEC: ClassVar = {
-        "task_id": (np.int64, 1), "tau": (np.float64, 2), "T": (np.float64, 1),
-        "X": (np.float64, 3), "U": (np.float64, 3),
-        "status": (str, 1), "outcome": (str, 1), "start": (str, 1), "iterations": (np.int64, 1),
-        "solve_time_s": (np.float64, 1), "wall_time_s": (np.float64, 1), "cost": (np.float64, 1),
-        "guide_distance": (np.float64, 1),
+        "task_id": (np.int64, 1), "tau": (np.float64, 2), "X": (np.float64, 3), "U": (np.float64, 3),
+        **{name: (dtype, 1) for name, dtype in SCALAR_COLUMNS.items()},
         "Z_X": (np.float64, 3), "Z_T": (np.float64, 1), "lam_X": (np.float64, 3), "lam_T": (np.float64, 1),
     }
 

@@ -16,12 +16,12 @@ import numpy as np
 import pyarrow as pa
 
 from .atomic import sha256_file
+from .batches import SCALAR_COLUMNS
 from .errors import RunDirError, ShardError, StorageError
 from .parquet_shards import read_shard_columns, read_shard_info
 from .run_dir import MANIFEST, RunDir
 
-_SCALARS = ["task_id", "T", "status", "outcome", "start", "iterations", "solve_time_s", "wall_time_s",
-            "cost", "guide_distance", "Z_T", "lam_T"]
+_SCALARS = ["task_id", *SCALAR_COLUMNS, "Z_T", "lam_T"]
 _ITER_RE = re.compile(r"^iter_(\d+)$")
 _SHARD_FOLDERS = ("tasks", "trajectories", "targets")
 

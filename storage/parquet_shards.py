@@ -17,14 +17,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .atomic import atomic_path
-from .batches import FORMAT_VERSION, ShardMeta, TaskBatch, TrajectoryBatch
+from .batches import FORMAT_VERSION, SCALAR_COLUMNS, ShardMeta, TaskBatch, TrajectoryBatch
 from .errors import ShardError
 
 META_KEY = b"gtl"
 KINDS = ("tasks", "trajectories")
-_STRINGS = ("status", "outcome", "start")
-_INTS = ("iterations",)
-_FLOATS = ("T", "solve_time_s", "wall_time_s", "cost", "guide_distance")
+_STRINGS = tuple(k for k, d in SCALAR_COLUMNS.items() if d is str)
+_INTS = tuple(k for k, d in SCALAR_COLUMNS.items() if d is np.int64)
+_FLOATS = tuple(k for k, d in SCALAR_COLUMNS.items() if d is np.float64)  # "T" first: written before X
 _OPTIONAL_SCALARS = ("Z_T", "lam_T")
 _OPTIONAL_TENSORS = ("Z_X", "lam_X")
 
