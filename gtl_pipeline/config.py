@@ -58,6 +58,9 @@ class GTLConfig:
     alpha: float = 0.0
     seed: int = 0
     max_iterations: int = 100  # the method stops the run after this many iterations (or earlier, by its own rule)
+    # Full GTL (method 'gtl'): stop when the mean change of the multipliers (norm-inf over the error
+    # channels, in the metric's unit) falls below this, or when the primal residual stops decreasing.
+    admm_tol: float = 1e-3
     warm_start_from_targets: bool = True
     # How many of the latest iterations' solutions W^k is trained on: 1 = only iteration k (the
     # paper's GTL-0, warm-started from W^{k-1}); 0 = all iterations so far (nothing solved is wasted).
@@ -75,6 +78,7 @@ class GTLConfig:
         check_float("alpha", self.alpha, 0.0, 10.0)
         check_int("seed", self.seed, 0, 2**63 - 1)
         check_int("max_iterations", self.max_iterations, 1, 10_000)
+        check_float("admm_tol", self.admm_tol, 0.0)
         check_int("train_window", self.train_window, 0)
         for name in ("warm_start_from_targets", "warm_start_network"):
             check(isinstance(getattr(self, name), bool), name, f"must be true or false, got {getattr(self, name)!r}")
@@ -83,7 +87,10 @@ class GTLConfig:
 # Names of TrajectoryNet's activations (network.ACTIVATIONS maps them to torch modules).
 ACTIVATION_NAMES = ("elu", "tanh", "relu", "gelu", "silu", "softsign")
 UPSAMPLE_MODES = ("linear", "nearest")
-LR_SCHEDULES = ("none", "plateau")
+LR_SCHEDULES = ("none", "plateau", "cosine")
+TRAIN_LOSSES = ("problem", "standardised")
+SELECT_BY = ("metric", "loss")
+SELECT_STATISTICS = ("median", "mean")
 
 
 @dataclass(frozen=True)
@@ -128,16 +135,32 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training hyper-parameters.
+    """Training hyper-parameters (gtl_pipeline/training.py documents the loss and the selection).
 
+    Budget: `steps` gradient steps of `batch_size` trajectories; `steps: 0` (the default, for old
+    configs) means `epochs * ceil(n_train / batch_size)` steps. `eval_every`: evaluate (loss and
+    metric on the validation split and on a fixed subset of the training split) every this many
+    steps; 0 = once per epoch's worth of steps.
+    `lr_schedule`: 'cosine' (from `lr` down to `min_lr` over the budget, after the warmup),
+    'plateau' (multiply by `lr_factor` after `lr_patience` evaluations without improvement of the
+    selection quantity, not below `min_lr`) or 'none'. `warmup_steps`: linear ramp of the learning
+    rate from 0 over the first steps (every schedule).
+    `loss`: 'problem' (default): the guided penalty's norm, weights 1/s_c per state channel and
+    1/s_T on T from the problem (`channel_scales`, `T_scale`; Problem.channel_weights), so the fit
+    and ADMM's penalty rho/2 * D are the same function; 'standardised': the per-channel
+    standardised MSE of the paper (an ablation).
+    `select`: which evaluation's weights are returned: 'metric' (the `select_statistic` of the
+    norm-inf error on the problem's error channels over the validation split, in the metric's
+    unit; needs the error channels, otherwise the loss is used) or 'loss' (validation loss).
+    `patience`: stop after this many evaluations without improvement (0: never; the budget ends
+    training). `min_delta`: an evaluation counts as an improvement when the selection quantity is
+    below `best - min_delta`. `num_threads`: torch CPU threads during training (restored
+    afterwards); 0 leaves the setting alone.
     `device`: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N'.
-    `lr_schedule`: 'plateau' (ReduceLROnPlateau on the monitored loss, with `lr_factor`,
-    `lr_patience`, `min_lr`) or 'none'. `min_delta`: an epoch counts as an improvement when
-    the monitored loss is below `best - min_delta`. `num_threads`: torch CPU threads during
-    training (restored afterwards); 0 leaves the setting alone.
     """
 
     epochs: int = 500
+    steps: int = 0
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -151,15 +174,21 @@ class TrainConfig:
     lr_factor: float = 0.5
     lr_patience: int = 20
     min_lr: float = 1e-5
+    warmup_steps: int = 0
+    eval_every: int = 0
+    loss: str = "problem"
+    select: str = "metric"
+    select_statistic: str = "median"
     num_threads: int = 1
 
     def __post_init__(self) -> None:
         check_int("epochs", self.epochs, 0, 10_000_000)
+        check_int("steps", self.steps, 0, 10_000_000_000)
         check_int("batch_size", self.batch_size, 1)
         check_float("lr", self.lr, 0.0, low_open=True)
         check_float("weight_decay", self.weight_decay, 0.0)
         check_float("val_fraction", self.val_fraction, 0.0, 1.0, high_open=True)
-        check_int("patience", self.patience, 1)
+        check_int("patience", self.patience, 0)
         check_float("min_delta", self.min_delta, 0.0)
         check_int("seed", self.seed, 0, 2**63 - 1)
         check_float("gamma", self.gamma, 0.0)
@@ -170,6 +199,11 @@ class TrainConfig:
         check_float("lr_factor", self.lr_factor, 0.0, 1.0, low_open=True, high_open=True)
         check_int("lr_patience", self.lr_patience, 0)
         check_float("min_lr", self.min_lr, 0.0)
+        check_int("warmup_steps", self.warmup_steps, 0)
+        check_int("eval_every", self.eval_every, 0)
+        check_choice("loss", self.loss, TRAIN_LOSSES)
+        check_choice("select", self.select, SELECT_BY)
+        check_choice("select_statistic", self.select_statistic, SELECT_STATISTICS)
         check_int("num_threads", self.num_threads, 0, 1024)
 
     def to_dict(self) -> dict[str, Any]:
@@ -181,18 +215,24 @@ class ExecutionConfig:
     """Where workers run: a backend name of the orchestrator's executor registry, and its options.
 
     The orchestrator checks the name and the options before anything is written; `options` is passed
-    through to the backend (e.g. a Dask scheduler address).
+    through to the backend (e.g. a Dask scheduler address). Where and how a run is executed does not
+    change what it computes: a resumed run may use another execution section (docs/cluster.md).
     """
 
     executor: str = "local"
     workers: int = 0  # 0 = one per core
     options: dict = field(default_factory=dict)
+    # A shard still running after this many seconds is reported as timed out and its worker stopped
+    # (the other shards are recorded; a re-run retries it). None or 0: no limit.
+    shard_timeout_s: float | None = None
 
     def __post_init__(self):
         check(isinstance(self.executor, str) and bool(self.executor), "executor",
               f"must be a backend name, got {self.executor!r}")
         check_int("workers", self.workers, 0, 100_000)
         object.__setattr__(self, "options", check_mapping("options", self.options))
+        if self.shard_timeout_s is not None:
+            check_float("shard_timeout_s", self.shard_timeout_s, 0.0)
 
     @property
     def n_workers(self) -> int:

@@ -23,6 +23,14 @@ from storage import (RunDir, ShardFolder, ShardMeta, TaskBatch, TrajectoryBatch,
 from storage.atomic import atomic_write_bytes
 
 
+class StageError(Exception):
+    """A stage cannot go on, for a reason the user can act on (the CLI prints it as one line)."""
+
+
+class NotEnoughSolvesError(StageError):
+    """Too few successful solves to fit a network on."""
+
+
 @dataclass
 class TaskSet:
     """The tasks one iteration solves: ids, tau and (full GTL) the multipliers they carry."""
@@ -155,18 +163,27 @@ def set_torch_threads(cfg: RunConfig) -> None:
     torch.set_num_threads(os.cpu_count() or 1)
 
 
-def fit_targets(batches: list[TrajectoryBatch]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """(tau, X + Lambda_X, T + Lambda_T) of the successful solves of several batches, and the failure count."""
+def fit_targets(batches: list[TrajectoryBatch], gamma: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(tau, X + Lambda_X, T + Lambda_T) of the successful solves of several batches, and the failure count.
+
+    The stored lam_T is in the guided penalty's units (gamma Lambda_T, see problems/solver.py), hence /gamma."""
     tau, X, T, n_failed = [], [], [], 0
     for data in batches:
         ok = data.outcome != "failed"
         n_failed += int((~ok).sum())
         lam_X = data.lam_X[ok] if data.lam_X is not None else 0.0  # full GTL: fit the shifted solutions
-        lam_T = data.lam_T[ok] if data.lam_T is not None else 0.0
+        lam_T = data.lam_T[ok] / gamma if data.lam_T is not None else 0.0
         tau.append(data.tau[ok])
         X.append(data.X[ok] + lam_X)
         T.append(data.T[ok] + lam_T)
     return np.concatenate(tau), np.concatenate(X), np.concatenate(T), n_failed
+
+
+def training_norm(ctx: Context) -> dict:
+    """What train() needs of the problem: the metric's channels (model selection) and the channel
+    weights of the guided penalty D (the loss: one norm for the fit and ADMM's penalty)."""
+    return {"error_channels": ctx.bundle.error_indices(ctx.problem),
+            "channel_weights": ctx.problem.channel_weights()}
 
 
 def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | None = None) -> dict:
@@ -174,9 +191,10 @@ def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | No
     from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
 
     set_torch_threads(ctx.cfg)
-    tau, X, T, n_failed = fit_targets([load_trajectories(ctx, j) for j in iterations])
+    tau, X, T, n_failed = fit_targets([load_trajectories(ctx, j) for j in iterations], ctx.cfg.gtl.gamma)
     if len(tau) < 2:
-        raise RuntimeError(f"iteration {k}: only {len(tau)} successful solves; nothing to train on")
+        raise NotEnoughSolvesError(f"iteration {k}: only {len(tau)} successful solves (of {len(tau) + n_failed}) in "
+                                   f"iterations {list(iterations)}; nothing to train on (check the problem options)")
     init_state = None
     if init_from is not None:
         init_state = load_checkpoint(ctx.rd.checkpoint(init_from))[0].state_dict()
@@ -184,17 +202,23 @@ def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | No
     if ctx.show_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=ctx.cfg.training.epochs, desc=f"iter {k} train", unit="epoch", dynamic_ncols=True)
+        bar = tqdm(total=None, desc=f"iter {k} train", unit="step", dynamic_ncols=True)
 
     def progress(info: dict):
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix({key: f"{v:.3g}" for key, v in info.items() if key.endswith("loss")})
+            bar.total = info["steps_total"]
+            bar.update(info["step"] - bar.n)
+            bar.set_postfix({key: f"{info[key]:.3g}" for key in ("train_loss", "val_loss", "val_metric_median")
+                             if info.get(key) is not None})
 
-    result = train(tau, X, T, ctx.cfg.training, ctx.cfg.network, init_state=init_state, progress=progress)
+    result = train(tau, X, T, ctx.cfg.training, ctx.cfg.network, init_state=init_state, progress=progress,
+                   **training_norm(ctx))
     if bar is not None:
         bar.close()
     summary = {"iteration": k, "n_train": result.n_train, "n_val": result.n_val, "best_epoch": result.best_epoch,
+               "best_step": result.best_step, "steps_run": result.steps_run, "selected_by": result.selected_by,
+               "best_val_metric": result.best_val_metric, "best_train_metric": result.best_train_metric,
+               "train_samples_per_s": float(result.train_samples_per_s),
                "best_val_loss": float(result.best_val_loss), "wall_time_s": float(result.wall_time_s),
                "n_failed_excluded": n_failed, "warm_start": init_state is not None,
                "trained_on_iterations": list(iterations)}
@@ -202,6 +226,9 @@ def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | No
     ctx.rd.prepare_shard(k, "checkpoint", path)
     save_checkpoint(path, result.net, {"problem": ctx.problem.name, "state_names": ctx.problem.state_names,
                                        "param_names": ctx.problem.task_space.names, "iteration": k,
+                                       # the task ranges trained on: `gtl predict` refuses tasks outside them
+                                       "param_low": [float(v) for v in ctx.problem.task_space.low],
+                                       "param_high": [float(v) for v in ctx.problem.task_space.high],
                                        "training": summary})
     ctx.rd.record_shard(k, "checkpoint", path, len(tau))
     atomic_write_bytes(ctx.rd.training_path(k), json.dumps({**summary, "history": result.history}, indent=1).encode())

@@ -15,6 +15,7 @@ from .base import Method
 METHODS = {
     "regression": "orchestrator.methods.regression:Regression",
     "gtl0": "orchestrator.methods.gtl0:GTL0",
+    "gtl": "orchestrator.methods.gtl:GTL",
 }
 
 
