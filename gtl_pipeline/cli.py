@@ -20,20 +20,53 @@ class UserError(click.ClickException):
     exit_code = 2
 
 
+def _user_error_types() -> tuple[type, ...]:
+    """Exceptions a user can act on. Orchestrator types are looked up only when their module was
+    imported (if it was not, nothing of that kind can have been raised), so `gtl inspect` stays light."""
+    from storage import StorageError
+
+    types = [ConfigError, StorageError, FileNotFoundError]
+    for module, name in (("orchestrator.dispatch", "DispatchError"), ("orchestrator.stages", "StageError")):
+        mod = sys.modules.get(module)
+        if mod is not None and hasattr(mod, name):
+            types.append(getattr(mod, name))
+    return tuple(types)
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message on one line (a DispatchError lists one failed shard per line)."""
+    text = ""
+    for line in (line.strip() for line in str(exc).splitlines()):
+        if line:
+            text += ("" if not text else " " if text.endswith(":") else "; ") + line
+    return text or type(exc).__name__
+
+
 def _fail_cleanly(fn):
     """Turn the errors a user can act on into one clear line instead of a traceback."""
     import functools
-
-    from storage import RunDirError, ShardError
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (ConfigError, ShardError, RunDirError, FileNotFoundError) as exc:
-            raise UserError(str(exc)) from None
+        except click.ClickException:
+            raise
+        except Exception as exc:
+            if isinstance(exc, _user_error_types()):
+                raise UserError(_one_line(exc)) from None
+            raise
 
     return wrapper
+
+
+def _lock_existing_run(run_dir):
+    """The exclusive lock of an existing run (a folder that is not a run gets no lock file)."""
+    from storage import RunDir
+
+    rd = RunDir(run_dir)
+    rd.load()  # RunDirError: not a run directory
+    return rd.exclusive()
 
 
 def _echo_json(obj) -> None:
@@ -112,13 +145,14 @@ def solve(config_path, n_tasks, out, seed, as_json):
     check_run_config(cfg)
     problem = cfg.make_problem()
     rd = RunDir(out)
-    rd.create(cfg.raw, config_to_yaml(cfg))
-    ctx = Context(rd, cfg, problem, cfg.bundle, show_progress=not as_json)
-    tasks = TaskSet(*sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0))
-    t0 = time.perf_counter()
-    shards = write_tasks(ctx, rd.shards_of(0, "tasks"), tasks, 0)
-    solve_stage(ctx, 0, shards)
-    wall = time.perf_counter() - t0
+    with rd.exclusive():  # a second command on the same folder refuses
+        rd.create(cfg.raw, config_to_yaml(cfg))
+        ctx = Context(rd, cfg, problem, cfg.bundle, show_progress=not as_json)
+        tasks = TaskSet(*sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0))
+        t0 = time.perf_counter()
+        shards = write_tasks(ctx, rd.shards_of(0, "tasks"), tasks, 0)
+        solve_stage(ctx, 0, shards)
+        wall = time.perf_counter() - t0
     full = summarize(rd.trajectories_dir(0))
     if as_json:
         _echo_json({"out": str(rd.root), "wall_s": wall, **full["trajectories"]})
@@ -166,6 +200,11 @@ def solve_shard_cmd(shard, out, config_path):
 @_fail_cleanly
 def train(run_dir, k):
     """(Re)train W^k on iteration k's stored trajectories and republish the targets of iteration k+1."""
+    with _lock_existing_run(run_dir):  # a second command on the same run refuses
+        _train(run_dir, k)
+
+
+def _train(run_dir, k):
     from orchestrator.methods import get_method
     from orchestrator.stages import open_run, publish_targets, train_stage
 
@@ -189,16 +228,39 @@ def train(run_dir, k):
 @click.option("--run-dir", required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--no-control", is_flag=True, help="Skip the Regression data-size control.")
 @click.option("--json", "as_json", is_flag=True)
+@click.option("--split", type=click.Choice(["test", "validation"]), default="test", show_default=True,
+              help="Held-out test tasks (report) or validation tasks (choose settings).")
 @_fail_cleanly
-def evaluate(run_dir, no_control, as_json):
-    """Held-out errors of every iteration's network (vs original optimum and vs guided solution)."""
+def evaluate(run_dir, no_control, as_json, split):
+    """Held-out errors of every iteration's network (vs original optimum and vs guided solution).
+
+    `--split validation` evaluates on the validation tasks (evaluation.validation_seed): use it for
+    every choice of settings; the test split is for reporting only."""
     from orchestrator.evaluation import evaluate_run, format_evaluation
 
-    result = evaluate_run(run_dir, control=not no_control, show_progress=not as_json)
+    with _lock_existing_run(run_dir):  # a second command on the same run refuses
+        result = evaluate_run(run_dir, control=not no_control, show_progress=not as_json, split=split)
     if as_json:
         _echo_json(result)
     else:
         click.echo(format_evaluation(result))
+
+
+@main.command()
+@click.argument("run_dirs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--out", default=None, type=click.Path(file_okay=False),
+              help="Output folder (default: RUN_DIR/report of the first run).")
+@click.option("--sweep", "n_sweep", default=41, show_default=True, type=click.IntRange(3, 2000),
+              help="Tasks along the continuity sweep (solved once, then reused).")
+@click.option("--no-progress", is_flag=True)
+@_fail_cleanly
+def report(run_dirs, out, n_sweep, no_progress):
+    """Figures and a Markdown summary of evaluated runs (several RUN_DIRS: seeds of one setting)."""
+    from orchestrator.report import write_report
+
+    with _lock_existing_run(run_dirs[0]):
+        path = write_report(run_dirs, out, n_sweep=n_sweep, show_progress=not no_progress)
+    click.echo(f"wrote {path}")
 
 
 @main.command()
@@ -220,30 +282,59 @@ def inspect(path, as_json):
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option("--tau", "tau_items", multiple=True, help="name=value, one per task parameter.")
 @click.option("--out", type=click.Path(dir_okay=False), help="Write X [L_T, p] and T to this .npz.")
+@click.option("--allow-extrapolation", is_flag=True, help="Predict for a task outside the ranges trained on.")
 @click.option("--json", "as_json", is_flag=True)
 @_fail_cleanly
-def predict(checkpoint, tau_items, out, as_json):
+def predict(checkpoint, tau_items, out, allow_extrapolation, as_json):
     """Predict the trajectory of one task with a trained network."""
+    import math
+
+    given = {}
+    for item in tau_items:  # parsed before the checkpoint is loaded: a typo fails fast
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise UserError(f"--tau {item!r}: expected name=value")
+        if name in given:
+            raise UserError(f"--tau {name}: given more than once")
+        try:
+            v = float(value)
+        except ValueError:
+            raise UserError(f"--tau {name}: {value!r} is not a number") from None
+        if not math.isfinite(v):
+            raise UserError(f"--tau {name}: must be a finite number, got {value!r}")
+        given[name] = v
+
     from gtl_pipeline.training import load_checkpoint
 
     net, meta = load_checkpoint(checkpoint)
     names = meta.get("param_names") or []
-    given = {}
-    for item in tau_items:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise UserError(f"--tau {item!r}: expected name=value")
-        given[name] = float(value)
     missing = [n for n in names if n not in given]
     unknown = [n for n in given if n not in names]
     if missing or unknown:
         raise UserError(f"--tau: missing {missing}, unknown {unknown}; parameters are {names}")
     tau = np.array([[given[n] for n in names]])
+    low, high = meta.get("param_low"), meta.get("param_high")
+    if low is None or high is None or len(low) != len(names) or len(high) != len(names):
+        in_range = None
+        click.echo(f"warning: {checkpoint} records no task ranges (written before they were stored): the range it "
+                   "was trained on is unknown, so tau is not checked against it", err=True)
+    else:
+        outside = [f"{n}={v:g} is outside [{lo:g}, {hi:g}]" for n, v, lo, hi in zip(names, tau[0], low, high)
+                   if not lo <= v <= hi]
+        in_range = not outside
+        if outside and not allow_extrapolation:
+            raise UserError(f"--tau {outside[0]}, the range the network was trained on "
+                            "(pass --allow-extrapolation to predict anyway)")
     X, T = net.predict(tau)
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(T))):
+        raise UserError(f"{checkpoint}: the prediction for this task is not finite")
     if out:
         np.savez(out, X=X[0], T=T[0], tau=tau[0], state_names=np.array(meta.get("state_names", [])))
     if as_json or not out:
-        _echo_json({"T": float(T[0]), "X": X[0].tolist(), "state_names": meta.get("state_names")})
+        click.echo(json.dumps({"T": float(T[0]), "X": X[0].tolist(), "state_names": meta.get("state_names"),
+                               "tau": dict(zip(names, tau[0].tolist())), "in_training_range": in_range},
+                              indent=1, allow_nan=False))
 
 
 @main.command()

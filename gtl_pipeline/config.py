@@ -241,12 +241,22 @@ class ExecutionConfig:
 
 @dataclass(frozen=True)
 class EvaluationConfig:
+    """Held-out evaluation. `seed` draws the test tasks (never used for a choice); `validation_seed`
+    draws the validation tasks that `gtl evaluate --split validation` uses for choosing settings
+    (rho, training budget, ...). `central_fraction` < 1 samples both from the central part of each
+    task range (the paper's hardware protocol used the central 90%)."""
+
     n_tasks: int = 200
     seed: int = 10_000
-    thresholds: tuple[float, ...] = (0.01, 0.05)
+    validation_seed: int = 20_000
+    central_fraction: float = 1.0
+    thresholds: tuple[float, ...] = (0.01, 0.015, 0.05)
     n_boot: int = 2000
 
     def __post_init__(self):
+        check_int("validation_seed", self.validation_seed, 0, 2**63 - 1)
+        check(self.validation_seed != self.seed, "validation_seed", "must differ from evaluation.seed (test tasks)")
+        check_float("central_fraction", self.central_fraction, 0.0, 1.0, low_open=True)
         check(isinstance(self.thresholds, (list, tuple)) and len(self.thresholds) > 0, "thresholds",
               f"must be a list of positive numbers, got {self.thresholds!r}")
         object.__setattr__(self, "thresholds", tuple(

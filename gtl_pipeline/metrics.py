@@ -2,7 +2,7 @@
 
 * :func:`norm_inf_error`: per task, the max over time samples and the chosen state channels of
   ``|X_pred - X_ref|`` (the paper reports it on the joint positions).
-* :func:`summarize_errors`: n, mean, median, mode, p90, max and the fractions above thresholds.
+* :func:`summarize_errors`: n, mean, median, mode, p90, p95, max and the fractions above thresholds.
   The *mode* of this continuous distribution is the peak of a histogram of ``log10(error)`` with a
   fixed number of equal-width bins (default 50) spanning the observed range; the reported mode is
   ``10 ** centre`` of the fullest bin (the lowest such bin on ties).  The log scale matches the way
@@ -87,7 +87,7 @@ def histogram_mode(errors: np.ndarray, bins: int = MODE_BINS) -> float:
 def summarize_errors(
     errors: Iterable[float], thresholds: Sequence[float] = (0.01,), mode_bins: int = MODE_BINS
 ) -> dict[str, Any]:
-    """Summary of per-task errors: n, mean, median, mode (see module docstring), p90, max and
+    """Summary of per-task errors: n, mean, median, mode (see module docstring), p90, p95, max and
     ``frac_above_<thr>`` (fraction strictly above each threshold).  Non-finite errors are left out
     of every statistic and counted in ``n_nonfinite``; ``n`` counts the finite ones."""
     e = np.asarray(list(errors) if not isinstance(errors, np.ndarray) else errors, dtype=np.float64)
@@ -96,7 +96,7 @@ def summarize_errors(
     f = e[finite]
     out: dict[str, Any] = {"n": int(f.size), "n_nonfinite": int((~finite).sum())}
     if f.size == 0:
-        out.update(mean=math.nan, median=math.nan, mode=math.nan, p90=math.nan, max=math.nan)
+        out.update(mean=math.nan, median=math.nan, mode=math.nan, p90=math.nan, p95=math.nan, max=math.nan)
         for thr in thresholds:
             out[threshold_key(thr)] = math.nan
         return out
@@ -105,6 +105,7 @@ def summarize_errors(
         median=float(np.median(f)),
         mode=histogram_mode(f, mode_bins),
         p90=float(np.percentile(f, 90)),
+        p95=float(np.percentile(f, 95)),
         max=float(f.max()),
     )
     for thr in thresholds:

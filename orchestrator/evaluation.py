@@ -20,20 +20,27 @@ import numpy as np
 
 from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors
 from orchestrator.methods import get_method
-from orchestrator.sampling import EVALUATION_ITERATION, sample_tasks
-from orchestrator.stages import Context, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage, write_tasks
+from orchestrator.sampling import EVALUATION_ITERATION, VALIDATION_ITERATION, central, sample_tasks
+from orchestrator.stages import (Context, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage,
+                                 training_norm, write_tasks)
 from orchestrator.validate import validate_predictions
 from storage.atomic import atomic_write_bytes, sha256_file
 
 EV = EVALUATION_ITERATION
 
 
-def _solved(ctx: Context, name: str, tasks: TaskSet, Z_X=None, Z_T=None, rho=0.0):
-    """Task shards + solutions under evaluation/<name>/ (idempotent), sorted by task id."""
-    folder = ctx.rd.evaluation_shards(name, "tasks", EV)
-    out = ctx.rd.evaluation_shards(name, "trajectories", EV)
-    shards = write_tasks(ctx, folder, tasks, EV, Z_X=Z_X, Z_T=Z_T, rho=rho)
-    solve_stage(ctx, EV, shards, out=out, desc=f"eval {name}")
+# split -> (seed, iteration number of its shards, prefix of its folders and result files)
+SPLITS = {"test": lambda ev: (ev.seed, EV, ""),
+          "validation": lambda ev: (ev.validation_seed, VALIDATION_ITERATION, "validation_")}
+
+
+def _solved(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0):
+    """Task shards + solutions under evaluation/<name>/ (idempotent), sorted by task id; `it` is
+    the iteration number the shards are recorded under (EV for test tasks)."""
+    folder = ctx.rd.evaluation_shards(name, "tasks", it)
+    out = ctx.rd.evaluation_shards(name, "trajectories", it)
+    shards = write_tasks(ctx, folder, tasks, it, Z_X=Z_X, Z_T=Z_T, rho=rho)
+    solve_stage(ctx, it, shards, out=out, desc=f"eval {name}")
     batch = out.read_trajectories()
     return batch.select(np.argsort(batch.task_id))
 
@@ -43,23 +50,57 @@ def _control_model(ctx: Context, k_max: int):
     from gtl_pipeline.training import save_checkpoint, train
 
     rd, cfg, problem = ctx.rd, ctx.cfg, ctx.problem
-    path = rd.evaluation_dir() / f"control_regression_upto_{k_max:03d}.pt"
+    path = rd.control_checkpoint_path(k_max)
     parts = [rd.shards_of(0, "trajectories").read_trajectories()]
     for k in range(1, k_max + 1):
         tasks = TaskSet(*sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k))
-        parts.append(_solved(ctx, f"control_originals_iter_{k:03d}", tasks))
+        parts.append(_solved(ctx, f"control_originals_iter_{k:03d}", tasks, EV))
     n_seen = sum(len(p) for p in parts)  # tasks seen, as GTL-0 counts them (failed solves included)
     if path.exists():
         return path, n_seen
     tau, X, T, _ = fit_targets(parts)
     set_torch_threads(cfg)
-    res = train(tau, X, T, cfg.training, cfg.network)
+    res = train(tau, X, T, cfg.training, cfg.network, **training_norm(ctx))
     save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen,
                                     "param_names": problem.task_space.names, "state_names": problem.state_names})
     return path, n_seen
 
 
-def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> dict:
+def _baseline_rows(ctx: Context, tau, originals, ok_orig, ch, rows, errors, feasibility) -> list[str]:
+    """Baselines (gtl_pipeline/baselines.py: kNN, polynomial ridge, per side of the bundle's switch
+    parameter) fitted on iteration 0's original optima, parameters chosen on a split of those; scored
+    against the original optima only (no guided solves). Appends to rows/errors/feasibility."""
+    from gtl_pipeline.baselines import fit_baselines
+
+    cfg, problem, bundle, ev = ctx.cfg, ctx.problem, ctx.bundle, ctx.cfg.evaluation
+    b_tau, b_X, b_T, _ = fit_targets([ctx.rd.shards_of(0, "trajectories").read_trajectories()])
+    if len(b_tau) < 3:
+        return []
+    fits = fit_baselines(b_tau, b_X, b_T, ch, split_index=bundle.switch_index(problem),
+                         val_fraction=max(cfg.training.val_fraction, 0.1), seed=cfg.training.seed,
+                         statistic=cfg.training.select_statistic)
+    names = []
+    for f in fits:
+        name = f"baseline_{f.name}"
+        Z_X, Z_T = f.model.predict(tau)
+        e = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
+        nan = np.full_like(e, np.nan)
+        errors[name] = {"vs_original": e, "vs_guided": nan,
+                        "T_vs_original": np.where(ok_orig, np.abs(Z_T - originals.T), np.nan), "T_vs_guided": nan}
+        feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
+        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"]}
+        rows.append({"model": name, "iteration": None, "vs": "original",
+                     **summarize_errors(e[np.isfinite(e)], ev.thresholds),
+                     "T_mean_abs": float(np.nanmean(errors[name]["T_vs_original"])),
+                     "prediction_feasible": feas["pass_fraction"], "baseline_params": f.params,
+                     "baseline_val_metric": f.val_metric})
+        names.append(name)
+    return names
+
+
+def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, split: str = "test") -> dict:
+    """Errors of every iteration's network on held-out tasks: `split` 'test' (evaluation.seed, for
+    reporting only) or 'validation' (evaluation.validation_seed, for every choice of settings)."""
     from gtl_pipeline.training import load_checkpoint
 
     ctx = open_run(run_dir, show_progress=show_progress)
@@ -69,9 +110,13 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
     iterations = rd.completed_iterations()
     if not iterations:
         raise RuntimeError(f"{rd.root}: no completed iteration to evaluate")
-    test = TaskSet(*sample_tasks(problem.task_space, ev.n_tasks, ev.seed, EV))
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {sorted(SPLITS)}, got {split!r}")
+    seed, it, prefix = SPLITS[split](ev)
+    space = central(problem.task_space, ev.central_fraction)
+    test = TaskSet(*sample_tasks(space, ev.n_tasks, seed, it))
     tau = test.tau
-    originals = _solved(ctx, "originals", test)
+    originals = _solved(ctx, f"{prefix}originals", test, it)
     models = [(method.label(k), rd.checkpoint(k), k) for k in iterations]
     if control and iterations[-1] > 0 and method.guided(iterations[-1]):
         path, n_seen = _control_model(ctx, iterations[-1])
@@ -85,40 +130,49 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True) -> d
         # The folder is keyed by the checkpoint's checksum: a retrained network gets fresh guided
         # solves instead of silently reusing those of its predecessor.
         key = sha256_file(path)[:10]
-        guided = _solved(ctx, f"guided_{name}_{key}", test, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
+        guided = _solved(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
         ok_g = guided.outcome != "failed"
         e_orig = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
         e_guided = np.where(ok_g, norm_inf_error(Z_X, guided.X, ch), np.nan)
-        errors[name] = {"vs_original": e_orig, "vs_guided": e_guided}
+        errors[name] = {"vs_original": e_orig, "vs_guided": e_guided,
+                        "T_vs_original": np.where(ok_orig, np.abs(Z_T - originals.T), np.nan),
+                        "T_vs_guided": np.where(ok_g, np.abs(Z_T - guided.T), np.nan)}
         cost_ratio = guided.cost[ok_g & ok_orig] / originals.cost[ok_g & ok_orig]
         # Is the prediction itself physically feasible? (independent re-check, when the problem has one)
         feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
         feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"]}
         for ref, e in (("original", e_orig), ("guided", e_guided)):
             s = summarize_errors(e[np.isfinite(e)], ev.thresholds)
-            rows.append({"model": name, "iteration": k, "vs": ref, **s, "prediction_feasible": feas["pass_fraction"]})
+            eT = errors[name][f"T_vs_{ref}"]
+            rows.append({"model": name, "iteration": k, "vs": ref, **s, "T_mean_abs": float(np.nanmean(eT)),
+                         "prediction_feasible": feas["pass_fraction"]})
         rows[-1]["guided_cost_over_optimal_median"] = float(np.median(cost_ratio)) if cost_ratio.size else float("nan")
         rows[-1]["guided_failed"] = int((~ok_g).sum())
+    baselines = _baseline_rows(ctx, tau, originals, ok_orig, ch, rows, errors, feasibility)
     comparisons = []
     last = models[len(iterations) - 1][0]
-    for other in [m[0] for m in models if m[0] != last]:
+    for other in [m[0] for m in models if m[0] != last] + baselines:
         for ref in ("vs_original", "vs_guided"):
             a, b = errors[last][ref], errors[other][ref]
             both = np.isfinite(a) & np.isfinite(b)
+            if not both.any():  # baselines have no guided solves
+                continue
             for stat in ("mean", "median"):
                 ci = paired_bootstrap_ci(a[both], b[both], statistic=stat, n_boot=ev.n_boot, seed=ev.seed)
                 comparisons.append({"a": last, "b": other, "errors": ref, "statistic": stat,
                                     **{k: float(v) for k, v in ci.items()}, "n": int(both.sum())})
-    result = {"run_dir": str(rd.root), "problem": problem.name, "method": method.name, "n_test": int(ev.n_tasks),
+    result = {"run_dir": str(rd.root), "problem": problem.name, "method": method.name, "split": split,
+              "seed": int(seed), "central_fraction": ev.central_fraction, "n_test": int(ev.n_tasks),
               "error_channels": bundle.error_channel_names(problem), "error_unit": bundle.metric.unit,
               "rho": cfg.gtl.rho, "original_failed": int((~ok_orig).sum()), "rows": rows,
               "comparisons": comparisons, "prediction_feasibility": feasibility,
-              "models": {name: (None if k is None else int(k)) for name, _, k in models}}
-    out = rd.evaluation_dir() / "results.json"
+              "models": {name: (None if k is None else int(k)) for name, _, k in models},
+              "baselines": baselines}
+    out = rd.evaluation_file("results", prefix)
     atomic_write_bytes(out, json.dumps(result, indent=1, default=float).encode())
     buf = io.BytesIO()
     np.savez(buf, **{f"{m}__{r}": v for m, d in errors.items() for r, v in d.items()})
-    atomic_write_bytes(rd.evaluation_dir() / "errors.npz", buf.getvalue())
+    atomic_write_bytes(rd.evaluation_file("errors", prefix), buf.getvalue())
     return result
 
 
@@ -129,7 +183,7 @@ def evaluation_figure(run_dir, n_examples: int = 3):
 
     ctx = open_run(run_dir, show_progress=False)
     rd, problem, bundle = ctx.rd, ctx.problem, ctx.bundle
-    errors_path, results_path = rd.evaluation_dir() / "errors.npz", rd.evaluation_dir() / "results.json"
+    errors_path, results_path = rd.evaluation_file("errors"), rd.evaluation_file("results")
     if not errors_path.exists() or not results_path.exists():
         raise FileNotFoundError(f"{errors_path}: run `gtl evaluate --run-dir {run_dir}` first")
     npz = np.load(errors_path)
@@ -154,8 +208,8 @@ def evaluation_figure(run_dir, n_examples: int = 3):
 
 def format_evaluation(result: dict) -> str:
     thr = [k for k in result["rows"][0] if k.startswith("frac_above_")]
-    cols = ["model", "vs", "n", "mean", "median", "mode", *thr, "prediction_feasible"]
-    lines = [f"problem {result['problem']}, {result['n_test']} held-out tasks, norm-inf error on "
+    cols = ["model", "vs", "n", "mean", "median", "mode", "p95", *thr, "T_mean_abs", "prediction_feasible"]
+    lines = [f"problem {result['problem']}, {result['n_test']} {result.get('split', 'test')} tasks, norm-inf error on "
              f"{', '.join(result['error_channels'])} [{result.get('error_unit', '')}], rho = {result['rho']}", format_table(result["rows"], cols), "",
              "paired bootstrap (a - b, 95% CI):"]
     for c in result["comparisons"]:

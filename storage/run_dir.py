@@ -11,16 +11,22 @@ import contextlib
 import fcntl
 import json
 import os
+import re
+import socket
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Iterator
 
 from .atomic import atomic_write_bytes, sha256_file
-from .errors import CorruptShardError, RunDirError
+from .errors import CorruptShardError, RunDirError, RunLockedError
 
 MANIFEST = "manifest.json"
 CONFIG_YAML = "config.yaml"
 LOCK = ".manifest.lock"
+RUN_LOCK = ".run.lock"  # held for a whole command that writes into the run (RunDir.exclusive)
+_TEMP_RE = re.compile(r"^\..+\.tmp$")  # storage.atomic's temporaries: .<name>.<random>.tmp
 MANIFEST_VERSION = 1
 DONE = "done"
 
@@ -37,11 +43,54 @@ def _jsonable(obj: Any, what: str) -> Any:
         raise RunDirError(f"{what} is not JSON-serialisable: {exc}") from exc
 
 
+# Run locks this process holds: (pid, lock path) -> [open lock file, depth]. flock belongs to an open
+# file, so a nested exclusive() in the same process must reuse the first one instead of opening again.
+_HELD: dict[tuple[int, str], list] = {}
+_HELD_GUARD = threading.Lock()
+
+
+def _open_by_live_process(paths: set[str]) -> set[str]:
+    """Which of `paths` some live process has open (Linux /proc; elsewhere: none known)."""
+    found: set[str] = set()
+    proc = Path("/proc")
+    if not paths or not proc.is_dir():
+        return found
+    for pid_dir in proc.iterdir():
+        if not pid_dir.name.isdigit():
+            continue
+        try:
+            for fd in (pid_dir / "fd").iterdir():
+                with contextlib.suppress(OSError):
+                    target = os.readlink(fd)
+                    if target in paths:
+                        found.add(target)
+        except OSError:  # the process ended, or its fds are not ours to see
+            continue
+    return found
+
+
+def _lock_holder(lock) -> str:
+    """Who holds the run lock, from what the holder wrote into the lock file."""
+    for _ in range(5):  # the holder writes its pid just after taking the lock
+        lock.seek(0)
+        text = lock.read().strip()
+        if text:
+            break
+        time.sleep(0.05)
+    try:
+        info = json.loads(text)
+        return (f"pid {int(info['pid'])} on {info.get('host', '?')} ({info.get('command', '?')}, "
+                f"since {info.get('since', '?')})")
+    except (ValueError, KeyError, TypeError):
+        return "another process (pid not recorded)"
+
+
 class RunDir:
     """Paths of one run and its manifest.json (config snapshot, iteration states, shards)."""
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).absolute()  # paths it hands out must not depend on a later chdir
+        self.removed_temporaries: list[Path] = []  # what exclusive() cleaned up (stale atomic-write temps)
 
     # ------------------------------------------------------------------ layout
     @staticmethod
@@ -68,6 +117,17 @@ class RunDir:
 
     def evaluation_dir(self) -> Path:
         return self.root / "evaluation"
+
+    def evaluation_file(self, kind: str, prefix: str = "") -> Path:
+        """evaluation/<prefix>results.json ('results') or <prefix>errors.npz ('errors')."""
+        names = {"results": "results.json", "errors": "errors.npz"}
+        if kind not in names:
+            raise RunDirError(f"evaluation file kind {kind!r}: expected one of {sorted(names)}")
+        return self.evaluation_dir() / f"{prefix}{names[kind]}"
+
+    def control_checkpoint_path(self, k_max: int) -> Path:
+        """The equal-data Regression control of iterations 0..k_max (trained by the evaluation)."""
+        return self.evaluation_dir() / f"control_regression_upto_{int(k_max):03d}.pt"
 
     def shard_path(self, k: int, kind: str, index: int, ext: str = "parquet") -> Path:
         """e.g. shard_path(0, 'trajectories', 3, 'mcap') -> iter_000/trajectories/shard_00003.mcap"""
@@ -121,6 +181,79 @@ class RunDir:
                 yield
             finally:
                 fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+
+    @contextlib.contextmanager
+    def exclusive(self) -> Iterator["RunDir"]:
+        """Hold the run's exclusive lock for a whole command that writes into the run.
+
+        A non-blocking flock on RUN_DIR/.run.lock: a second command on the same run refuses at once
+        with RunLockedError naming the holder (its pid, host, command, which the holder writes into
+        the lock file). The kernel drops the lock when the holder dies, however it dies, so a crash
+        never leaves the run locked (spawned workers do not inherit the descriptor). Re-entrant in a
+        process. Creates the run folder: callers validate a new run's config first.
+
+        On the first acquisition, temporaries of a killed writer (`.<name>.<random>.tmp`, see
+        storage/atomic.py) are removed: no other command writes into the run while the lock is held,
+        so a temporary older than the acquisition that no live process holds open is stale.
+        """
+        self.root.mkdir(parents=True, exist_ok=True)
+        key = (os.getpid(), str((self.root / RUN_LOCK).resolve()))
+        with _HELD_GUARD:
+            held = _HELD.get(key)
+            if held is not None:
+                held[1] += 1
+        if held is not None:
+            try:
+                yield self
+            finally:
+                with _HELD_GUARD:
+                    held[1] -= 1
+            return
+        lock = open(self.root / RUN_LOCK, "a+")
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_holder(lock)
+            lock.close()
+            raise RunLockedError(self.root, holder) from None
+        acquired = time.time()
+        try:
+            lock.seek(0)
+            lock.truncate()
+            lock.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now(),
+                                   "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])[:500]}) + "\n")
+            lock.flush()
+            with _HELD_GUARD:
+                _HELD[key] = [lock, 1]
+            self.removed_temporaries = self._remove_stale_temporaries(acquired)
+            yield self
+        finally:
+            with _HELD_GUARD:
+                _HELD.pop(key, None)
+            with contextlib.suppress(OSError):
+                lock.seek(0)
+                lock.truncate()
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+            lock.close()
+
+    def _remove_stale_temporaries(self, before: float) -> list[Path]:
+        """Delete atomic-write temporaries older than `before` that no live process has open."""
+        candidates = []
+        for folder, _dirs, files in os.walk(self.root):
+            for name in files:
+                if _TEMP_RE.match(name):
+                    path = Path(folder) / name
+                    with contextlib.suppress(OSError):
+                        if path.lstat().st_mtime < before:
+                            candidates.append(path)
+        busy = _open_by_live_process({os.path.realpath(p) for p in candidates})
+        removed = []
+        for path in candidates:
+            if os.path.realpath(path) not in busy:
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
+                    removed.append(path)
+        return removed
 
     def _save(self, manifest: dict[str, Any]) -> None:
         manifest["updated"] = _now()

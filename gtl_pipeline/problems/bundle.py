@@ -57,6 +57,8 @@ class ProblemBundle:
     trajectory_figure: "module:function" f(X, T, tau: dict, U=None, extras=None) -> matplotlib Figure,
                or None (a generic per-state figure is drawn).
     smoke_options: problem options of a tiny instance, for the contract test and smoke runs.
+    switch_parameter: a task parameter across whose sign the solution map is known to jump (None: no
+               known switch); the piecewise baseline (gtl_pipeline/baselines.py) fits each side apart.
     """
 
     name: str
@@ -67,6 +69,11 @@ class ProblemBundle:
     # Options of a tiny instance (few knots, few samples): what the contract test over every problem
     # and quick smoke runs use, so a new problem needs no test code of its own to be checked end to end.
     smoke_options: Mapping[str, Any] = field(default_factory=dict)
+    switch_parameter: str | None = None
+    # What `gtl report` draws: the states of its trajectory figure (None: the first two metric
+    # channels) and the task parameter its continuity sweep varies (None: the first one).
+    report_channels: tuple[str, ...] | None = None
+    sweep_parameter: str | None = None
     doc: str = ""
 
     def problem_class(self) -> type:
@@ -82,8 +89,24 @@ class ProblemBundle:
     def error_indices(self, problem) -> list[int]:
         return self.metric.indices(list(problem.state_names))
 
+    def switch_index(self, problem) -> int | None:
+        """Index in tau of `switch_parameter` (None without one)."""
+        if self.switch_parameter is None:
+            return None
+        names = list(problem.task_space.names)
+        if self.switch_parameter not in names:
+            raise ValueError(f"switch_parameter {self.switch_parameter!r} is not a task parameter ({names})")
+        return names.index(self.switch_parameter)
+
     def error_channel_names(self, problem) -> list[str]:
         return [problem.state_names[i] for i in self.error_indices(problem)]
+
+    def report_channel_names(self, problem) -> list[str]:
+        names = list(self.report_channels) if self.report_channels else self.error_channel_names(problem)[:2]
+        missing = [n for n in names if n not in problem.state_names]
+        if missing:
+            raise ValueError(f"{self.name}: report channels {missing} are not states")
+        return names
 
     def figure(self, X: np.ndarray, T: float, tau: Mapping[str, float], U=None, extras=None, state_names=None):
         """The problem's figure of one trajectory (a generic state plot without one)."""

@@ -9,7 +9,10 @@ BUNDLE = ProblemBundle(
     validator="gtl_pipeline.problems.swingup.validator:VALIDATOR",
     metric=ErrorMetric(unit="rad", channels=("pole_theta",)),
     trajectory_figure="gtl_pipeline.problems.swingup.figures:trajectory_figure",
+    report_channels=("pole_theta", "cart_x"),
+    sweep_parameter="initial_angle",  # the swing direction flips at 0: the switching surface
     smoke_options={"intervals": 30, "L_T": 64},
+    switch_parameter="initial_angle",  # the swing direction flips at theta0 = 0
     doc=__doc__,
 )
 

@@ -9,6 +9,8 @@ BUNDLE = ProblemBundle(
     validator="gtl_pipeline.problems.talos_walk.validator:VALIDATOR",
     metric=ErrorMetric(unit="rad", channels=None),  # the 12 joint positions
     trajectory_figure="gtl_pipeline.problems.talos_walk.figures:trajectory_figure",
+    report_channels=("leg_left_5_joint", "leg_right_5_joint"),  # the ankle pitch joints (the paper's Fig. 3)
+    sweep_parameter="step_length",
     smoke_options={"knots": 8, "L_T": 50},
     doc=__doc__,
 )

@@ -1,0 +1,223 @@
+"""`gtl report RUN_DIR [RUN_DIR ...]`: PNG figures and a Markdown summary of evaluated runs.
+
+- fig_trajectories.png: report channels of sampled held-out tasks: optimum, guided solution and the
+  predictions of the first and last model (the paper's Fig. 3);
+- fig_continuity.png: one channel at 20% of the trajectory along a sweep of one task parameter
+  (others at the centre of their range), for the original optima (cold solves), the guided solutions
+  of the last model and every model's predictions, with jump counts (the paper's Fig. 4);
+- fig_errors.png: per-task error distributions of every model, vs original and vs guided (Fig. 5);
+- fig_training.png: training curves of every iteration;
+- report.md: the Table II analogue (mean, mode, > 0.01, > 0.015, median, p95, error on T) with the
+  run's N, rho, seeds and wall time; with several run directories (training seeds) each statistic is
+  given as mean +- standard deviation over the runs.
+
+The sweep's solves land in RUN_DIR/evaluation/sweep_<parameter>/ like every other evaluation solve
+(a re-run computes nothing new). Run `gtl evaluate` first.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gtl_pipeline.metrics import summarize_errors
+from orchestrator.methods import get_method
+from orchestrator.sampling import SWEEP_ITERATION, central
+from orchestrator.stages import TaskSet, open_run
+from storage.atomic import atomic_write_bytes
+
+REPORT_THRESHOLDS = (0.01, 0.015)  # the paper's columns (0.01 rad: the real robot's tracking tolerance)
+PHASE = 0.2  # the continuity figure samples each trajectory at 20% of its duration (as the paper's Fig. 4)
+
+
+def _load_results(rd) -> tuple[dict, dict]:
+    path, errors = rd.evaluation_file("results"), rd.evaluation_file("errors")
+    if not path.exists() or not errors.exists():
+        raise FileNotFoundError(f"{path}: run `gtl evaluate --run-dir {rd.root}` first")
+    npz = np.load(errors)
+    return json.loads(path.read_text()), {k: npz[k] for k in npz.files}
+
+
+def _table(runs: list[tuple[dict, dict]]) -> list[dict]:
+    """Per model and reference: statistics per run, then mean and spread over runs."""
+    models = list(dict.fromkeys(r["model"] for res, _ in runs for r in res["rows"]))
+    rows = []
+    for model in models:
+        for ref in ("original", "guided"):
+            per_run = []
+            for _, err in runs:
+                key = f"{model}__vs_{ref}"
+                if key not in err:
+                    continue
+                e = err[key]
+                s = summarize_errors(e[np.isfinite(e)], REPORT_THRESHOLDS)
+                tk = f"{model}__T_vs_{ref}"
+                s["T_mean_abs"] = float(np.nanmean(err[tk])) if tk in err else float("nan")
+                per_run.append(s)
+            if not per_run:
+                continue
+            row = {"model": model, "vs": ref, "runs": len(per_run), "n": per_run[0]["n"]}
+            for col in ("mean", "mode", "frac_above_0.01", "frac_above_0.015", "median", "p95", "T_mean_abs"):
+                v = np.array([p[col] for p in per_run], float)
+                row[col] = (float(np.nanmean(v)), float(np.nanstd(v)) if len(v) > 1 else None)
+            rows.append(row)
+    return rows
+
+
+def _fmt(v: tuple[float, float | None], pct: bool = False) -> str:
+    mean, sd = v
+    f = (lambda x: f"{100 * x:.1f}%") if pct else (lambda x: f"{x:.3g}")
+    return f(mean) if sd is None else f"{f(mean)} ± {f(sd)}"
+
+
+def _markdown_table(rows: list[dict], unit: str) -> str:
+    head = ["model", "vs", "runs", "n", f"mean [{unit}]", f"mode [{unit}]", "> 0.01", "> 0.015",
+            f"median [{unit}]", f"p95 [{unit}]", "error on T [s]"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["model"], r["vs"], str(r["runs"]), str(r["n"]), _fmt(r["mean"]), _fmt(r["mode"]),
+                 _fmt(r["frac_above_0.01"], True), _fmt(r["frac_above_0.015"], True), _fmt(r["median"]),
+                 _fmt(r["p95"]), _fmt(r["T_mean_abs"])]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def _sweep(ctx, parameter: str, n: int) -> tuple[np.ndarray, TaskSet]:
+    space = central(ctx.problem.task_space, ctx.cfg.evaluation.central_fraction)
+    names = space.names
+    if parameter not in names:
+        raise ValueError(f"sweep parameter {parameter!r} is not a task parameter ({names})")
+    j = names.index(parameter)
+    tau = np.tile(0.5 * (space.low + space.high), (n, 1))
+    tau[:, j] = np.linspace(space.low[j], space.high[j], n)
+    ids = SWEEP_ITERATION * 10_000_000 + np.arange(n, dtype=np.int64)
+    return tau[:, j], TaskSet(ids, tau)
+
+
+def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: int = 41, n_examples: int = 3,
+                 show_progress: bool = True) -> Path:
+    """Figures and report.md of one run (or several seeds of one setting); returns the Markdown path."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    from gtl_pipeline.plotting.report_figures import (plot_error_distributions, plot_sweep, plot_training_curves,
+                                                      plot_trajectory_examples)
+    from gtl_pipeline.training import load_checkpoint
+    from orchestrator.evaluation import EV, _solved
+
+    run_dirs = [Path(r) for r in run_dirs]
+    ctx = open_run(run_dirs[0], show_progress=show_progress)
+    rd, cfg, problem, bundle = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle
+    out = Path(out_dir) if out_dir else rd.root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [_load_results(open_run(r, show_progress=False).rd) for r in run_dirs]
+    result, errors = runs[0]
+    method = get_method(cfg)
+    unit = bundle.metric.unit
+    models = {m: k for m, k in result["models"].items() if k is not None}
+    first, last = min(models.values()), max(models.values())
+    nets = {m: load_checkpoint(rd.checkpoint(k))[0] for m, k in models.items()}
+    last_name = method.label(last)
+    channels = bundle.report_channel_names(problem)
+    thr = cfg.evaluation.thresholds[0]
+
+    # Fig. 3: sampled held-out tasks
+    originals = rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
+    originals = originals.select(np.argsort(originals.task_id))
+    guided_dirs = sorted(rd.evaluation_dir().glob(f"guided_{last_name}_*"))
+    guided = None
+    if guided_dirs:
+        guided = rd.evaluation_shards(guided_dirs[-1].name, "trajectories", EV).read_trajectories()
+        guided = guided.select(np.argsort(guided.task_id))
+    picks = np.linspace(0, len(originals) - 1, min(n_examples, len(originals))).astype(int)
+    shown = {name: nets[name].predict(originals.tau[picks]) for name in (method.label(first), last_name)}
+    s = np.linspace(0, 1, problem.L_T)
+    fig = Figure(figsize=(4 * len(channels), 2.6 * len(picks)), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(picks), len(channels), squeeze=False))
+    for r, i in enumerate(picks):
+        for c, ch in enumerate(channels):
+            ci = problem.state_names.index(ch)
+            curves = {"optimum": originals.X[i, :, ci]}
+            if guided is not None:
+                curves[f"guided ({last_name})"] = guided.X[i, :, ci]
+            curves.update({name: X[r, :, ci] for name, (X, _) in shown.items()})
+            plot_trajectory_examples(axes[r, c], s, curves, ch, unit)
+            axes[r, c].set_title(f"task {int(originals.task_id[i])}", fontsize="small")
+    axes[0, 0].legend(fontsize="x-small")
+    fig.savefig(out / "fig_trajectories.png", dpi=110)
+
+    # Fig. 4: continuity along a sweep
+    parameter = bundle.sweep_parameter or problem.task_space.names[0]
+    values, sweep = _sweep(ctx, parameter, n_sweep)
+    sw_orig = _solved(ctx, f"sweep_{parameter}_originals", sweep, SWEEP_ITERATION)
+    Z_X, Z_T = nets[last_name].predict(sweep.tau)
+    from storage.atomic import sha256_file
+
+    key = sha256_file(rd.checkpoint(last))[:10]
+    sw_guided = _solved(ctx, f"sweep_{parameter}_guided_{last_name}_{key}", sweep, SWEEP_ITERATION,
+                        Z_X=Z_X, Z_T=Z_T, rho=method.rho(max(last, 1)) or cfg.gtl.rho)
+    ch = channels[0]
+    ci = problem.state_names.index(ch)
+    at = int(round(PHASE * (problem.L_T - 1)))
+    ok_o, ok_g = sw_orig.outcome != "failed", sw_guided.outcome != "failed"
+    curves = {"original optima": np.where(ok_o, sw_orig.X[:, at, ci], np.nan),
+              f"guided ({last_name})": np.where(ok_g, sw_guided.X[:, at, ci], np.nan)}
+    for name, net in nets.items():
+        curves[f"prediction {name}"] = net.predict(sweep.tau)[0][:, at, ci]
+    fig = Figure(figsize=(7, 4), layout="constrained")
+    jumps = plot_sweep(fig.subplots(), values, curves, parameter, f"{ch} at {PHASE:.0%} of the step", thr, unit)
+    fig.savefig(out / "fig_continuity.png", dpi=110)
+
+    # Fig. 5: error distributions per iteration
+    names = list(dict.fromkeys(k.split("__")[0] for k in errors))
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    ax_o, ax_g = fig.subplots(1, 2)
+    plot_error_distributions(ax_o, {m: errors[f"{m}__vs_original"] for m in names}, thr, unit, "vs original optimum")
+    plot_error_distributions(ax_g, {m: errors[f"{m}__vs_guided"] for m in names}, thr, unit, "vs guided solution")
+    fig.savefig(out / "fig_errors.png", dpi=110)
+
+    # training curves
+    curves, xlabel = {}, "epoch"
+    for k in sorted(models.values()):
+        path = rd.training_path(k)
+        if not path.exists():
+            continue
+        hist = json.loads(path.read_text()).get("history") or []
+        xkey = "step" if hist and "step" in hist[0] else "epoch"
+        xlabel = xkey
+        for q in [q for q in (hist[0] if hist else {}) if q.startswith("val") and isinstance(hist[0][q], (int, float))]:
+            pts = [(h[xkey], h[q]) for h in hist if isinstance(h.get(q), (int, float))]
+            if pts:
+                curves[f"W^{k} {q}"] = tuple(zip(*pts))
+    fig = Figure(figsize=(7, 4), layout="constrained")
+    plot_training_curves(fig.subplots(), curves, xlabel, "validation loss / metric")
+    fig.savefig(out / "fig_training.png", dpi=110)
+
+    # report.md
+    manifest = rd.load()
+    wall = sum(float(v.get("wall_s", 0.0)) for v in manifest["iterations"].values())
+    seeds = [(c.cfg.gtl.seed, c.cfg.training.seed) for c in (open_run(r, show_progress=False) for r in run_dirs)]
+    md = [f"# {problem.name}: {method.name} ({rd.root.name})", "",
+          f"- runs: {len(run_dirs)} ({', '.join(str(r) for r in run_dirs)}); seeds (gtl, training): {seeds}",
+          f"- N = {cfg.gtl.n_tasks} tasks per iteration, iterations {sorted(models.values())}, rho = {cfg.gtl.rho}, "
+          f"gamma = {cfg.gtl.gamma}, alpha = {cfg.gtl.alpha}",
+          f"- held-out test tasks: {result['n_test']} (seed {result.get('seed')}, central fraction "
+          f"{result.get('central_fraction', 1.0)}); error: norm-inf over {', '.join(result['error_channels'])} [{unit}]",
+          f"- wall time of the iterations (first run): {wall:.0f} s", "",
+          "## Table II analogue", "", _markdown_table(_table(runs), unit), "",
+          "Prediction feasibility (fraction of test predictions passing the problem's validator): "
+          + ", ".join(f"{m}: {v['pass_fraction']}" for m, v in result.get("prediction_feasibility", {}).items()), "",
+          "## Figures", "",
+          "![trajectories](fig_trajectories.png)", "",
+          f"![continuity](fig_continuity.png)", "",
+          f"Jumps (adjacent differences > {thr} {unit}) along {parameter} ({n_sweep} values): "
+          + ", ".join(f"{k}: {v}" for k, v in jumps.items()), "",
+          "![errors](fig_errors.png)", "", "![training](fig_training.png)", ""]
+    path = out / "report.md"
+    atomic_write_bytes(path, "\n".join(md).encode())
+    atomic_write_bytes(out / "report.json", json.dumps({"table": _table(runs), "jumps": jumps}, default=float).encode())
+    return path

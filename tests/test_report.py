@@ -1,0 +1,43 @@
+"""`gtl report` on a small swing-up run: figures, the Table II analogue, several seeds, reuse of solves."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def _gtl(*args):
+    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_report_of_two_seeds(tmp_path, tiny_config):
+    runs = []
+    for seed in (0, 1):
+        cfg_path, _ = tiny_config(gtl={"seed": seed, "max_iterations": 2}, training={"seed": seed},
+                                  execution={"executor": "serial"})
+        run_dir = tmp_path / f"run{seed}"
+        _gtl("run", "--config", cfg_path, "--run-dir", run_dir, "--iterations", 2, "--no-progress")
+        _gtl("evaluate", "--run-dir", run_dir, "--json", "--no-control")
+        runs.append(run_dir)
+    out = tmp_path / "report"
+    _gtl("report", *runs, "--out", out, "--sweep", 7, "--no-progress")
+    for name in ("fig_trajectories.png", "fig_continuity.png", "fig_errors.png", "fig_training.png"):
+        assert (out / name).stat().st_size > 5000, name
+    md = (out / "report.md").read_text()
+    assert "Table II analogue" in md and "> 0.015" in md and "gtl0_iter1" in md and "± " in md
+    data = json.loads((out / "report.json").read_text())
+    rows = {(r["model"], r["vs"]): r for r in data["table"]}
+    assert rows[("regression", "original")]["runs"] == 2
+    assert set(data["jumps"]) >= {"original optima", "prediction regression", "prediction gtl0_iter1"}
+    # the sweep's solves are stored once: a second report solves nothing new
+    from storage import RunDir
+
+    before = len(RunDir(runs[0]).shards())
+    _gtl("report", runs[0], "--out", out, "--sweep", 7, "--no-progress")
+    assert len(RunDir(runs[0]).shards()) == before
