@@ -250,7 +250,7 @@ def evaluate(run_dir, no_control, as_json, split):
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--out", default=None, type=click.Path(file_okay=False),
               help="Output folder (default: RUN_DIR/report of the first run).")
-@click.option("--sweep", "n_sweep", default=41, show_default=True, type=click.IntRange(3, 2000),
+@click.option("--sweep", "n_sweep", default=101, show_default=True, type=click.IntRange(3, 2000),
               help="Tasks along the continuity sweep (solved once, then reused).")
 @click.option("--no-progress", is_flag=True)
 @_fail_cleanly

@@ -96,7 +96,7 @@ def _sweep(ctx, parameter: str, n: int) -> tuple[np.ndarray, TaskSet]:
     return tau[:, j], TaskSet(ids, tau)
 
 
-def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: int = 41, n_examples: int = 3,
+def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: int = 101, n_examples: int = 3,
                  show_progress: bool = True) -> Path:
     """Figures and report.md of one run (or several seeds of one setting); returns the Markdown path."""
     import matplotlib
@@ -123,6 +123,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     nets = {m: load_checkpoint(rd.checkpoint(k))[0] for m, k in models.items()}
     last_name = method.label(last)
     channels = bundle.report_channel_names(problem)
+    metric_channels = set(bundle.error_channel_names(problem))
     thr = cfg.evaluation.thresholds[0]
 
     # Fig. 3: sampled held-out tasks
@@ -145,7 +146,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
             if guided is not None:
                 curves[f"guided ({last_name})"] = guided.X[i, :, ci]
             curves.update({name: X[r, :, ci] for name, (X, _) in shown.items()})
-            plot_trajectory_examples(axes[r, c], s, curves, ch, unit)
+            plot_trajectory_examples(axes[r, c], s, curves, ch, unit if ch in metric_channels else "")
             axes[r, c].set_title(f"task {int(originals.task_id[i])}", fontsize="small")
     axes[0, 0].legend(fontsize="x-small")
     fig.savefig(out / "fig_trajectories.png", dpi=110)
@@ -169,7 +170,8 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     for name, net in nets.items():
         curves[f"prediction {name}"] = net.predict(sweep.tau)[0][:, at, ci]
     fig = Figure(figsize=(7, 4), layout="constrained")
-    jumps = plot_sweep(fig.subplots(), values, curves, parameter, f"{ch} at {PHASE:.0%} of the step", thr, unit)
+    jumps = plot_sweep(fig.subplots(), values, curves, parameter, f"{ch} at {PHASE:.0%} of the step", thr,
+                       unit if ch in metric_channels else "")
     fig.savefig(out / "fig_continuity.png", dpi=110)
 
     # Fig. 5: error distributions per iteration
@@ -214,7 +216,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
           "## Figures", "",
           "![trajectories](fig_trajectories.png)", "",
           f"![continuity](fig_continuity.png)", "",
-          f"Jumps (adjacent differences > {thr} {unit}) along {parameter} ({n_sweep} values): "
+          f"Jumps (adjacent differences > {thr} {unit} and > 5x the median one) along {parameter} ({n_sweep} values): "
           + ", ".join(f"{k}: {v}" for k, v in jumps.items()), "",
           "![errors](fig_errors.png)", "", "![training](fig_training.png)", ""]
     path = out / "report.md"

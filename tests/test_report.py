@@ -41,3 +41,14 @@ def test_report_of_two_seeds(tmp_path, tiny_config):
     before = len(RunDir(runs[0]).shards())
     _gtl("report", runs[0], "--out", out, "--sweep", 7, "--no-progress")
     assert len(RunDir(runs[0]).shards()) == before
+
+
+def test_jump_count_separates_jumps_from_slopes():
+    import numpy as np
+
+    from gtl_pipeline.plotting.report_figures import count_jumps
+
+    x = np.linspace(0, 1, 101)
+    assert count_jumps(3 * x, 0.01) == 0  # steep but continuous: every step is 0.03 > 0.01
+    assert count_jumps(np.where(x < 0.5, x, x + 1.0), 0.01) == 1
+    assert count_jumps(np.r_[np.where(x < 0.5, x, x + 1.0), np.nan], 0.01) == 1  # failed solves skipped

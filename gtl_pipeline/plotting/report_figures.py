@@ -7,11 +7,16 @@ import numpy as np
 from matplotlib.axes import Axes
 
 
-def count_jumps(y, threshold: float) -> int:
-    """Adjacent differences above `threshold` along a sweep (NaNs, i.e. failed solves, are skipped)."""
+def count_jumps(y, threshold: float, relative: float = 5.0) -> int:
+    """Jumps along a sweep: adjacent differences above `threshold` AND above `relative` times the
+    median adjacent difference (so a steep but continuous curve on a coarse sweep is not counted).
+    NaNs (failed solves) are skipped."""
     y = np.asarray(y, float)
     y = y[np.isfinite(y)]
-    return int(np.sum(np.abs(np.diff(y)) > threshold)) if y.size > 1 else 0
+    if y.size < 2:
+        return 0
+    d = np.abs(np.diff(y))
+    return int(np.sum((d > threshold) & (d > relative * np.median(d))))
 
 
 def plot_trajectory_examples(ax: Axes, s, curves: Mapping[str, np.ndarray], channel: str, unit: str = ""):
@@ -29,7 +34,7 @@ def plot_trajectory_examples(ax: Axes, s, curves: Mapping[str, np.ndarray], chan
 def plot_sweep(ax: Axes, values, curves: Mapping[str, np.ndarray], parameter: str, channel: str,
                threshold: float, unit: str = "") -> dict[str, int]:
     """A channel at a fixed phase along a sweep of one task parameter, for each source; returns the
-    number of jumps (adjacent differences above `threshold`) of each curve, also shown in the legend."""
+    number of jumps of each curve (see `count_jumps`), also shown in the legend."""
     jumps = {}
     for i, (label, y) in enumerate(curves.items()):
         jumps[label] = count_jumps(y, threshold)
