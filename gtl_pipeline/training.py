@@ -1,11 +1,40 @@
-"""Training of :class:`~gtl_pipeline.network.TrajectoryNet`: R_gamma loss, Adam, validation split,
-early stopping, warm start and checkpoints.
+"""Training of :class:`~gtl_pipeline.network.TrajectoryNet`: a step budget with a learning-rate
+schedule, model selection on the validation split by the error metric itself, warm start and
+checkpoints.
 
-Loss
-----
-``R_gamma = mean_i [ mean_{t,c} (Xn_hat - Xn)^2 + gamma^2 (Tn_hat - Tn)^2 ]`` where ``Xn``/``Tn``
-are the targets normalised with the network's buffers (per-state-channel mean/std, T mean/std),
-i.e. the paper's regression loss on the trajectory plus gamma^2 times the loss on the duration.
+Loss (``TrainConfig.loss``)
+---------------------------
+``'problem'`` (default), in physical units with the problem's channel weights
+``(w, w_T) = problem.channel_weights()`` (``1 / channel_scales``, ``1 / T_scale``)::
+
+    R = mean_i [ (1/L_T) sum_t sum_c (w_c (X_hat - X)_itc)^2 + gamma^2 (w_T (T_hat - T)_i)^2 ]
+
+This is the guided penalty ``D`` of problems/solver.py with ``lam = 0`` and the prediction as the
+target, so the fit and ADMM's penalty are one norm (:func:`weighted_loss`). A metric channel whose
+scale is 1 is weighted in the metric's own unit (the swing-up's pole angle: rad, unnormalised); the
+other channels and T by the stated factors 1/s_c, 1/s_T. Without weights (``channel_weights=None``)
+the weights are ``1 / (sqrt(p) std_c)`` and ``1 / std_T`` from the normalisation:
+``'standardised'``, the paper's per-channel standardised MSE (:func:`r_gamma_loss`), which is also
+what ``loss: 'standardised'`` selects.
+
+Budget, schedule, evaluation
+----------------------------
+``steps`` gradient steps of ``batch_size`` trajectories each (``steps: 0``: ``epochs *
+ceil(n_train / batch_size)``). Batches are index slices of a stream of seeded permutations of the
+training split (tensors on the device, no per-sample Python). Every ``eval_every`` steps (default:
+one epoch's worth) the loss and the norm-inf error on the error channels (physical units) are
+computed on the validation split and on a fixed subset (at most ``TRAIN_EVAL_MAX``) of the training
+split; ``history`` holds one entry per evaluation, ``history[0]`` (``step == 0``) the initial
+network (fresh or warm-started). The learning rate follows a linear warmup then the schedule
+('cosine' to ``min_lr``, 'plateau' on the selection quantity, or 'none').
+
+Model selection
+---------------
+The returned weights are those of the evaluation with the best selection quantity: the
+``select_statistic`` (median/mean) of the validation metric when ``select == 'metric'`` and error
+channels are given, else the validation loss (the training loss without a validation split). It
+can be the initial state (``best_step == 0``). ``patience`` evaluations without improvement stop
+training early (0: never).
 
 Warm start and normalisation
 ----------------------------
@@ -17,14 +46,6 @@ would no longer start from the previous model and would lose most of the benefit
 are drawn from the same task space at every iteration and the trajectories only move a little, so
 the previous statistics remain a good normalisation.  A state whose ``norm_fitted`` flag is false
 is normalised from the new training split.
-
-Epoch 0
--------
-``history[0]`` (``epoch == 0``) holds the losses of the initial network (fresh or warm-started),
-evaluated before any update; epochs ``1..`` are training epochs (``train_loss`` is the mean of the
-mini-batch losses of that epoch, ``val_loss`` the full validation loss after it).  Early stopping
-monitors ``val_loss`` (``train_loss`` when ``val_fraction == 0``) and always restores the best
-state seen, which can be the initial one (``best_epoch == 0``).
 """
 
 from __future__ import annotations
@@ -32,15 +53,18 @@ from __future__ import annotations
 import copy
 import math
 import os
+import pickle
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 
 from storage.atomic import atomic_path
+from storage.errors import CheckpointError
 
 from .config import NetworkConfig, TrainConfig
 from .network import TrajectoryNet
@@ -48,49 +72,69 @@ from .network import TrajectoryNet
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
+    "TRAIN_EVAL_MAX",
     "TrainConfig",
     "TrainResult",
+    "learning_rate",
     "load_checkpoint",
+    "plan_steps",
     "r_gamma_loss",
     "resolve_device",
     "save_checkpoint",
     "split_indices",
     "train",
+    "weighted_loss",
 ]
 
 CHECKPOINT_FORMAT = "gtl-trajectory-net"
 CHECKPOINT_VERSION = 1
 _RESERVED_META = ("format", "format_version", "m", "p", "L_T", "net_config")
+TRAIN_EVAL_MAX = 2048  # training tasks the train-side metric is computed on (a fixed subset)
+_EVAL_CHUNK = 1024
 
 
 @dataclass
 class TrainResult:
     net: TrajectoryNet  # best weights, on CPU, eval mode
     history: list[dict[str, Any]]
-    best_epoch: int
-    best_val_loss: float  # best monitored loss (the train loss when there is no validation set)
+    best_epoch: float  # best_step in epochs (best_step * batch_size / n_train)
+    best_val_loss: float  # loss of the selected state (validation; train loss without a validation set)
     wall_time_s: float
     n_train: int
     n_val: int
-    epochs_run: int = 0
+    epochs_run: float = 0.0
     stopped_early: bool = False
-    stop_reason: str = "max_epochs"  # 'max_epochs' | 'patience' | 'non_finite_loss'
+    stop_reason: str = "budget"  # 'budget' | 'patience' | 'non_finite_loss'
     warm_start: bool = False
     device: str = "cpu"
     config: dict[str, Any] = field(default_factory=dict)
+    best_step: int = 0
+    steps_run: int = 0
+    selected_by: str = "loss"  # 'metric' (validation metric statistic) | 'loss'
+    best_val_metric: float | None = None  # statistic of the validation metric at best_step
+    best_train_metric: float | None = None
+    train_samples_per_s: float = 0.0  # trajectories per second of the gradient steps (evaluation excluded)
+    epoch_time_s: float = 0.0  # seconds per epoch's worth of steps (evaluation excluded)
 
     def summary(self) -> dict[str, Any]:
         """Plain-Python summary (JSON- and checkpoint-friendly), without the net and history."""
         first = self.history[0] if self.history else {}
         return {
-            "best_epoch": int(self.best_epoch),
+            "best_epoch": float(self.best_epoch),
+            "best_step": int(self.best_step),
             "best_val_loss": float(self.best_val_loss),
+            "best_val_metric": self.best_val_metric,
+            "best_train_metric": self.best_train_metric,
+            "selected_by": self.selected_by,
             "initial_train_loss": first.get("train_loss"),
             "initial_val_loss": first.get("val_loss"),
             "wall_time_s": float(self.wall_time_s),
+            "train_samples_per_s": float(self.train_samples_per_s),
+            "epoch_time_s": float(self.epoch_time_s),
             "n_train": int(self.n_train),
             "n_val": int(self.n_val),
-            "epochs_run": int(self.epochs_run),
+            "steps_run": int(self.steps_run),
+            "epochs_run": float(self.epochs_run),
             "stopped_early": bool(self.stopped_early),
             "stop_reason": self.stop_reason,
             "warm_start": bool(self.warm_start),
@@ -124,12 +168,49 @@ def split_indices(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, n
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+def plan_steps(config: TrainConfig, n_train: int) -> tuple[int, int]:
+    """(total gradient steps, steps between evaluations) for ``n_train`` training trajectories."""
+    per_epoch = math.ceil(n_train / config.batch_size)
+    total = config.steps if config.steps > 0 else config.epochs * per_epoch
+    every = config.eval_every if config.eval_every > 0 else per_epoch
+    return int(total), int(max(1, every))
+
+
+def learning_rate(config: TrainConfig, step: int, total: int, plateau_factor: float = 1.0) -> float:
+    """Learning rate of gradient step ``step`` (0-based) of ``total``: linear warmup over
+    ``warmup_steps``, then 'cosine' from ``lr`` to ``min_lr`` at the end of the budget, 'plateau'
+    (``lr * plateau_factor``, never below ``min_lr``) or 'none' (constant ``lr``)."""
+    lr, w = float(config.lr), int(config.warmup_steps)
+    if w > 0 and step < w:
+        return lr * (step + 1) / (w + 1)
+    if config.lr_schedule == "cosine":
+        span = max(1, total - w)
+        frac = min(1.0, (step - w) / span)
+        low = min(config.min_lr, lr)
+        return low + (lr - low) * 0.5 * (1.0 + math.cos(math.pi * frac))
+    if config.lr_schedule == "plateau":
+        return max(lr * plateau_factor, min(config.min_lr, lr))
+    return lr
+
+
 def r_gamma_loss(
     Xn_hat: torch.Tensor, Tn_hat: torch.Tensor, Xn: torch.Tensor, Tn: torch.Tensor, gamma: float
 ) -> torch.Tensor:
     """R_gamma on normalised quantities: mean over samples/channels of (Xn_hat - Xn)^2 plus
-    gamma^2 (Tn_hat - Tn)^2, averaged over the batch."""
+    gamma^2 (Tn_hat - Tn)^2, averaged over the batch (the 'standardised' loss)."""
     per_task = ((Xn_hat - Xn) ** 2).mean(dim=(1, 2)) + gamma**2 * (Tn_hat - Tn) ** 2
+    return per_task.mean()
+
+
+def weighted_loss(
+    X_hat: torch.Tensor, T_hat: torch.Tensor, X: torch.Tensor, T: torch.Tensor,
+    w: torch.Tensor | Sequence[float], w_T: float, gamma: float,
+) -> torch.Tensor:
+    """The 'problem' loss in physical units: batch mean of
+    ``(1/L_T) sum_t sum_c (w_c (X_hat - X))^2 + gamma^2 (w_T (T_hat - T))^2``, i.e. the guided
+    penalty D (problems/solver.py) of X against the prediction, with lam = 0."""
+    w = torch.as_tensor(w, dtype=X.dtype, device=X.device)
+    per_task = ((w * (X_hat - X)) ** 2).sum(dim=2).mean(dim=1) + gamma**2 * (w_T * (T_hat - T)) ** 2
     return per_task.mean()
 
 
@@ -154,6 +235,10 @@ def _state_copy(net: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in net.state_dict().items()}
 
 
+def _stat(values: np.ndarray, name: str) -> float:
+    return float(np.median(values) if name == "median" else np.mean(values))
+
+
 def train(
     tau: np.ndarray,
     X: np.ndarray,
@@ -162,18 +247,37 @@ def train(
     net_config: NetworkConfig | None = None,
     init_state: Mapping[str, torch.Tensor] | None = None,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    error_channels: Sequence[int] | None = None,
+    channel_weights: tuple[Sequence[float], float] | None = None,
 ) -> TrainResult:
     """Fit a TrajectoryNet on tau [n, m] -> (X [n, L_T, p], T [n]).
 
     ``init_state``: a ``state_dict`` of a TrajectoryNet with the same (m, p, L_T, net_config) to
     warm-start from (its normalisation is kept, see the module docstring).  ``progress`` is called
-    after every training epoch (not epoch 0) with that epoch's history entry.
+    after every evaluation but the initial one with that evaluation's history entry (it has
+    ``steps_total``).  ``error_channels``: state indices of the error metric (the bundle's
+    ``error_indices``); the metric is recorded and, with ``select == 'metric'``, selects the model.
+    ``channel_weights``: ``(w [p], w_T)`` of the 'problem' loss (``problem.channel_weights()``);
+    without them, or with ``loss: 'standardised'``, the standardised loss is used.
     """
     config = TrainConfig() if config is None else config
     net_config = NetworkConfig() if net_config is None else net_config
     tau, X, T = _check_data(tau, X, T)
     n, m = tau.shape
     L_T, p = X.shape[1:]
+    ch = None
+    if error_channels is not None:
+        ch = [int(c) for c in error_channels]
+        if not ch or any(c < -p or c >= p for c in ch):
+            raise ValueError(f"error_channels {ch} out of range for p={p}")
+    w_np, wT_np, loss_name = None, None, "standardised"
+    if channel_weights is not None:
+        w_np = np.asarray(channel_weights[0], dtype=np.float64).reshape(-1)
+        wT_np = float(channel_weights[1])
+        if w_np.shape != (p,) or not np.all(np.isfinite(w_np)) or not math.isfinite(wT_np):
+            raise ValueError(f"channel_weights must be ([{p}] finite weights, finite w_T)")
+        if config.loss == "problem":
+            loss_name = "problem"
     t_start = time.perf_counter()
 
     prev_threads = torch.get_num_threads()
@@ -182,6 +286,9 @@ def train(
     try:
         device = resolve_device(config.device)
         train_idx, val_idx = split_indices(n, config.val_fraction, config.seed)
+        n_tr, n_va = len(train_idx), len(val_idx)
+        total_steps, eval_every = plan_steps(config, n_tr)
+        bs = min(config.batch_size, n_tr)
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
@@ -203,6 +310,7 @@ def train(
         def to_dev(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(a, dtype=torch.float32).to(device)
 
+        # Everything lives on the device, normalised once; batches are index tensors.
         with torch.no_grad():
             tau_n = net.normalise_tau(to_dev(tau))
             Xn, Tn = net.normalise_targets(to_dev(X), to_dev(T))
@@ -210,73 +318,148 @@ def train(
         va = torch.as_tensor(val_idx, device=device)
         data_tr = (tau_n[tr], Xn[tr], Tn[tr])
         data_va = (tau_n[va], Xn[va], Tn[va])
+        # The train-side metric: a fixed, seeded subset of the training split.
+        sub = np.sort(np.random.default_rng(config.seed + 1).permutation(n_tr)[:TRAIN_EVAL_MAX])
+        sub_t = torch.as_tensor(sub, device=device)
+        data_tr_eval = tuple(d[sub_t] for d in data_tr)
         gamma = float(config.gamma)
+        # Loss on normalised outputs with effective weights: w_c (X_hat - X) = w_c std_c (Xn_hat - Xn).
+        x_std, t_std = net.x_std.to(torch.float32), net.t_std.to(torch.float32)
+        if loss_name == "problem":
+            w_eff = torch.as_tensor(w_np, dtype=torch.float32, device=device) * x_std
+            wT_eff = float(wT_np) * t_std
+        else:
+            w_eff = torch.full((p,), 1.0 / math.sqrt(p), dtype=torch.float32, device=device)
+            wT_eff = torch.ones_like(t_std)
+        w_eff2, wT_eff2 = w_eff**2, (wT_eff**2 * gamma**2)
+        ch_t = None if ch is None else torch.as_tensor(ch, device=device)
+        ch_std = None if ch is None else x_std[ch_t]
+
+        def loss_fn(Xh, Th, Xt, Tt) -> torch.Tensor:
+            per_task = (((Xh - Xt) ** 2) * w_eff2).sum(dim=2).mean(dim=1) + wT_eff2 * (Th - Tt) ** 2
+            return per_task.mean()
 
         @torch.no_grad()
-        def evaluate(data: tuple[torch.Tensor, ...]) -> float | None:
+        def evaluate(data: tuple[torch.Tensor, ...]) -> tuple[float | None, np.ndarray | None]:
             k = data[0].shape[0]
             if k == 0:
-                return None
+                return None, None
+            was = net.training
             net.eval()
-            total = 0.0
-            for i in range(0, k, 1024):
-                a, b, c = (d[i : i + 1024] for d in data)
+            total = torch.zeros((), device=device)
+            errs = []
+            for i in range(0, k, _EVAL_CHUNK):
+                a, b, c = (d[i : i + _EVAL_CHUNK] for d in data)
                 Xh, Th = net.forward_normalised(a)
-                total += float(r_gamma_loss(Xh, Th, b, c, gamma)) * a.shape[0]
-            return total / k
+                total += loss_fn(Xh, Th, b, c) * a.shape[0]
+                if ch_t is not None:
+                    e = ((Xh[:, :, ch_t] - b[:, :, ch_t]).abs() * ch_std).amax(dim=(1, 2))
+                    errs.append(e)
+            if was:
+                net.train()
+            err = torch.cat(errs).cpu().numpy().astype(np.float64) if errs else None
+            return float(total) / k, err
 
-        opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        sched = None
-        if config.lr_schedule == "plateau":
-            sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-                opt, factor=config.lr_factor, patience=config.lr_patience, min_lr=config.min_lr
-            )
+        opt = torch.optim.Adam(net.parameters(), lr=learning_rate(config, 0, total_steps),
+                               weight_decay=config.weight_decay)
+        has_val = n_va > 0
+        use_metric = config.select == "metric" and ch is not None
+        selected_by = "metric" if use_metric else "loss"
+        sel_stat = config.select_statistic
+        history: list[dict[str, Any]] = []
+        train_time = 0.0
 
-        has_val = len(val_idx) > 0
-        t0 = time.perf_counter()
-        tl0, vl0 = evaluate(data_tr), evaluate(data_va)
-        history: list[dict[str, Any]] = [
-            {"epoch": 0, "train_loss": tl0, "val_loss": vl0, "lr": config.lr,
-             "time_s": time.perf_counter() - t0}
-        ]
-        best = vl0 if has_val else tl0
-        best_epoch, best_state = 0, _state_copy(net)
-        stop_reason, epochs_run = "max_epochs", 0
-        gen = torch.Generator().manual_seed(config.seed)
-        n_tr = len(train_idx)
-
-        for epoch in range(1, config.epochs + 1):
+        def record(step: int, train_loss: float | None, lr: float, t_steps: float) -> dict[str, Any]:
             t0 = time.perf_counter()
-            net.train()
-            order = torch.randperm(n_tr, generator=gen).to(device)
-            total = 0.0
-            for i in range(0, n_tr, config.batch_size):
-                idx = order[i : i + config.batch_size]
-                Xh, Th = net.forward_normalised(data_tr[0][idx])
-                loss = r_gamma_loss(Xh, Th, data_tr[1][idx], data_tr[2][idx], gamma)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * idx.shape[0]
-            train_loss = total / n_tr
-            val_loss = evaluate(data_va)
-            epochs_run = epoch
-            monitor = val_loss if has_val else train_loss
-            entry = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                     "lr": opt.param_groups[0]["lr"], "time_s": time.perf_counter() - t0}
+            tl, te = evaluate(data_tr_eval)
+            vl, ve = evaluate(data_va)
+            entry: dict[str, Any] = {
+                "step": int(step), "epoch": step * bs / n_tr, "steps_total": int(total_steps),
+                "train_loss": train_loss if train_loss is not None else tl,
+                "train_eval_loss": tl, "val_loss": vl, "lr": float(lr),
+            }
+            for split, e in (("train", te), ("val", ve)):
+                entry[f"{split}_metric_median"] = None if e is None else float(np.median(e))
+                entry[f"{split}_metric_mean"] = None if e is None else float(np.mean(e))
+                entry[f"{split}_metric_p90"] = None if e is None else float(np.percentile(e, 90))
+            entry["steps_time_s"] = t_steps
+            entry["eval_time_s"] = time.perf_counter() - t0
+            entry["elapsed_s"] = time.perf_counter() - t_start
             history.append(entry)
+            return entry
+
+        def monitor_of(entry: dict[str, Any]) -> float:
+            split = "val" if has_val else "train"
+            if use_metric:
+                v = entry[f"{split}_metric_{sel_stat}"]
+            else:
+                v = entry["val_loss"] if has_val else entry["train_loss"]
+            return math.inf if v is None or not math.isfinite(v) else float(v)
+
+        first = record(0, None, learning_rate(config, 0, total_steps), 0.0)
+        best = monitor_of(first)
+        best_entry, best_state = first, _state_copy(net)
+        stop_reason, step = "budget", 0
+        since_best_lr, since_best, plateau_factor, lr_best = 0, 0, 1.0, best
+        gen = torch.Generator().manual_seed(config.seed)
+        order = torch.randperm(n_tr, generator=gen).to(device)
+        pos = 0
+        net.train()
+        run_loss = torch.zeros((), device=device)
+        run_n = 0
+        t_steps = 0.0
+        t0 = time.perf_counter()
+        while step < total_steps:
+            if pos + bs > order.shape[0]:  # next permutation (a batch may straddle two)
+                order = torch.cat([order[pos:], torch.randperm(n_tr, generator=gen).to(device)])
+                pos = 0
+            idx = order[pos : pos + bs]
+            pos += bs
+            lr = learning_rate(config, step, total_steps, plateau_factor)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            Xh, Th = net.forward_normalised(data_tr[0][idx])
+            loss = loss_fn(Xh, Th, data_tr[1][idx], data_tr[2][idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            run_loss += loss.detach()  # no host sync per step
+            run_n += 1
+            step += 1
+            if step % eval_every and step != total_steps:
+                continue
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            dt = time.perf_counter() - t0
+            train_time += dt
+            t_steps += dt
+            train_loss = float(run_loss) / max(1, run_n)
+            run_loss.zero_()
+            run_n = 0
+            entry = record(step, train_loss, lr, t_steps)
+            t_steps = 0.0
             if progress is not None:
                 progress(entry)
-            if not math.isfinite(monitor) or not math.isfinite(train_loss):
+            if not math.isfinite(train_loss) or (has_val and not math.isfinite(entry["val_loss"])):
                 stop_reason = "non_finite_loss"
                 break
+            monitor = monitor_of(entry)
             if monitor < best - config.min_delta:
-                best, best_epoch, best_state = monitor, epoch, _state_copy(net)
-            if sched is not None:
-                sched.step(monitor)
-            if epoch - best_epoch >= config.patience:
+                best, best_entry, best_state, since_best = monitor, entry, _state_copy(net), 0
+            else:
+                since_best += 1
+            if config.lr_schedule == "plateau":  # ReduceLROnPlateau's rule, on evaluations
+                if monitor < lr_best:
+                    lr_best, since_best_lr = monitor, 0
+                else:
+                    since_best_lr += 1
+                    if since_best_lr > config.lr_patience:
+                        plateau_factor *= config.lr_factor
+                        since_best_lr = 0
+            if config.patience > 0 and since_best >= config.patience:
                 stop_reason = "patience"
                 break
+            t0 = time.perf_counter()
 
         net.load_state_dict(best_state)
         net.to("cpu").eval()
@@ -284,20 +467,30 @@ def train(
         if config.num_threads > 0:
             torch.set_num_threads(prev_threads)
 
+    split = "val" if has_val else "train"
+    best_loss = best_entry["val_loss"] if has_val else best_entry["train_loss"]
+    trained = step * bs
     return TrainResult(
         net=net,
         history=history,
-        best_epoch=best_epoch,
-        best_val_loss=float(best),
+        best_epoch=best_entry["epoch"],
+        best_val_loss=float(best_loss),
         wall_time_s=time.perf_counter() - t_start,
-        n_train=int(len(train_idx)),
-        n_val=int(len(val_idx)),
-        epochs_run=epochs_run,
-        stopped_early=stop_reason != "max_epochs",
+        n_train=int(n_tr),
+        n_val=int(n_va),
+        epochs_run=step * bs / n_tr,
+        stopped_early=stop_reason != "budget",
         stop_reason=stop_reason,
         warm_start=warm,
         device=str(device),
-        config=config.to_dict(),
+        config={**config.to_dict(), "loss_used": loss_name},
+        best_step=int(best_entry["step"]),
+        steps_run=int(step),
+        selected_by=selected_by,
+        best_val_metric=best_entry.get(f"{split}_metric_{sel_stat}") if has_val else None,
+        best_train_metric=best_entry.get(f"train_metric_{sel_stat}"),
+        train_samples_per_s=trained / train_time if train_time > 0 else 0.0,
+        epoch_time_s=train_time * n_tr / trained if trained else 0.0,
     )
 
 
@@ -362,12 +555,24 @@ def load_checkpoint(
     string/``torch.device``), ``meta`` = the saved ``extra`` dict plus ``format``,
     ``format_version``, ``m``, ``p``, ``L_T`` and ``net_config`` (a dict).
     """
-    payload = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        with warnings.catch_warnings():  # a foreign pickle: the refusal below says all there is to say
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            payload = torch.load(path, map_location=map_location, weights_only=True)
+    except (FileNotFoundError, IsADirectoryError):
+        raise
+    except pickle.UnpicklingError as exc:  # weights_only refuses anything but tensors and plain types
+        raise CheckpointError(path, "not a checkpoint written by `gtl train`: it holds objects beyond tensors and "
+                                    "plain types, and loading those could run code (refused)") from exc
+    except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError (not a zip), EOFError, KeyError...
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
+        raise CheckpointError(path, f"not a checkpoint written by `gtl train` ({type(exc).__name__}: "
+                                    f"{first[:200]})") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+        raise CheckpointError(path, f"not a {CHECKPOINT_FORMAT} checkpoint")
     version = payload.get("format_version")
     if not isinstance(version, int) or version > CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: unsupported checkpoint format_version {version!r}")
+        raise CheckpointError(path, f"unsupported checkpoint format_version {version!r}")
     cfg = NetworkConfig.from_dict(payload["net_config"])
     net = TrajectoryNet(payload["m"], payload["p"], payload["L_T"], cfg)
     net.load_state_dict(payload["state_dict"], strict=True)

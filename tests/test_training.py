@@ -8,11 +8,14 @@ from gtl_pipeline.metrics import norm_inf_error
 from gtl_pipeline.network import NetworkConfig, TrajectoryNet
 from gtl_pipeline.training import (
     TrainConfig,
+    learning_rate,
     load_checkpoint,
+    plan_steps,
     r_gamma_loss,
     save_checkpoint,
     split_indices,
     train,
+    weighted_loss,
 )
 
 torch.set_num_threads(1)
@@ -50,11 +53,17 @@ def fitted():
         ("weight_decay", -1e-3),
         ("val_fraction", 1.0),
         ("val_fraction", -0.1),
-        ("patience", 0),
+        ("patience", -1),
+        ("steps", -1),
+        ("warmup_steps", -2),
+        ("eval_every", -1),
+        ("loss", "mse"),
+        ("select", "best"),
+        ("select_statistic", "p90"),
         ("seed", -1),
         ("gamma", -1.0),
         ("device", "gpu"),
-        ("lr_schedule", "cosine"),
+        ("lr_schedule", "linear"),
         ("lr_factor", 1.0),
         ("num_threads", -1),
         ("batch_size", 3.0),
@@ -94,7 +103,8 @@ def test_r_gamma_loss_exact():
 def test_training_fits_smooth_map(fitted):
     result, cfg = fitted
     h = result.history
-    assert h[0]["epoch"] == 0 and h[-1]["epoch"] == result.epochs_run == cfg.epochs
+    assert h[0]["step"] == 0 and h[-1]["epoch"] == result.epochs_run
+    assert result.steps_run == cfg.epochs * 6 and result.stop_reason == "budget"  # ceil(180 / 32) = 6 per epoch
     assert result.n_train == 180 and result.n_val == 20
     # the loss decreases by > 100x and reaches a small value
     assert result.best_val_loss < h[0]["val_loss"] / 100
@@ -134,12 +144,14 @@ def _val_loss(net, tau, X, T, val_idx, gamma=1.0):
 def test_early_stopping_restores_best_epoch():
     tau, X, T = smooth_map(80, 0)
     # a far too large learning rate makes the validation loss bounce: training stops on patience
-    cfg = TrainConfig(epochs=200, batch_size=8, lr=0.05, patience=4, lr_schedule="none", val_fraction=0.25)
+    cfg = TrainConfig(epochs=200, batch_size=8, lr=0.05, patience=4, lr_schedule="none", val_fraction=0.25,
+                      select="loss")
     r = train(tau, X, T, cfg, NET)
     vals = [e["val_loss"] for e in r.history]
-    assert r.stop_reason == "patience" and r.stopped_early
-    assert r.epochs_run == r.best_epoch + cfg.patience < cfg.epochs
-    assert r.best_epoch == int(np.argmin(vals))
+    per_epoch = 8  # ceil(60 / 8)
+    assert r.stop_reason == "patience" and r.stopped_early and r.selected_by == "loss"
+    assert r.steps_run == r.best_step + cfg.patience * per_epoch < cfg.epochs * per_epoch
+    assert r.history[int(np.argmin(vals))]["step"] == r.best_step
     assert r.best_val_loss == pytest.approx(min(vals))
     assert vals[-1] > r.best_val_loss  # the last epoch is worse ...
     _, val_idx = split_indices(len(tau), cfg.val_fraction, cfg.seed)
@@ -189,7 +201,7 @@ def test_progress_callback_and_no_val():
     tau, X, T = smooth_map(30, 0)
     seen = []
     r = train(tau, X, T, TrainConfig(epochs=4, val_fraction=0.0), NET, progress=seen.append)
-    assert [e["epoch"] for e in seen] == [1, 2, 3, 4]
+    assert [e["step"] for e in seen] == [1, 2, 3, 4]  # 27 tasks, batch 64: one step per epoch
     assert r.n_val == 0 and all(e["val_loss"] is None for e in r.history)
     assert r.best_val_loss == pytest.approx(min(e["train_loss"] for e in r.history))
 
@@ -248,3 +260,114 @@ def test_checkpoint_rejects_non_plain_extra(tmp_path):
     torch.save({"format": "other"}, tmp_path / "junk.pt")
     with pytest.raises(ValueError, match="not a"):
         load_checkpoint(tmp_path / "junk.pt")
+
+
+# ------------------------------------------------------------------ step budget, schedule, selection, loss
+def test_step_budget_and_cosine_schedule_with_warmup():
+    cfg = TrainConfig(steps=50, batch_size=16, lr=1e-2, min_lr=1e-4, lr_schedule="cosine", warmup_steps=10,
+                      eval_every=10, patience=0)
+    assert plan_steps(cfg, 100) == (50, 10)
+    assert plan_steps(TrainConfig(epochs=3, batch_size=16), 100) == (21, 7)  # old configs: epochs * ceil(n/b)
+    lrs = [learning_rate(cfg, s, 50) for s in range(50)]
+    assert lrs[0] == pytest.approx(1e-2 / 11) and all(a < b for a, b in zip(lrs[:10], lrs[1:11]))
+    assert lrs[10] == pytest.approx(1e-2)  # warmup over: the cosine starts at lr ...
+    assert learning_rate(cfg, 50, 50) == pytest.approx(1e-4)  # ... and ends at min_lr
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:]))
+    assert learning_rate(cfg, 30, 50) == pytest.approx(1e-4 + (1e-2 - 1e-4) * 0.5)  # half-way down
+    flat = TrainConfig(lr=1e-3, lr_schedule="none")
+    assert learning_rate(flat, 0, 10) == learning_rate(flat, 9, 10) == 1e-3
+    assert learning_rate(TrainConfig(lr=1e-3, min_lr=1e-4), 5, 10, plateau_factor=0.01) == 1e-4
+
+    tau, X, T = smooth_map(60, 0)
+    r = train(tau, X, T, cfg, NET, error_channels=[0])
+    assert r.steps_run == 50 and r.stop_reason == "budget" and not r.stopped_early
+    assert [e["step"] for e in r.history] == [0, 10, 20, 30, 40, 50]
+    # the recorded lr is that of the last step before each evaluation
+    for e in r.history[1:]:
+        assert e["lr"] == pytest.approx(learning_rate(cfg, e["step"] - 1, 50))
+    assert r.n_train == 54 and r.history[-1]["epoch"] == pytest.approx(50 * 16 / 54)
+    assert r.train_samples_per_s > 0 and r.epoch_time_s > 0
+    for key in ("train_metric_median", "val_metric_median", "train_metric_mean", "val_metric_p90"):
+        assert all(np.isfinite(e[key]) for e in r.history)
+
+
+def test_selection_picks_the_step_with_the_best_validation_metric():
+    tau, X, T = smooth_map(80, 0)
+    # a large constant learning rate makes the validation metric bounce: the best is not the last
+    cfg = TrainConfig(steps=120, batch_size=8, lr=0.03, lr_schedule="none", eval_every=5, patience=0,
+                      val_fraction=0.25)
+    r = train(tau, X, T, cfg, NET, error_channels=[1])
+    vals = [e["val_metric_median"] for e in r.history]
+    assert r.selected_by == "metric"
+    assert r.best_step == r.history[int(np.argmin(vals))]["step"]
+    assert r.best_val_metric == pytest.approx(min(vals))
+    assert r.history[-1]["val_metric_median"] > r.best_val_metric  # the last evaluation is worse ...
+    _, val_idx = split_indices(len(tau), cfg.val_fraction, cfg.seed)
+    Xp, _ = r.net.predict(tau[val_idx])
+    # ... but the returned net is the selected one, scored in the metric's units (physical, channel 1)
+    assert np.median(norm_inf_error(Xp, X[val_idx], [1])) == pytest.approx(r.best_val_metric, rel=1e-4)
+    # selecting by the loss instead picks the argmin of the validation loss
+    r2 = train(tau, X, T, TrainConfig(**{**cfg.to_dict(), "select": "loss"}), NET, error_channels=[1])
+    losses = [e["val_loss"] for e in r2.history]
+    assert r2.selected_by == "loss" and r2.best_step == r2.history[int(np.argmin(losses))]["step"]
+    # without error channels the metric cannot select: the loss does
+    assert train(tau, X, T, cfg, NET).selected_by == "loss"
+
+
+def test_weighted_loss_exact():
+    X = torch.zeros(2, 4, 3)
+    Xh = torch.zeros(2, 4, 3)
+    Xh[0, :, 0] = 0.1  # 0.1 rad on channel 0 at every sample, task 0
+    Xh[1, 2, 2] = 2.0  # one sample of channel 2, task 1
+    T, Th = torch.zeros(2), torch.tensor([0.0, 0.05])
+    w, w_T = [1.0, 3.0, 0.5], 4.0
+    # task 0: mean_t (1 * 0.1)^2 = 0.01; task 1: (0.5 * 2)^2 / 4 + gamma^2 (4 * 0.05)^2
+    assert weighted_loss(Xh, Th, X, T, w, w_T, gamma=1.0).item() == pytest.approx((0.01 + 0.25 + 0.04) / 2)
+    assert weighted_loss(Xh, Th, X, T, w, w_T, gamma=0.5).item() == pytest.approx((0.01 + 0.25 + 0.01) / 2)
+
+
+@pytest.mark.parametrize("loss", ["problem", "standardised"])
+def test_training_loss_is_the_stated_loss(loss):
+    """history's losses are weighted_loss in physical units (r_gamma_loss for 'standardised')."""
+    tau, X, T = smooth_map(40, 0)
+    w = ([2.0, 1.0, 0.5, 0.25], 5.0)
+    cfg = TrainConfig(steps=2, batch_size=16, val_fraction=0.25, loss=loss, gamma=0.7)
+    r = train(tau, X, T, cfg, NET, channel_weights=w, error_channels=[0])
+    assert r.config["loss_used"] == loss
+    _, val_idx = split_indices(len(tau), cfg.val_fraction, cfg.seed)
+    net = r.net
+    with torch.no_grad():
+        Xh, Th = net(torch.tensor(tau[val_idx], dtype=torch.float32))
+        Xv, Tv = torch.tensor(X[val_idx], dtype=torch.float32), torch.tensor(T[val_idx], dtype=torch.float32)
+        if loss == "problem":
+            expected = weighted_loss(Xh, Th, Xv, Tv, w[0], w[1], cfg.gamma).item()
+        else:
+            Xn_h, Tn_h = net.normalise_targets(Xh, Th)
+            Xn, Tn = net.normalise_targets(Xv, Tv)
+            expected = r_gamma_loss(Xn_h, Tn_h, Xn, Tn, cfg.gamma).item()
+    assert r.best_val_loss == pytest.approx(expected, rel=1e-4)
+    with pytest.raises(ValueError, match="channel_weights"):
+        train(tau, X, T, cfg, NET, channel_weights=([1.0, 2.0], 1.0))
+    with pytest.raises(ValueError, match="error_channels"):
+        train(tau, X, T, cfg, NET, error_channels=[7])
+
+
+def test_guided_penalty_and_training_loss_agree():
+    """D of the guided NLP (problems/solver.py) and the training loss: the same number for the same deviation."""
+    from gtl_pipeline.problems.registry import make_problem
+
+    problem = make_problem({"name": "swingup", "intervals": 6, "L_T": 16})
+    solver = problem.build()
+    tau = problem.task_space.sample(1, 0)[0]
+    w = problem.initial_guess(tau)
+    X, T = (np.asarray(o) for o in solver._outputs(w, solver.parameters(tau))[:2])
+    T = float(T.item())
+    rng = np.random.default_rng(0)
+    Z_X = X + rng.normal(0, [0.05, 0.2, 0.1, 0.5], size=X.shape)  # a prediction that deviates from X
+    Z_T, gamma = T + 0.03, 0.8
+    D = float(np.asarray(solver._outputs(w, solver.parameters(tau, Z_X, Z_T, rho=1.0, gamma=gamma))[4]).item())
+    wX, wT = problem.channel_weights()
+    np.testing.assert_allclose(wX, 1 / np.asarray(problem.channel_scales))
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))[None]  # noqa: E731
+    loss = weighted_loss(t(Z_X), t([Z_T])[0], t(X), t([T])[0], wX, wT, gamma).item()
+    assert loss == pytest.approx(D, rel=1e-12)

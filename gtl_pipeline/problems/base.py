@@ -188,6 +188,19 @@ class Problem(ABC):
         """Generalised positions (the rest of the state is their velocities, in the same order)."""
         return self.state_names[: self.p // 2]
 
+    def channel_weights(self) -> tuple[np.ndarray, float]:
+        """(w [p], w_T) = (1 / channel_scales, 1 / T_scale): the one norm of the pipeline.
+
+        A deviation of s_c in state channel c (s_T on T) costs 1. The guided penalty D
+        (problems/solver.py) and the training loss (training.py, loss 'problem') both use these
+        weights, so ADMM's penalty and the network's fit are the same function. A metric channel
+        with s_c = 1 is weighted in the metric's own unit (the swing-up's pole angle, in rad).
+        """
+        s = np.asarray(self.channel_scales, dtype=float).reshape(-1)
+        if s.shape != (self.p,) or not np.all(s > 0) or not float(self.T_scale) > 0:
+            raise ValueError(f"{self.name}: channel_scales must be {self.p} positive numbers and T_scale > 0")
+        return 1.0 / s, 1.0 / float(self.T_scale)
+
     def describe(self) -> dict:
         """What a shard records of the problem (the fields of storage.ShardMeta but the iteration)."""
         return {"problem": self.name, "param_names": self.task_space.names, "param_units": self.task_space.units,

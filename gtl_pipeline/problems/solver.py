@@ -1,4 +1,17 @@
-"""The solver of a problem: its CasADi NLP built once, re-solved for every task (see problems/base.py)."""
+"""The solver of a problem: its CasADi NLP built once, re-solved for every task (see problems/base.py).
+
+Guided objective: ``J / J0 + rho / 2 * D`` with
+
+    D = (1/L_T) sum_t sum_c (w_c (X_tc - Z_tc + lam_tc))^2 + (w_T (gamma (T - Z_T) + lam_T))^2,
+
+``(w, w_T) = problem.channel_weights()`` (1 / channel_scales, 1 / T_scale). These are the weights
+of the training loss too (training.py, loss 'problem'): with lam = 0, D of a solution X against a
+prediction Z is the loss of Z against X, so the ADMM penalty and the network's fit measure the same
+thing. What rho means: rho * D is a fraction of the nominal cost J0; rho = 1 and a deviation of one
+scale s_c in one channel over the whole trajectory add J0 / 2 to the objective, and
+rho * D / (J / J0) (reported by `gtl iterate` as rho*D/J) is how hard the guidance pulls against
+optimality.
+"""
 from __future__ import annotations
 
 import math
@@ -27,9 +40,9 @@ class ProblemSolver:
         Z_X = ca.SX.sym("Z_X", L_T, p)
         lam_X = ca.SX.sym("lam_X", L_T, p)
         Z_T, lam_T, rho, gamma = (ca.SX.sym(n) for n in ("Z_T", "lam_T", "rho", "gamma"))
-        inv_s = ca.DM(1.0 / np.asarray(problem.channel_scales, dtype=float)).T  # row [1, p]
-        dev = (tr.X_samples - Z_X + lam_X) * ca.repmat(inv_s, L_T, 1)
-        D = ca.sumsqr(dev) / L_T + ((gamma * (tr.T - Z_T) + lam_T) / problem.T_scale) ** 2
+        w_X, w_T = problem.channel_weights()  # the training loss's weights too (one norm)
+        dev = (tr.X_samples - Z_X + lam_X) * ca.repmat(ca.DM(w_X).T, L_T, 1)  # row [1, p] per sample
+        D = ca.sumsqr(dev) / L_T + (w_T * (gamma * (tr.T - Z_T) + lam_T)) ** 2
         J_norm = tr.J / problem.cost_scale
         self.P = ca.vertcat(tr.tau, ca.vec(Z_X), Z_T, ca.vec(lam_X), lam_T, rho, gamma)
         nlp = {"x": tr.w, "p": self.P, "f": J_norm + rho / 2 * D, "g": tr.g}
