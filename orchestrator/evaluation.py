@@ -88,7 +88,8 @@ def _baseline_rows(ctx: Context, tau, originals, ok_orig, ch, rows, errors, feas
         errors[name] = {"vs_original": e, "vs_guided": nan,
                         "T_vs_original": np.where(ok_orig, np.abs(Z_T - originals.T), np.nan), "T_vs_guided": nan}
         feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
-        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"]}
+        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"],
+                             "levels": feas.get("levels", {})}
         rows.append({"model": name, "iteration": None, "vs": "original",
                      **summarize_errors(e[np.isfinite(e)], ev.thresholds),
                      "T_mean_abs": float(np.nanmean(errors[name]["T_vs_original"])),
@@ -140,12 +141,14 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
         cost_ratio = guided.cost[ok_g & ok_orig] / originals.cost[ok_g & ok_orig]
         # Is the prediction itself physically feasible? (independent re-check, when the problem has one)
         feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
-        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"]}
+        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"],
+                             "levels": feas.get("levels", {})}
         for ref, e in (("original", e_orig), ("guided", e_guided)):
             s = summarize_errors(e[np.isfinite(e)], ev.thresholds)
             eT = errors[name][f"T_vs_{ref}"]
             rows.append({"model": name, "iteration": k, "vs": ref, **s, "T_mean_abs": float(np.nanmean(eT)),
-                         "prediction_feasible": feas["pass_fraction"]})
+                         "prediction_feasible": feas["pass_fraction"],
+                         "prediction_dynamic": feas.get("levels", {}).get("dynamic")})
         rows[-1]["guided_cost_over_optimal_median"] = float(np.median(cost_ratio)) if cost_ratio.size else float("nan")
         rows[-1]["guided_failed"] = int((~ok_g).sum())
     baselines = _baseline_rows(ctx, tau, originals, ok_orig, ch, rows, errors, feasibility)
@@ -208,7 +211,8 @@ def evaluation_figure(run_dir, n_examples: int = 3):
 
 def format_evaluation(result: dict) -> str:
     thr = [k for k in result["rows"][0] if k.startswith("frac_above_")]
-    cols = ["model", "vs", "n", "mean", "median", "mode", "p95", *thr, "T_mean_abs", "prediction_feasible"]
+    cols = ["model", "vs", "n", "mean", "median", "mode", "p95", *thr, "T_mean_abs", "prediction_dynamic",
+            "prediction_feasible"]
     lines = [f"problem {result['problem']}, {result['n_test']} {result.get('split', 'test')} tasks, norm-inf error on "
              f"{', '.join(result['error_channels'])} [{result.get('error_unit', '')}], rho = {result['rho']}", format_table(result["rows"], cols), "",
              "paired bootstrap (a - b, 95% CI):"]

@@ -211,8 +211,12 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
           f"{result.get('central_fraction', 1.0)}); error: norm-inf over {', '.join(result['error_channels'])} [{unit}]",
           f"- wall time of the iterations (first run): {wall:.0f} s", "",
           "## Table II analogue", "", _markdown_table(_table(runs), unit), "",
-          "Prediction feasibility (fraction of test predictions passing the problem's validator): "
-          + ", ".join(f"{m}: {v['pass_fraction']}" for m, v in result.get("prediction_feasibility", {}).items()), "",
+          "Feasibility of the test predictions (fraction passing the problem's validator, per level: "
+          "'dynamic' = physically realisable within stated distances, 'executable' = every check at the strict "
+          "tolerances):", "",
+          *[f"- {m}: " + ", ".join(f"{lv} {frac if frac is None else f'{100 * frac:.1f}%'}"
+                                   for lv, frac in (v.get("levels") or {"executable": v["pass_fraction"]}).items())
+            for m, v in result.get("prediction_feasibility", {}).items()], "",
           "## Figures", "",
           "![trajectories](fig_trajectories.png)", "",
           f"![continuity](fig_continuity.png)", "",

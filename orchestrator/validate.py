@@ -19,7 +19,8 @@ def validate_predictions(bundle, problem, tau, X, T, problem_config: Mapping | N
     """Feasibility of predictions (no U, no extras); `checked: False` when the problem has no validator."""
     validator = bundle.get_validator()
     if validator is None:
-        return {"checked": False, "n": len(T), "n_passed": None, "pass_fraction": None, "failed_checks": {}}
+        return {"checked": False, "n": len(T), "n_passed": None, "pass_fraction": None, "failed_checks": {},
+                "levels": {}}
     return {"checked": True, **validate_batch(validator, problem.task_space.names, tau, X, T,
                                               problem_config=problem_config)}
 

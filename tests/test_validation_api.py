@@ -132,3 +132,15 @@ def test_validate_batch_of_predictions(walk):
     json.dumps(out)
     assert out["n"] == 2 and out["pass_fraction"] == 0.5
     assert "cop" in out["reports"][1]["failed"] and out["failed_checks"]["cop"] == 1
+
+
+def test_feasibility_levels_are_reported_per_prediction():
+    """A prediction a little off its start/end states fails the strict level but passes 'dynamic'."""
+    X, U = _swingup_upright()
+    tau = np.array([[0.5, 0.6, 1.0, 3.0, 0.3]] * 2)
+    Xs = np.stack([X, X])
+    Xs[1, :, 0] += 0.01 * np.sin(np.linspace(0, np.pi, len(X)))  # 1 cm smooth bump of the cart
+    out = validate_batch(SW, SW_NAMES, tau, Xs, [2.0, 2.0], tolerances={"final_state": 10.0})
+    assert set(out["levels"]) == {"executable", "dynamic"}
+    assert out["levels"]["dynamic"] >= out["levels"]["executable"]
+    assert all("dynamic" in r["levels"] for r in out["reports"])

@@ -7,7 +7,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .base import Validator
+from .base import Validator, passes_level
 from .report import ValidationReport
 
 
@@ -55,8 +55,14 @@ def validate_batch(validator: Validator, param_names: Sequence[str], tau, X, T, 
         if outcomes is not None:
             row["outcome"] = str(outcomes[i])
         rows.append({**row, **rep.to_dict()})
+    levels = {"executable": (sum(r.passed for r in reports) / len(reports)) if reports else None}
+    for level, (checks, limits) in validator.levels.items():
+        ok = [passes_level(r, checks, limits) for r in reports]
+        levels[level] = (sum(ok) / len(ok)) if ok else None
+        for row, passed in zip(rows, ok):
+            row.setdefault("levels", {})[level] = bool(passed)
     return {**summarize_reports(reports, None if outcomes is None else [str(o) for o in outcomes]),
-            "tolerances": tol.to_dict(), "reports": rows}
+            "levels": levels, "tolerances": tol.to_dict(), "reports": rows}
 
 
 def _finite_or_none(x: float):

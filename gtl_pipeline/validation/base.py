@@ -20,6 +20,10 @@ class Validator:
 
     tolerances_cls: ClassVar[type[Tolerances]]
     config_tolerances: ClassVar[dict[str, str]] = {}
+    # Levels of feasibility besides 'executable' (every check at the strict tolerances): a level is a
+    # subset of the checks, optionally with looser limits {check: limit}, e.g. 'dynamic': contact
+    # wrench, limits and footprints within a stated distance, not the mm-level consistency checks.
+    levels: ClassVar[dict[str, tuple[tuple[str, ...], dict[str, float]]]] = {}
 
     def tolerances(self, problem_config: Mapping | None = None, overrides: Any = None) -> Tolerances:
         """Defaults, then thresholds from the problem config, then `overrides` (an instance or a dict)."""
@@ -36,3 +40,17 @@ class Validator:
               tol: Tolerances, problem_config: Mapping | None = None) -> ValidationReport:
         """One trajectory: tau by the task space's parameter names, X [L_T, p], T; U, extras optional."""
         raise NotImplementedError
+
+
+def passes_level(report: ValidationReport, checks: tuple[str, ...], limits: dict[str, float] | None = None) -> bool:
+    """Whether a report passes the given checks (with `limits` overriding its own); checks the
+    report does not contain (not applicable, e.g. no U for a prediction) are skipped."""
+    import math
+
+    limits = limits or {}
+    for name in checks:
+        if name in report.violations:
+            v = report.violations[name]
+            if not (math.isfinite(v) and v <= limits.get(name, report.limits[name])):
+                return False
+    return "finite" not in report.violations or report.passed

@@ -157,6 +157,11 @@ class SwingupValidator(Validator):
     """The swing-up's validator for the pipeline (problem constants come from the run's config)."""
 
     tolerances_cls = SwingupTolerances
+    # Dynamically feasible: the pole equation holds on average (the cart force it implies is then
+    # realisable), the implied force and the cart stay within their bounds, the duration is allowed;
+    # the start and end states within 0.02 (m, rad, m/s, rad/s) instead of the strict 1e-4 / 1e-3.
+    levels = {"dynamic": (("underactuation_residual_rms", "force_bound", "track_bound", "duration",
+                           "initial_state", "final_state"), {"initial_state": 0.02, "final_state": 0.02})}
 
     def check(self, tau, X, T, U=None, extras=None, *, tol, problem_config=None) -> ValidationReport:
         return validate_swingup_trajectory(tau, X, T, U, constants=problem_config, tol=tol)
