@@ -43,14 +43,15 @@ class Validator:
 
 
 def passes_level(report: ValidationReport, checks: tuple[str, ...], limits: dict[str, float] | None = None) -> bool:
-    """Whether a report passes the given checks (with `limits` overriding its own); checks the
-    report does not contain (not applicable, e.g. no U for a prediction) are skipped."""
+    """Whether a report passes the given checks, each at the looser of its own limit and the level's
+    (a level never is stricter than 'executable'); checks the report does not contain (not
+    applicable, e.g. no U for a prediction) are skipped."""
     import math
 
     limits = limits or {}
     for name in checks:
         if name in report.violations:
             v = report.violations[name]
-            if not (math.isfinite(v) and v <= limits.get(name, report.limits[name])):
+            if not (math.isfinite(v) and v <= max(limits.get(name, 0.0), report.limits[name])):
                 return False
     return "finite" not in report.violations or report.passed
