@@ -135,12 +135,15 @@ def test_validate_batch_of_predictions(walk):
 
 
 def test_feasibility_levels_are_reported_per_prediction():
-    """A prediction a little off its start/end states fails the strict level but passes 'dynamic'."""
+    """A prediction 5 mrad off its initial angle fails the strict level but passes 'dynamic'; one
+    50 mrad off fails both."""
     X, U = _swingup_upright()
-    tau = np.array([[0.5, 0.6, 1.0, 3.0, 0.3]] * 2)
-    Xs = np.stack([X, X])
-    Xs[1, :, 0] += 0.01 * np.sin(np.linspace(0, np.pi, len(X)))  # 1 cm smooth bump of the cart
-    out = validate_batch(SW, SW_NAMES, tau, Xs, [2.0, 2.0], tolerances={"final_state": 10.0})
+    tau = np.array([[0.5, 0.6, 1.0, 3.0, 0.3]] * 3)
+    Xs = np.stack([X, X, X])
+    Xs[1, :, 1] += 0.005
+    Xs[2, :, 1] += 0.05
+    out = validate_batch(SW, SW_NAMES, tau, Xs, [2.0] * 3, tolerances={"final_state": 10.0})
     assert set(out["levels"]) == {"executable", "dynamic"}
-    assert out["levels"]["dynamic"] >= out["levels"]["executable"]
-    assert all("dynamic" in r["levels"] for r in out["reports"])
+    assert [r["passed"] for r in out["reports"]] == [True, False, False]
+    assert [r["levels"]["dynamic"] for r in out["reports"]] == [True, True, False]
+    assert out["levels"] == {"executable": pytest.approx(1 / 3), "dynamic": pytest.approx(2 / 3)}
