@@ -104,8 +104,17 @@ def _print_iteration(s: dict) -> None:
     g = s.get("guidance") or {}
     extra = f", rho*D/J median {g['median_rho_D_over_J']:.3g}" if g else ""
     click.echo(f"iteration {s['iteration']} ({s['label']}): {s['counts']} starts {s['starts']}{extra}; "
-               f"solve {s['solve_wall_s']:.1f} s, train {s['train_wall_s']:.1f} s (best epoch "
-               f"{s['train']['best_epoch']}, val loss {s['train']['best_val_loss']:.4g}) -> {s['run_dir']}")
+               f"solve {s['solve_wall_s']:.1f} s, train {s['train_wall_s']:.1f} s ({_train_line(s['train'])}) "
+               f"-> {s['run_dir']}")
+
+
+def _train_line(t: dict) -> str:
+    """Selected step (of those run), its validation metric and loss; old summaries show the epoch."""
+    if t.get("best_step") is None:
+        return f"best epoch {t['best_epoch']}, val loss {t['best_val_loss']:.4g}"
+    metric = t.get("best_val_metric")
+    m = f", val metric {metric:.4g}" if metric is not None else ""
+    return f"step {t['best_step']}/{t.get('steps_run')} by {t.get('selected_by')}{m}, val loss {t['best_val_loss']:.4g}"
 
 
 @main.command()
