@@ -56,8 +56,8 @@ def _table(runs: list[tuple[dict, dict]]) -> list[dict]:
                 tk = f"{model}__T_vs_{ref}"
                 s["T_mean_abs"] = float(np.nanmean(err[tk])) if tk in err else float("nan")
                 per_run.append(s)
-            if not per_run:
-                continue
+            if not per_run or all(p["n"] == 0 for p in per_run):
+                continue  # e.g. baselines have no guided solves
             row = {"model": model, "vs": ref, "runs": len(per_run), "n": per_run[0]["n"]}
             for col in ("mean", "mode", "frac_above_0.01", "frac_above_0.015", "median", "p95", "T_mean_abs"):
                 v = np.array([p[col] for p in per_run], float)

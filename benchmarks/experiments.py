@@ -1,0 +1,134 @@
+"""Learning experiments with their controls, resumable (every run is an ordinary run directory).
+
+    python benchmarks/experiments.py table2 --config configs/swingup.yaml --root /work/runs/sw --n 1000 \
+        --iterations 3 --seeds 0 1 2
+    python benchmarks/experiments.py rho-sweep --config configs/swingup.yaml --root /work/runs/sw --n 1000 \
+        --rhos 0.3 1 3 10 30
+    python benchmarks/experiments.py learning-curve --config configs/swingup.yaml --root /work/runs/sw \
+        --ns 500 1000 2000 5000
+
+- table2: Regression, GTL-0 and full GTL on the same solve budget (N per iteration, `--iterations`
+  iterations; GTL-0 solves fresh tasks, GTL re-solves a fixed set), each with several seeds (gtl.seed
+  and training.seed), evaluated on the held-out test split with the equal-data Regression control,
+  then `gtl report` over the seeds. Prints the Table II analogue of each method.
+- rho-sweep: GTL-0 at each rho, evaluated on the VALIDATION split (settings are chosen there, never on
+  the test tasks); prints rho * D / (J/J0), the guided/original cost ratio and the errors.
+- learning-curve: Regression and GTL-0 (2 iterations) at several N, test split.
+
+A run folder that already holds finished iterations resumes where it stopped; interrupt freely.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _config(base: dict, root: Path, name: str, **sections) -> Path:
+    cfg = json.loads(json.dumps(base))
+    for section, values in sections.items():
+        cfg.setdefault(section, {}).update(values)
+    path = root / "configs" / f"{name}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(cfg, sort_keys=False)
+    if not path.exists() or path.read_text() != text:
+        path.write_text(text)
+    return path
+
+
+def _run(root: Path, name: str, cfg_path: Path, iterations: int, split: str = "test", control: bool = True) -> dict:
+    from orchestrator.evaluation import evaluate_run
+    from orchestrator.iteration import run
+    from storage import RunDir
+
+    run_dir = root / name
+    done = RunDir(run_dir).completed_iterations() if RunDir(run_dir).exists() else []
+    t0 = time.perf_counter()
+    if len(done) < iterations:
+        run(run_dir, cfg_path if not done else None, iterations - len(done), show_progress=False)
+    res = evaluate_run(run_dir, control=control, show_progress=False, split=split)
+    print(f"  {name}: {len(done)} -> {iterations} iterations, {time.perf_counter() - t0:.0f} s", flush=True)
+    return res
+
+
+def _rows(res: dict, vs: str) -> dict:
+    return {r["model"]: r for r in res["rows"] if r["vs"] == vs}
+
+
+def table2(a, base):
+    from orchestrator.report import write_report
+
+    root = Path(a.root)
+    for method, extra in (("gtl0", {}), ("gtl", {"alpha": a.alpha})):
+        names = []
+        for seed in a.seeds:
+            name = f"{method}_N{a.n}_rho{a.rho:g}_seed{seed}"
+            cfg = _config(base, root, name, gtl={"method": method, "n_tasks": a.n, "rho": a.rho, "seed": seed,
+                                                 "max_iterations": a.iterations, **extra},
+                          training={"seed": seed})
+            _run(root, name, cfg, a.iterations)
+            names.append(root / name)
+        md = write_report(names, root / f"report_{method}_N{a.n}", n_sweep=a.sweep, show_progress=False)
+        print(f"{method}: {md}")
+        print(md.read_text().split("## Table II analogue", 1)[1].split("## Figures", 1)[0])
+
+
+def rho_sweep(a, base):
+    root = Path(a.root)
+    print("rho | median rho*D/(J/J0) | guided cost / optimal | W^1 vs guided: median | vs original: median | "
+          "> 0.01 (guided)")
+    for rho in a.rhos:
+        name = f"gtl0_N{a.n}_rho{rho:g}_seed{a.seeds[0]}"
+        cfg = _config(base, root, name, gtl={"method": "gtl0", "n_tasks": a.n, "rho": rho, "seed": a.seeds[0],
+                                             "max_iterations": 2}, training={"seed": a.seeds[0]})
+        res = _run(root, name, cfg, 2, split="validation", control=False)
+        from storage import RunDir
+
+        guidance = RunDir(root / name).load()["iterations"]["1"].get("guidance", {})
+        g, o = _rows(res, "guided")["gtl0_iter1"], _rows(res, "original")["gtl0_iter1"]
+        print(f"{rho:g} | {guidance.get('median_rho_D_over_J', float('nan')):.3g} | "
+              f"{g.get('guided_cost_over_optimal_median', float('nan')):.4g} | {g['median']:.4g} | {o['median']:.4g} | "
+              f"{100 * g.get('frac_above_0.01', float('nan')):.1f}%", flush=True)
+
+
+def learning_curve(a, base):
+    root = Path(a.root)
+    print("N | Regression W^0 vs original: median / mean | GTL-0 W^1 vs guided: median / mean | control vs guided")
+    for n in a.ns:
+        name = f"gtl0_N{n}_rho{a.rho:g}_seed{a.seeds[0]}"
+        cfg = _config(base, root, name, gtl={"method": "gtl0", "n_tasks": n, "rho": a.rho, "seed": a.seeds[0],
+                                             "max_iterations": 2}, training={"seed": a.seeds[0]})
+        res = _run(root, name, cfg, 2)
+        o, g = _rows(res, "original"), _rows(res, "guided")
+        ctrl = next((m for m in g if m.startswith("regression_control")), None)
+        print(f"{n} | {o['regression']['median']:.4g} / {o['regression']['mean']:.4g} | "
+              f"{g['gtl0_iter1']['median']:.4g} / {g['gtl0_iter1']['mean']:.4g} | "
+              f"{g[ctrl]['median']:.4g} / {g[ctrl]['mean']:.4g}" if ctrl else "", flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("experiment", choices=["table2", "rho-sweep", "learning-curve"])
+    ap.add_argument("--config", default="configs/swingup.yaml")
+    ap.add_argument("--root", required=True, help="folder of the runs (outside the repository)")
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--ns", type=int, nargs="+", default=[500, 1000, 2000, 5000])
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--rho", type=float, default=1.0)
+    ap.add_argument("--rhos", type=float, nargs="+", default=[0.3, 1, 3, 10, 30])
+    ap.add_argument("--alpha", type=float, default=1.0)
+    ap.add_argument("--sweep", type=int, default=101)
+    a = ap.parse_args()
+    base = yaml.safe_load(open(a.config))
+    {"table2": table2, "rho-sweep": rho_sweep, "learning-curve": learning_curve}[a.experiment](a, base)
+
+
+if __name__ == "__main__":
+    main()
