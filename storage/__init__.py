@@ -1,7 +1,7 @@
 """Storage: Parquet + MCAP shards, run-directory layout and manifest, atomic writes, summaries."""
 from .atomic import atomic_path, atomic_write_bytes, sha256_file
 from .batches import FORMAT_VERSION, OUTCOMES, STARTS, ShardMeta, TaskBatch, TrajectoryBatch
-from .errors import CorruptShardError, OverwriteError, RunDirError, ShardError, StorageError
+from .errors import CheckpointError, CorruptShardError, OverwriteError, RunDirError, RunLockedError, ShardError, StorageError
 from .inspect import format_summary, summarize
 from .mcap_shards import read_mcap_joint_states, write_mcap_shard
 from .parquet_shards import (
@@ -16,7 +16,7 @@ from .run_dir import RunDir, ShardFolder
 __all__ = [
     "FORMAT_VERSION", "OUTCOMES", "STARTS",
     "ShardMeta", "TaskBatch", "TrajectoryBatch",
-    "StorageError", "ShardError", "CorruptShardError", "OverwriteError", "RunDirError",
+    "StorageError", "ShardError", "CheckpointError", "CorruptShardError", "OverwriteError", "RunDirError", "RunLockedError",
     "atomic_path", "atomic_write_bytes", "sha256_file",
     "write_trajectory_shard", "read_trajectory_shard", "write_task_shard", "read_task_shard", "read_shard_info",
     "write_mcap_shard", "read_mcap_joint_states",

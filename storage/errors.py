@@ -30,3 +30,17 @@ class RunDirError(StorageError):
 
 class CorruptShardError(ShardError):
     """A finished file no longer matches the checksum the manifest recorded for it (never read it)."""
+
+
+class RunLockedError(RunDirError):
+    """Another process holds the run's exclusive lock (RunDir.exclusive): refuse, never wait."""
+
+    def __init__(self, root: str | os.PathLike, holder: str):
+        self.root = os.fspath(root)
+        self.holder = holder
+        super().__init__(f"{self.root}: the run is in use by {holder} (lock {os.path.join(self.root, '.run.lock')}); "
+                         "wait for it to finish, or give it its own run directory")
+
+
+class CheckpointError(ShardError, ValueError):
+    """A file given as a network checkpoint is not one (not a zip, a foreign pickle, a refused pickle...)."""

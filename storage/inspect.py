@@ -164,8 +164,10 @@ def _run(root: Path) -> dict[str, Any]:
 
 
 def summarize(path: str | Path) -> dict[str, Any]:
-    """Summary of a shard file, an iter_XXX folder, a folder of shards, or a run folder."""
-    path = Path(path)
+    """Summary of a shard file, an iter_XXX folder, a folder of shards, or a run folder.
+
+    Any other folder is a RunDirError (it holds nothing to summarise)."""
+    path = Path(path).absolute()  # a relative iter_XXX path must still find its run (path.parent)
     if path.is_file():
         if path.suffix == ".mcap":
             return _mcap(path)
@@ -184,8 +186,14 @@ def summarize(path: str | Path) -> dict[str, Any]:
             manifest = run.load()
         except RunDirError:
             manifest = None
+            if not any(next((path / name).glob("*.parquet"), None) for name in _SHARD_FOLDERS):
+                raise RunDirError(f"{path}: an iter_XXX folder outside a run directory (no {MANIFEST} in "
+                                  f"{path.parent}) with no shards") from None
         return _iteration(run, path, int(m.group(1)), manifest)
-    agg = _aggregate(sorted(path.glob("*.parquet")))
+    shards = sorted(path.glob("*.parquet"))
+    if not shards:
+        raise RunDirError(f"{path}: not a run directory (no {MANIFEST}), an iter_XXX folder or a folder of shards")
+    agg = _aggregate(shards)
     return {"kind": "folder", "path": str(path), **agg}
 
 
