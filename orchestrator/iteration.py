@@ -12,8 +12,8 @@ import time
 
 from orchestrator.methods import get_method
 from orchestrator.methods.base import Method, RunComplete
-from orchestrator.stages import (Context, counts, guidance_stats, load_trajectories, open_run, publish_targets,
-                                 solve_stage, train_stage, write_tasks)
+from orchestrator.stages import (Context, counts, exclusive_run, guidance_stats, load_trajectories, open_run,
+                                 publish_targets, solve_stage, train_stage, write_tasks)
 from storage import RunDirError
 
 
@@ -36,7 +36,14 @@ def repair(ctx: Context, method: Method) -> None:
 
 
 def run_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True) -> dict:
-    """Run the next iteration of the run (creating the run first if needed). Returns a summary."""
+    """Run the next iteration of the run (creating the run first if needed). Returns a summary.
+
+    Holds the run lock throughout: a second command on the same run refuses (RunLockedError)."""
+    with exclusive_run(run_dir, config_path):
+        return _next_iteration(run_dir, config_path, show_progress)
+
+
+def _next_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True) -> dict:
     ctx = open_run(run_dir, config_path, show_progress)
     method = get_method(ctx.cfg)
     k = ctx.rd.next_iteration()
@@ -74,8 +81,9 @@ def run_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: b
 def run(run_dir, config_path=None, iterations: int = 1, show_progress: bool = True) -> list[dict]:
     """Up to `iterations` more iterations; stops early (without error) when the method says so."""
     out = []
-    for i in range(iterations):
-        out.append(run_iteration(run_dir, config_path if i == 0 else None, show_progress))
-        if out[-1]["stop"]:
-            break
+    with exclusive_run(run_dir, config_path):  # one lock for all of them: nobody slips in between
+        for i in range(iterations):
+            out.append(run_iteration(run_dir, config_path if i == 0 else None, show_progress))
+            if out[-1]["stop"]:
+                break
     return out

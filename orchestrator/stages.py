@@ -7,10 +7,11 @@ stale or corrupt one is moved aside and recomputed, so re-running a stage repair
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -65,6 +66,19 @@ def check_run_config(cfg: RunConfig) -> None:
 
     get_method(cfg)
     check_execution(cfg.execution)
+
+
+@contextlib.contextmanager
+def exclusive_run(run_dir: str | os.PathLike, config_path: str | os.PathLike | None = None,
+                  overrides: dict | None = None) -> Iterator[RunDir]:
+    """Hold the run's exclusive lock (RunDir.exclusive) for a command that writes into the run; a
+    second command on it refuses at once. A new run's config is validated first, so a bad config
+    leaves no run folder behind."""
+    rd = RunDir(run_dir)
+    if not rd.exists():
+        check_run_config(load_config(config_path, overrides))
+    with rd.exclusive():
+        yield rd
 
 
 def open_run(run_dir: str | os.PathLike, config_path: str | os.PathLike | None = None,
