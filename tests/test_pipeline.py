@@ -71,13 +71,17 @@ def test_two_iterations_of_gtl0(tmp_path, tiny_config):
     # held-out evaluation: every iteration, the data-size control, paired bootstrap comparisons
     ev = json.loads(_gtl("evaluate", "--run-dir", run_dir, "--json").stdout)
     models = {r["model"] for r in ev["rows"]}
-    assert models == {"regression", "gtl0_iter1", f"regression_control_{2 * n}tasks"}
+    baselines = set(ev["baselines"])  # kNN, polynomial ridge, ridge per side of the swing-up's initial angle
+    assert [b.split("_")[1][:4] for b in ev["baselines"]] == ["knn", "poly", "poly"]
+    assert models == {"regression", "gtl0_iter1", f"regression_control_{2 * n}tasks"} | baselines
+    assert all(r["vs"] == "original" for r in ev["rows"] if r["model"] in baselines)  # no guided solves
     assert {r["vs"] for r in ev["rows"]} == {"original", "guided"}
     assert set(ev["prediction_feasibility"]) == models  # every prediction re-checked for feasibility
     for r in ev["rows"]:
         assert r["n"] == cfg["evaluation"]["n_tasks"] and 0 <= r["frac_above_0.01"] <= 1 and r["mean"] > 0
     assert {(c["a"], c["errors"]) for c in ev["comparisons"]} == {("gtl0_iter1", "vs_original"),
                                                                   ("gtl0_iter1", "vs_guided")}
+    assert {c["b"] for c in ev["comparisons"] if c["errors"] == "vs_guided"}.isdisjoint(baselines)
     assert all(c["low"] <= c["diff"] <= c["high"] for c in ev["comparisons"])
     # a second evaluation reuses every solve (nothing new lands in the manifest)
     before = len(rd.shards())
