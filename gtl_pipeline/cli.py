@@ -82,19 +82,59 @@ config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=Fa
                           help="YAML config (default: the default problem's configs/<name>.yaml).")
 
 
+def execution_opts(fn):
+    """--executor / --scheduler / --workers: where this invocation runs (the run's config is unchanged)."""
+    fn = click.option("--workers", type=click.IntRange(0, None), default=None,
+                      help="Workers for this invocation (overrides execution.workers; 0 = one per core).")(fn)
+    fn = click.option("--scheduler", default=None, metavar="ADDRESS",
+                      help="Dask scheduler address, e.g. tcp://host:8786 (implies --executor dask).")(fn)
+    fn = click.option("--executor", default=None,
+                      help="Executor backend for this invocation: local, dask, slurm, serial (overrides "
+                           "execution.executor; where a run executes does not change the run).")(fn)
+    return fn
+
+
+def _execution_overrides(config_path, run_dir, executor, scheduler, workers) -> dict | None:
+    """The execution overrides of the flags, checked (one line naming the field) before anything is written."""
+    over: dict = {}
+    if scheduler is not None:
+        if executor not in (None, "dask"):
+            raise UserError(f"--scheduler: a Dask scheduler address, only with --executor dask (got {executor!r})")
+        executor = "dask"
+        over["options"] = {"scheduler": scheduler}
+    if executor is not None:
+        over["executor"] = executor
+    if workers is not None:
+        over["workers"] = workers
+    if not over:
+        return None
+    from gtl_pipeline.config import load_config, parse_config
+    from orchestrator.executors import check_execution
+    from orchestrator.stages import with_execution
+    from storage import RunDir
+
+    rd = RunDir(run_dir)
+    cfg = load_config(config_path) if config_path or not rd.exists() else parse_config(rd.config())
+    check_execution(with_execution(cfg, over).execution)
+    return over
+
+
 @main.command()
 @config_opt
 @click.option("--run-dir", required=True, type=click.Path(file_okay=False), help="Run directory (created if missing).")
 @click.option("--iterations", default=1, show_default=True, type=click.IntRange(1, 100))
 @click.option("--no-progress", is_flag=True)
+@execution_opts
 @_fail_cleanly
-def run(config_path, run_dir, iterations, no_progress):
+def run(config_path, run_dir, iterations, no_progress, executor, scheduler, workers):
     """Run ITERATIONS more iterations of a run's method (gtl.method; GTL-0's iteration 0 is Regression)."""
     from orchestrator.iteration import run as run_iterations
     from orchestrator.methods.base import RunComplete
 
+    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers)
     try:
-        for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress):
+        for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress,
+                                      execution=execution):
             _print_iteration(summary)
     except RunComplete as exc:
         click.echo(str(exc))
@@ -121,14 +161,16 @@ def _train_line(t: dict) -> str:
 @config_opt
 @click.option("--run-dir", required=True, type=click.Path(file_okay=False))
 @click.option("--no-progress", is_flag=True)
+@execution_opts
 @_fail_cleanly
-def iteration(config_path, run_dir, no_progress):
+def iteration(config_path, run_dir, no_progress, executor, scheduler, workers):
     """Run the next iteration of a run directory (what `make iteration` calls)."""
     from orchestrator.iteration import run_iteration
     from orchestrator.methods.base import RunComplete
 
+    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers)
     try:
-        _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress))
+        _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress, execution=execution))
     except RunComplete as exc:
         click.echo(str(exc))
 
@@ -183,8 +225,10 @@ def worker():
               help="Output trajectory shard (default: ../trajectories/<name> next to the task shard's folder).")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False),
               help="Config with the problem section (default: the run's config.yaml above the shard).")
+@click.option("--record", is_flag=True,
+              help="Record the output in the manifest of the run it lies in (what `gtl submit` scripts do).")
 @_fail_cleanly
-def solve_shard_cmd(shard, out, config_path):
+def solve_shard_cmd(shard, out, config_path, record):
     """Solve one task shard into one trajectory shard (+ MCAP); prints the worker's JSON report."""
     from gtl_pipeline.config import load_config
     from workers.solve_shard import solve_shard
@@ -200,6 +244,10 @@ def solve_shard_cmd(shard, out, config_path):
     cfg = load_config(config_path)
     out = Path(out) if out else shard.parent.parent / "trajectories" / shard.name
     report = solve_shard(shard, out, cfg.problem, warm_from_targets=cfg.gtl.warm_start_from_targets)
+    if record:
+        from orchestrator.submit import record_worker_output
+
+        record_worker_output(report.to_dict())
     _echo_json(report.to_dict())
 
 
@@ -414,6 +462,28 @@ def validate(path, as_json):
                 worst = ", ".join(f"{k}={t['violations'].get(k)}" for k in t["failed"])
                 click.echo(f"{r['path']} task {t['task_id']}: FAIL {worst}")
     click.echo(f"{passed}/{n} trajectories pass ({summary['pass_fraction']:.1%})")
+
+
+@main.command()
+@click.option("--run-dir", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--iteration", "k", default=None, type=click.IntRange(0, None),
+              help="Which iteration's shards (default: the next one to run).")
+@click.option("--print-script", is_flag=True, help="Print a plain sbatch array script (one shard per element).")
+@click.option("--partition", default=None, help="--partition (default: execution.options.partition, if slurm).")
+@click.option("--time", "time_min", default=None, type=click.IntRange(1, None), help="--time per shard job, minutes.")
+@click.option("--mem", default=None, help="--mem per shard job, e.g. 4G.")
+@_fail_cleanly
+def submit(run_dir, k, print_script, partition, time_min, mem):
+    """Prepare an iteration's shards for a site's own batch tooling (writes its task shards)."""
+    if not print_script:
+        raise UserError("gtl submit: only --print-script is implemented (pipe it to sbatch); "
+                        "`gtl run --executor slurm` submits and waits by itself")
+    from orchestrator.submit import array_script, plan_iteration
+
+    with _lock_existing_run(run_dir):
+        plan = plan_iteration(run_dir, k)
+    flags = {key: v for key, v in (("partition", partition), ("time", time_min), ("mem", mem)) if v is not None}
+    click.echo(array_script(plan, flags), nl=False)
 
 
 if __name__ == "__main__":

@@ -1,21 +1,31 @@
 """Send shard jobs to an executor; hand each finished shard to the caller as it lands.
 
 The caller (a stage) records each shard in the manifest from `on_done`, so a crash later loses
-nothing already computed. A worker that dies (killed, out of memory) is reported by the backend as a
-worker loss: the shards it took down are resent once on a fresh executor; shards that still fail are
+nothing already computed. A worker that dies (killed, out of memory, a lost node) is reported by the
+backend as a worker loss: the shards it took down are resent (`retries` times each); where the loss
+broke the executor (a process pool), it is replaced by a fresh one once the shards in flight have
+landed. A shard that runs longer than `shard_timeout_s` is reported as timed out (its worker is
+stopped when the executor is replaced), never waited for forever. Shards that still fail are
 reported by name, after all others landed.
+
+Progress: a tqdm bar on a terminal; otherwise (a cluster job's log) one plain line every
+`progress_interval_s` seconds, e.g. `iter 0 solve: 350/1000 tasks (solved 340, acceptable 2, failed 8), 12.3 s`.
 """
 from __future__ import annotations
 
-from collections import Counter
-from concurrent.futures import as_completed
+import sys
+import time
+from collections import Counter, deque
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
 from typing import Callable
 
-from tqdm import tqdm
-
 from orchestrator.executors import Backend
 from workers.solve_shard import solve_shard
+
+TICK_S = 0.5  # how often the dispatcher looks at timeouts and prints progress while waiting
+PROGRESS_INTERVAL_S = 5.0
+OUTCOMES = ("solved", "acceptable", "failed")
 
 
 @dataclass(frozen=True)
@@ -30,47 +40,147 @@ class DispatchError(RuntimeError):
     """Some shards could not be solved; the others are recorded."""
 
 
+class Progress:
+    """tqdm on a terminal, plain periodic lines elsewhere (stderr, like tqdm), or nothing."""
+
+    def __init__(self, total: int, desc: str, enabled: bool, interval_s: float = PROGRESS_INTERVAL_S,
+                 stream=None):
+        self.total, self.desc, self.interval_s = total, desc, interval_s
+        self.stream = stream if stream is not None else sys.stderr
+        self.done, self.counts = 0, Counter()
+        self.t0 = self.last = time.perf_counter()
+        self.bar = None
+        self.plain = False
+        if enabled:
+            if _isatty(self.stream):
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, desc=desc, unit="task", dynamic_ncols=True, file=self.stream)
+            else:
+                self.plain = True
+
+    def update(self, rows: int, counts: dict) -> None:
+        self.done += rows
+        self.counts.update(counts)
+        if self.bar is not None:
+            self.bar.update(rows)
+            self.bar.set_postfix({k: self.counts.get(k, 0) for k in OUTCOMES})
+        self.tick()
+
+    def line(self) -> str:
+        parts = ", ".join(f"{k} {self.counts.get(k, 0)}" for k in OUTCOMES)
+        others = sorted(set(self.counts) - set(OUTCOMES))
+        parts += "".join(f", {k} {self.counts[k]}" for k in others)
+        return f"{self.desc}: {self.done}/{self.total} tasks ({parts}), {time.perf_counter() - self.t0:.1f} s"
+
+    def tick(self, force: bool = False) -> None:
+        now = time.perf_counter()
+        if self.plain and (force or now - self.last >= self.interval_s):
+            self.last = now
+            print(self.line(), file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.tick(force=True)
+
+
+def _isatty(stream) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False
+
+
 def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict,
                     on_done: Callable[[ShardJob, dict], None], warm_from_targets: bool = True,
-                    retries: int = 1, show_progress: bool = True, desc: str = "solve") -> list[dict]:
-    """Solve `jobs` on `backend`; `on_done(job, report)` runs in this process for every finished shard."""
-    counts: Counter = Counter()
+                    retries: int = 1, show_progress: bool = True, desc: str = "solve",
+                    shard_timeout_s: float | None = None, progress_interval_s: float = PROGRESS_INTERVAL_S,
+                    worker_fn: Callable = solve_shard) -> list[dict]:
+    """Solve `jobs` on `backend`; `on_done(job, report)` runs in this process for every finished shard.
+
+    `worker_fn(task_shard, output, problem_config, warm_from_targets) -> ShardReport` is what each
+    worker runs (solve_shard; tests pass a stand-in, importable by the workers)."""
+    progress = Progress(sum(j.rows for j in jobs), desc, show_progress and bool(jobs), progress_interval_s)
+    timeout = float(shard_timeout_s) if shard_timeout_s else None
     reports: list[dict] = []
-    total = sum(j.rows for j in jobs)
-    bar = tqdm(total=total, desc=desc, unit="task", disable=not show_progress or not jobs, dynamic_ncols=True)
-    pending = list(jobs)
     errors: dict[int, str] = {}
-    for _attempt in range(retries + 1):
-        if not pending:
-            break
-        lost: list[ShardJob] = []
-        executor = backend.create()
-        try:
-            futures = {executor.submit(solve_shard, j.task_shard, j.output, problem_config, warm_from_targets): j
-                       for j in pending}
-            for fut in as_completed(futures):
-                job = futures[fut]
+    losses: Counter = Counter()
+    queue = deque(jobs)
+    try:
+        while queue:
+            _run_executor(backend, queue, (problem_config, warm_from_targets), worker_fn, on_done, retries, timeout,
+                          progress, reports, errors, losses)
+    finally:
+        progress.close()
+    if errors:
+        lines = "\n".join(f"  shard {i:05d}: {msg}" for i, msg in sorted(errors.items()))
+        raise DispatchError(f"{len(errors)} of {len(jobs)} shards failed (the {len(reports)} others are recorded; "
+                            f"re-run to retry only the missing ones):\n{lines}")
+    return sorted(reports, key=lambda r: r["output"])
+
+
+def _run_executor(backend, queue, common, worker_fn, on_done, retries, timeout, progress, reports, errors,
+                  losses) -> None:
+    """One executor's life: submit from `queue` until it is empty or the executor must be replaced."""
+    executor = backend.create()
+    cap = backend.max_in_flight(timeout=bool(timeout))
+    submit_many = getattr(executor, "submit_many", None) if cap is None else None
+    in_flight: dict[Future, list] = {}  # future -> [job, time it was first seen running]
+    replace = abandon = False
+    try:
+        while in_flight or (queue and not replace):
+            if submit_many is not None and queue and not replace:  # e.g. one Slurm job array
+                batch = list(queue)
+                queue.clear()
+                futs = submit_many(worker_fn, [((j.task_shard, j.output, *common), {}) for j in batch])
+                in_flight.update({f: [j, None] for f, j in zip(futs, batch)})
+            while queue and not replace and (cap is None or len(in_flight) < cap):
+                job = queue.popleft()
+                try:
+                    fut = executor.submit(worker_fn, job.task_shard, job.output, *common)
+                except Exception as exc:  # noqa: BLE001 - a pool broken by a loss refuses new work
+                    if not backend.is_worker_loss(exc):
+                        raise
+                    queue.appendleft(job)
+                    replace = True
+                    break
+                in_flight[fut] = [job, None]
+            if not in_flight:
+                break
+            done, _ = wait(list(in_flight), timeout=TICK_S, return_when=FIRST_COMPLETED)
+            for fut in done:
+                job, _started = in_flight.pop(fut)
                 try:
                     rep = fut.result().to_dict()
                 except Exception as exc:  # noqa: BLE001 - one bad shard must not lose the others
                     if backend.is_worker_loss(exc):
-                        lost.append(job)
-                        errors[job.index] = f"worker lost: {type(exc).__name__}: {exc}"
+                        losses[job.index] += 1
+                        errors[job.index] = f"worker lost {losses[job.index]} times: {type(exc).__name__}: {exc}"
+                        if losses[job.index] <= retries:
+                            queue.append(job)
+                        replace = replace or backend.spec.recreate_on_loss
                     else:
                         errors[job.index] = f"{type(exc).__name__}: {exc}"
                     continue
                 errors.pop(job.index, None)
                 on_done(job, rep)
                 reports.append(rep)
-                counts.update(rep["counts"])
-                bar.update(rep["rows"])
-                bar.set_postfix({k: counts.get(k, 0) for k in ("solved", "acceptable", "failed")})
-        finally:
-            backend.shutdown(executor)
-        pending = lost
-    bar.close()
-    if errors:
-        lines = "\n".join(f"  shard {i:05d}: {msg}" for i, msg in sorted(errors.items()))
-        raise DispatchError(f"{len(errors)} of {len(jobs)} shards failed (the {len(reports)} others are recorded; "
-                            f"re-run to retry only the missing ones):\n{lines}")
-    return sorted(reports, key=lambda r: r["output"])
+                progress.update(rep["rows"], rep["counts"])
+            if timeout:
+                now = time.perf_counter()
+                for fut, entry in list(in_flight.items()):
+                    if entry[1] is None and fut.running():
+                        entry[1] = now
+                    if entry[1] is not None and now - entry[1] > timeout:
+                        del in_flight[fut]
+                        fut.cancel()
+                        errors[entry[0].index] = (f"timed out: still running after {timeout:g} s "
+                                                  f"(execution.shard_timeout_s); its worker was stopped")
+                        replace = abandon = True  # the stuck worker holds a slot: start afresh when the rest landed
+            progress.tick()
+    except BaseException:
+        abandon = True  # interrupted: do not wait for shards nobody will record
+        raise
+    finally:
+        backend.shutdown(executor, abandon=abandon or bool(in_flight))

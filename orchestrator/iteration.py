@@ -35,16 +35,18 @@ def repair(ctx: Context, method: Method) -> None:
             publish_targets(ctx, j, method.tasks(ctx, j + 1), method.rho(j + 1))
 
 
-def run_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True) -> dict:
+def run_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True,
+                  execution: dict | None = None) -> dict:
     """Run the next iteration of the run (creating the run first if needed). Returns a summary.
 
     Holds the run lock throughout: a second command on the same run refuses (RunLockedError)."""
     with exclusive_run(run_dir, config_path):
-        return _next_iteration(run_dir, config_path, show_progress)
+        return _next_iteration(run_dir, config_path, show_progress, execution)
 
 
-def _next_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True) -> dict:
-    ctx = open_run(run_dir, config_path, show_progress)
+def _next_iteration(run_dir: str | os.PathLike, config_path=None, show_progress: bool = True,
+                    execution: dict | None = None) -> dict:
+    ctx = open_run(run_dir, config_path, show_progress, execution=execution)
     method = get_method(ctx.cfg)
     k = ctx.rd.next_iteration()
     if k > 0 and method.should_stop(ctx, k - 1):
@@ -78,12 +80,13 @@ def _next_iteration(run_dir: str | os.PathLike, config_path=None, show_progress:
             "wall_s": total, "run_dir": str(ctx.rd.root), "new_shards": len(reports), "stop": stop, **extra}
 
 
-def run(run_dir, config_path=None, iterations: int = 1, show_progress: bool = True) -> list[dict]:
+def run(run_dir, config_path=None, iterations: int = 1, show_progress: bool = True,
+        execution: dict | None = None) -> list[dict]:
     """Up to `iterations` more iterations; stops early (without error) when the method says so."""
     out = []
     with exclusive_run(run_dir, config_path):  # one lock for all of them: nobody slips in between
         for i in range(iterations):
-            out.append(run_iteration(run_dir, config_path if i == 0 else None, show_progress))
+            out.append(run_iteration(run_dir, config_path if i == 0 else None, show_progress, execution))
             if out[-1]["stop"]:
                 break
     return out

@@ -8,6 +8,7 @@ stale or corrupt one is moved aside and recomputed, so re-running a stage repair
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 from dataclasses import dataclass, field
@@ -15,7 +16,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from gtl_pipeline.config import RunConfig, config_to_yaml, load_config, parse_config
+from gtl_pipeline.config import (ExecutionConfig, RunConfig, build_dataclass, config_to_yaml, load_config,
+                                 parse_config)
 from orchestrator.dispatch import ShardJob, dispatch_shards
 from orchestrator.executors import check_execution, make_backend
 from orchestrator.sampling import shard_slices
@@ -82,20 +84,54 @@ def exclusive_run(run_dir: str | os.PathLike, config_path: str | os.PathLike | N
 
 
 def open_run(run_dir: str | os.PathLike, config_path: str | os.PathLike | None = None,
-             show_progress: bool = True) -> Context:
+             show_progress: bool = True, execution: dict | None = None) -> Context:
     """Create a run from a config, or resume one. A resumed run keeps its own config snapshot;
-    passing a different config for an existing run is an error (the run's meaning would change)."""
+    passing a different config for an existing run is an error (the run's meaning would change).
+
+    Where a run executes does not change what it computes: a given config that differs only in its
+    `execution` section is used for this invocation's execution, and `execution` (fields of that
+    section, e.g. {"executor": "dask", "options": {"scheduler": ...}}) overrides it for this
+    invocation; neither changes the stored snapshot."""
     rd = RunDir(run_dir)
     if rd.exists():
         cfg = parse_config(rd.config(), str(rd.root / "config.yaml"))
         if config_path is not None:
             given = load_config(config_path)
-            rd.create(given.raw, config_to_yaml(given))  # raises RunDirError naming the differing keys
+            # raises RunDirError naming the differing keys
+            rd.create(_with_stored_execution(given.raw, rd.config()), config_to_yaml(given))
+            cfg = dataclasses.replace(cfg, execution=given.execution)
+        if config_path is not None or execution:
+            cfg = with_execution(cfg, execution)
+            check_execution(cfg.execution)  # the stored one was checked when the run was created
     else:
-        cfg = load_config(config_path)
+        cfg = with_execution(load_config(config_path), execution)
         check_run_config(cfg)
         rd.create(cfg.raw, config_to_yaml(cfg))
     return Context(rd, cfg, cfg.make_problem(), cfg.bundle, show_progress)
+
+
+def _with_stored_execution(raw: dict, stored: dict) -> dict:
+    """`raw` with the stored run's execution section: execution is not part of a run's meaning."""
+    out = {k: v for k, v in raw.items() if k != "execution"}
+    if "execution" in stored:
+        out["execution"] = stored["execution"]
+    return out
+
+
+def with_execution(cfg: RunConfig, overrides: dict | None) -> RunConfig:
+    """`cfg` executed differently for one invocation (cfg.raw, the stored snapshot, is unchanged).
+
+    Switching to another executor drops the old executor's options (they are that backend's)."""
+    if not overrides:
+        return cfg
+    fields = {f.name: getattr(cfg.execution, f.name) for f in dataclasses.fields(cfg.execution)}
+    overrides = dict(overrides)
+    options = overrides.pop("options", None) or {}
+    if overrides.get("executor", cfg.execution.executor) != cfg.execution.executor:
+        fields["options"] = {}
+    fields["options"] = {**fields["options"], **options}
+    fields.update(overrides)
+    return dataclasses.replace(cfg, execution=build_dataclass(ExecutionConfig, fields, "execution"))
 
 
 # ---------------------------------------------------------------------------------------- tasks
@@ -151,9 +187,10 @@ def solve_stage(ctx: Context, k: int, task_shards: list, out: ShardFolder | None
                                                        "wall_s": rep["wall_s"]})
         out.record_mcap(rep["output"], rep["rows"])
 
-    return dispatch_shards(make_backend(ctx.cfg.execution), jobs, ctx.cfg.problem, on_done,
+    return dispatch_shards(make_backend(ctx.cfg.execution, run_dir=ctx.rd.root), jobs, ctx.cfg.problem, on_done,
                            warm_from_targets=ctx.cfg.gtl.warm_start_from_targets,
-                           show_progress=ctx.show_progress, desc=desc or f"iter {k} solve")
+                           show_progress=ctx.show_progress, desc=desc or f"iter {k} solve",
+                           shard_timeout_s=ctx.cfg.execution.shard_timeout_s)
 
 
 def _rewrite_mcap(out: ShardFolder, i: int) -> None:

@@ -23,7 +23,7 @@ from typing import Callable, ClassVar
 
 import numpy as np
 
-from gtl_pipeline.checks import ConfigError, check, is_number
+from gtl_pipeline.checks import ConfigError, check, check_float, is_number
 
 def outcome_of(status: str) -> str:
     if status == "Solve_Succeeded":
@@ -33,12 +33,22 @@ def outcome_of(status: str) -> str:
     return "failed"
 
 
+# Keys every problem section accepts, whatever the problem (merge_options adds them to its defaults).
+# solve_time_limit_s: Ipopt's max_wall_time for one solve; a solve that runs out is recorded with its
+# status (Maximum_WallTime_Exceeded), outcome 'failed', and so left out of training. None: no limit.
+COMMON_OPTIONS = {"solve_time_limit_s": None}
+
+
 def merge_options(problem_name: str, defaults: dict, config: dict | None) -> dict:
     """The config's `problem:` section over the problem's defaults; an unknown key names the field."""
     config = dict(config or {})
+    defaults = {**COMMON_OPTIONS, **defaults}
     unknown = sorted(set(config) - set(defaults))
     if unknown:
         raise ConfigError(f"problem.{unknown[0]}: unknown key for {problem_name} (allowed: {', '.join(defaults)})")
+    limit = config.get("solve_time_limit_s")
+    if limit is not None:
+        check_float("problem.solve_time_limit_s", limit, 0.0, low_open=True)
     return {**defaults, **config}
 
 
@@ -174,6 +184,11 @@ class Problem(ABC):
 
     def ipopt_options(self) -> dict:
         return {"max_iter": 1000, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10}
+
+    def solver_limits(self) -> dict:
+        """Ipopt options from the problem-independent keys (COMMON_OPTIONS) of the problem section."""
+        limit = (getattr(self, "opts", None) or {}).get("solve_time_limit_s")
+        return {"max_wall_time": float(limit)} if limit else {}
 
     @property
     def p(self) -> int:

@@ -47,7 +47,8 @@ class ProblemSolver:
         self.P = ca.vertcat(tr.tau, ca.vec(Z_X), Z_T, ca.vec(lam_X), lam_T, rho, gamma)
         nlp = {"x": tr.w, "p": self.P, "f": J_norm + rho / 2 * D, "g": tr.g}
         self._nlp = nlp
-        self._base_opts = {"ipopt": {"print_level": 0, "sb": "yes", **problem.ipopt_options()},
+        ipopt = {"print_level": 0, "sb": "yes", **problem.ipopt_options(), **problem.solver_limits()}
+        self._base_opts = {"ipopt": ipopt,
                            "print_time": False, "error_on_fail": False}
         self._cold = ca.nlpsol("gtl_cold", "ipopt", nlp, self._base_opts)
         self._warm = None  # built lazily: only dual warm starts need it

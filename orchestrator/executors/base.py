@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 from gtl_pipeline.checks import ConfigError
@@ -13,19 +14,46 @@ BUILTIN = {
     "local": "orchestrator.executors.local",
     "process": "orchestrator.executors.local",  # the name used before 'local'; same backend
     "serial": "orchestrator.executors.serial",
+    "dask": "orchestrator.executors.dask",
+    "slurm": "orchestrator.executors.slurm",
 }
 _REGISTRY: dict[str, str] = dict(BUILTIN)
+
+# Keys the orchestrator adds to the options a factory receives (a user may not set them).
+CONTEXT_KEYS = ("run_dir",)
 
 
 @dataclass(frozen=True)
 class BackendSpec:
-    """What a backend module declares: a factory, the worker-loss exceptions, the options it accepts."""
+    """What a backend module declares.
+
+    factory(workers, options) -> Executor: `options` is the config's `execution.options` plus the
+      context keys of CONTEXT_KEYS ('run_dir': the run directory, or None outside a run).
+    loss_types: exceptions (from a future) that mean "a worker was lost", not "the shard failed": the
+      dispatcher resends those shards.
+    options: option name -> one-line doc; any other key under `execution.options` is a ConfigError.
+    check_options(options): raises ConfigError naming `execution.options.<key>`; runs before anything is written.
+    shutdown(executor, abandon): closes what the factory opened (a Dask client and its cluster...).
+      `abandon` is true when shards are still running that nobody waits for (a timed-out shard): stop
+      them rather than wait. Default: executor.shutdown(wait=not abandon, cancel_futures=True).
+    recreate_on_loss: a worker loss breaks the executor (a process pool): once the shards in flight
+      have landed, the dispatcher replaces it by a fresh one. False where the backend heals itself (Dask).
+    bounded: the executor marks a future running before a worker takes it (ProcessPoolExecutor queues
+      one call ahead): with a shard timeout on, the dispatcher keeps at most `workers` shards in flight
+      so that a shard's clock starts when a worker starts it.
+    in_flight(workers, options) -> int | None: at most this many shards submitted at once (None: all;
+      an executor with `submit_many(fn, calls)` then gets them in one call, e.g. one Slurm job array).
+    """
 
     name: str
     factory: Callable[[int, dict], Executor]  # (workers, options) -> Executor
     loss_types: tuple[type[BaseException], ...] = ()
     options: dict[str, str] = field(default_factory=dict)  # option -> one-line doc
     check_options: Callable[[dict], None] | None = None
+    shutdown: Callable[[Executor, bool], None] | None = None
+    recreate_on_loss: bool = True
+    bounded: bool = False
+    in_flight: Callable[[int, dict], int | None] | None = None
 
 
 @dataclass
@@ -35,15 +63,27 @@ class Backend:
     spec: BackendSpec
     workers: int
     options: dict[str, Any]
+    run_dir: Path | None = None
 
     def create(self) -> Executor:
-        return self.spec.factory(self.workers, dict(self.options))
+        return self.spec.factory(self.workers, {**self.options, "run_dir": self.run_dir})
+
+    def max_in_flight(self, timeout: bool = False) -> int | None:
+        """How many shards the dispatcher may have submitted at once (None: no limit)."""
+        caps = [self.workers] if (timeout and self.spec.bounded) else []
+        if self.spec.in_flight is not None:
+            cap = self.spec.in_flight(self.workers, self.options)
+            caps += [cap] if cap is not None else []
+        return min(caps) if caps else None
 
     def is_worker_loss(self, exc: BaseException) -> bool:
         return isinstance(exc, self.spec.loss_types)
 
-    def shutdown(self, executor: Executor) -> None:
-        executor.shutdown(wait=True, cancel_futures=True)
+    def shutdown(self, executor: Executor, abandon: bool = False) -> None:
+        if self.spec.shutdown is not None:
+            self.spec.shutdown(executor, abandon)
+        else:
+            executor.shutdown(wait=not abandon, cancel_futures=True)
 
 
 def register(name: str, module: str) -> None:
@@ -63,7 +103,7 @@ def get_backend(name: str) -> BackendSpec:
 def check_execution(execution) -> BackendSpec:
     """Check `execution.executor` and `execution.options` before anything is written."""
     spec = get_backend(execution.executor)
-    unknown = sorted(set(execution.options) - set(spec.options))
+    unknown = sorted(set(execution.options) - set(spec.options) | set(execution.options) & set(CONTEXT_KEYS))
     if unknown:
         allowed = ", ".join(sorted(spec.options)) or "none"
         raise ConfigError(f"execution.options.{unknown[0]}: unknown option for executor {execution.executor!r} "
@@ -73,5 +113,6 @@ def check_execution(execution) -> BackendSpec:
     return spec
 
 
-def make_backend(execution) -> Backend:
-    return Backend(check_execution(execution), execution.n_workers, dict(execution.options))
+def make_backend(execution, run_dir: str | Path | None = None) -> Backend:
+    return Backend(check_execution(execution), execution.n_workers, dict(execution.options),
+                   Path(run_dir) if run_dir is not None else None)

@@ -1,0 +1,277 @@
+"""'slurm': every shard a Slurm job, submitted with submitit as one job array (one shard per element).
+
+`execution.options` (all optional): `partition`, `time` (minutes per shard job, default 60), `mem`
+(e.g. '4G'), `cpus_per_task` (default 1: one solver per job), `account`, `qos`,
+`array_parallelism` (elements running at once, default 256), `setup` (shell lines run before the
+worker, e.g. `source /path/venv/bin/activate`), `additional` (any other sbatch flag: {name: value}),
+`max_requeue` (times a job is requeued after a timeout or preemption, default 3), `folder` (submitit's
+pickles and the job logs; default `<run_dir>/slurm_logs`), `poll_s` (how often job states are read,
+default 2), `cluster` ('slurm', or 'local': the same jobs as local processes, for tests and laptops).
+
+A shard job that is preempted or reaches its time limit is requeued by submitit (the call is
+`Checkpointable`: it is resubmitted with the same arguments; solve_shard reuses a finished output).
+A job that ends without a result (node failure, killed, out of requeues) is this backend's worker
+loss, which the dispatcher resends once more. The run directory and the Python environment must be
+on a filesystem the compute nodes share, at the same path: jobs write their shards there.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import threading
+import time
+from concurrent.futures import Executor, Future
+from pathlib import Path
+
+from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping
+
+from .base import BackendSpec
+
+OPTIONS = {
+    "cluster": "'slurm' (default) or 'local' (the same jobs as local processes: tests, laptops)",
+    "partition": "Slurm partition (--partition)",
+    "time": "time limit of one shard job in minutes (--time; default 60)",
+    "mem": "memory of one shard job, e.g. '4G' (--mem)",
+    "cpus_per_task": "CPUs of one shard job (--cpus-per-task; default 1: one solver per job)",
+    "account": "Slurm account (--account)",
+    "qos": "quality of service (--qos)",
+    "array_parallelism": "array elements running at once (the %N of --array; default 256)",
+    "setup": "shell lines run before the worker (e.g. 'module load python', 'source venv/bin/activate')",
+    "additional": "other sbatch flags, {name: value} (e.g. {constraint: cpu})",
+    "max_requeue": "how often a job is requeued after a timeout or preemption (default 3)",
+    "folder": "submitit's folder: pickled calls and job logs (default: <run_dir>/slurm_logs)",
+    "poll_s": "seconds between reads of the job states (default 2)",
+    "job_name": "Slurm job name (default 'gtl')",
+}
+DEFAULT_TIME_MIN = 60
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+class SlurmJobLost(RuntimeError):
+    """A shard job ended without a result (node failure, cancelled, killed, out of requeues)."""
+
+
+class ShardJobFailed(RuntimeError):
+    """The shard's function raised inside its job (the job's own traceback is in the message)."""
+
+
+def _loss_types() -> tuple[type[BaseException], ...]:
+    return (SlurmJobLost,)
+
+
+def check_options(options: dict) -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("submitit") is None:
+        raise ConfigError("execution.executor: 'slurm' needs the Python package 'submitit' (pip install submitit)")
+    cluster = check_choice("execution.options.cluster", options.get("cluster", "slurm"), ("slurm", "local"))
+    if cluster == "slurm" and shutil.which("sbatch") is None:
+        raise ConfigError("execution.options.cluster: no Slurm on this machine (sbatch not found); submit from a "
+                          "login node, or use cluster: local to run the jobs as local processes")
+    time_min = options.get("time", DEFAULT_TIME_MIN)
+    check_int("execution.options.time", time_min, 1, 10_000_000)
+    for key in ("partition", "mem", "account", "qos", "folder", "job_name"):
+        if options.get(key) is not None:
+            check(isinstance(options[key], str) and bool(options[key].strip()), f"execution.options.{key}",
+                  f"must be a non-empty string, got {options[key]!r}")
+    for key, low in (("cpus_per_task", 1), ("array_parallelism", 1), ("max_requeue", 0)):
+        if options.get(key) is not None:
+            check_int(f"execution.options.{key}", options[key], low, 1_000_000)
+    if options.get("poll_s") is not None:
+        check_float("execution.options.poll_s", options["poll_s"], 0.0, 3600.0, low_open=True)
+    setup = options.get("setup")
+    if setup is not None:
+        check(isinstance(setup, list) and all(isinstance(s, str) for s in setup), "execution.options.setup",
+              f"must be a list of shell lines, got {setup!r}")
+    if options.get("additional") is not None:
+        extra = check_mapping("execution.options.additional", options["additional"])
+        for k, v in extra.items():
+            check(isinstance(v, (str, int, float, bool)), f"execution.options.additional.{k}",
+                  f"must be a string or a number, got {v!r}")
+
+
+def sbatch_parameters(options: dict) -> dict:
+    """submitit SlurmExecutor parameters of the options (what ends up as #SBATCH lines)."""
+    params = {"job_name": options.get("job_name", "gtl"), "time": int(options.get("time", DEFAULT_TIME_MIN)),
+              "cpus_per_task": int(options.get("cpus_per_task", 1)), "nodes": 1, "ntasks_per_node": 1,
+              "setup": [*(f"export {k}={v}" for k, v in WORKER_ENV.items()), *(options.get("setup") or [])]}
+    for key in ("partition", "mem", "account", "qos"):
+        if options.get(key) is not None:
+            params[key] = options[key]
+    if options.get("array_parallelism") is not None:
+        params["array_parallelism"] = int(options["array_parallelism"])
+    if options.get("additional"):
+        params["additional_parameters"] = {k.replace("_", "-"): v for k, v in options["additional"].items()}
+    return params
+
+
+def folder_of(options: dict) -> Path:
+    if options.get("folder"):
+        return Path(options["folder"]).absolute()
+    if options.get("run_dir"):
+        return Path(options["run_dir"]) / "slurm_logs"
+    return Path("slurm_logs").absolute()
+
+
+def sbatch_script(options: dict, n_shards: int, python: str | None = None) -> str:
+    """The sbatch script submitit submits for an array of `n_shards` shard jobs (no Slurm needed)."""
+    import shlex
+    import sys
+
+    from submitit.slurm.slurm import _make_sbatch_string
+
+    folder = folder_of(options)
+    command = " ".join([python or shlex.quote(sys.executable), "-u -m submitit.core._submit",
+                        shlex.quote(str(folder))])
+    return _make_sbatch_string(command=command, folder=folder, map_count=n_shards, **sbatch_parameters(options))
+
+
+class ShardCall:
+    """The callable a shard job runs. Checkpointable (submitit looks for `checkpoint`): a preempted or
+    timed-out job is requeued with the same arguments (solve_shard reuses a finished output and redoes
+    an unfinished one)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __call__(self, *args, **kwargs):
+        os.environ.update(WORKER_ENV)
+        return self.fn(*args, **kwargs)
+
+    def checkpoint(self, *args, **kwargs):
+        from submitit.helpers import DelayedSubmission
+
+        return DelayedSubmission(self, *args, **kwargs)
+
+
+class SubmititExecutor(Executor):
+    """A `concurrent.futures.Executor` over a submitit executor: each submission a job, `submit_many`
+    one job array; a thread polls the jobs and settles the futures (running once the job runs)."""
+
+    def __init__(self, executor, poll_s: float = 2.0):
+        self.executor, self.poll_s = executor, poll_s
+        self._jobs: list[tuple[object, Future]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        return self.submit_many(fn, [(args, kwargs)])[0]
+
+    def submit_many(self, fn, calls: list[tuple[tuple, dict]]) -> list[Future]:
+        """Submit fn(*args, **kwargs) for each call, as one job array where the cluster has arrays."""
+        if self._closed:
+            raise RuntimeError("cannot schedule new futures after shutdown")
+        call = ShardCall(fn)
+        if len(calls) == 1:
+            jobs = [self.executor.submit(call, *calls[0][0], **calls[0][1])]
+        else:
+            with self.executor.batch():
+                delayed = [self.executor.submit(call, *a, **kw) for a, kw in calls]
+            jobs = [d.job if hasattr(d, "job") else d for d in delayed]
+        futures = [Future() for _ in jobs]
+        with self._lock:
+            self._jobs.extend(zip(jobs, futures))
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._poll, name="gtl-submitit-poll", daemon=True)
+            self._thread.start()
+        return futures
+
+    def _poll(self) -> None:
+        while True:
+            with self._lock:
+                jobs = list(self._jobs)
+            for job, fut in jobs:
+                self._update(job, fut)
+            with self._lock:
+                self._jobs = [(j, f) for j, f in self._jobs if not f.done()]
+                idle = not self._jobs
+            if self._stop.is_set() and idle:
+                return
+            self._stop.wait(self.poll_s) if not self._stop.is_set() else time.sleep(self.poll_s)
+
+    @staticmethod
+    def _update(job, fut: Future) -> None:
+        if fut.done():
+            return
+        try:
+            done = job.done()
+            if not done:
+                if not fut.running() and job.state in ("RUNNING", "COMPLETING"):
+                    _settle(fut.set_running_or_notify_cancel)
+                return
+            result = job.result()
+        except Exception as exc:  # noqa: BLE001 - delivered through the future
+            from submitit.core.utils import FailedJobError, UncompletedJobError
+
+            if isinstance(exc, FailedJobError):
+                _settle(fut.set_exception, ShardJobFailed(_last_error(str(exc), job)))
+            elif isinstance(exc, UncompletedJobError):
+                _settle(fut.set_exception, SlurmJobLost(f"job {job.job_id} ended without a result "
+                                                        f"(state {job.state}); logs: {job.paths.stderr}"))
+            else:
+                _settle(fut.set_exception, exc)
+            return
+        _settle(fut.set_result, result)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if cancel_futures or not wait:
+            with self._lock:
+                left = [(j, f) for j, f in self._jobs if not f.done()]
+            for job, fut in left:
+                try:
+                    job.cancel(check=False)
+                except Exception:  # noqa: BLE001 - best effort (scancel unavailable, job gone)
+                    pass
+                if not fut.cancel():
+                    _settle(fut.set_exception, SlurmJobLost(f"job {job.job_id} was cancelled"))
+                else:
+                    _settle(fut.set_running_or_notify_cancel)
+        self._stop.set()
+        if wait and self._thread is not None:
+            self._thread.join()
+
+
+def _last_error(message: str, job) -> str:
+    """The exception line of a job's traceback (the full one is in the job's log)."""
+    lines = [ln for ln in message.splitlines() if ln.strip() and not ln.startswith("-")]
+    exc_lines = [ln for ln in lines if not ln.startswith((" ", "Traceback", "Job (task", "You can check", "or at"))]
+    return f"{exc_lines[-1] if exc_lines else lines[-1]} (job {job.job_id}; log {job.paths.stderr})"
+
+
+def _settle(fn, *args) -> None:
+    try:
+        fn(*args)
+    except RuntimeError:  # already settled by another path
+        pass
+
+
+def create(workers: int, options: dict) -> Executor:
+    import submitit
+
+    folder = folder_of(options)
+    requeue = int(options.get("max_requeue", 3))
+    if options.get("cluster", "slurm") == "local":
+        ex = submitit.LocalExecutor(folder, max_num_timeout=requeue)
+        ex.update_parameters(timeout_min=int(options.get("time", DEFAULT_TIME_MIN)),
+                             setup=list(options.get("setup") or []))
+    else:
+        try:
+            ex = submitit.SlurmExecutor(folder, max_num_timeout=requeue)
+        except RuntimeError as exc:
+            raise ConfigError(f"execution.options.cluster: {exc}") from None
+        ex.update_parameters(**sbatch_parameters(options))
+    return SubmititExecutor(ex, poll_s=float(options.get("poll_s", 2.0)))
+
+
+def in_flight(workers: int, options: dict) -> int | None:
+    """Local jobs are processes of this machine: at most `workers` at once. Slurm queues the array itself."""
+    return workers if options.get("cluster", "slurm") == "local" else None
+
+
+BACKEND_SPEC = BackendSpec(name="slurm", factory=create, loss_types=_loss_types(), options=OPTIONS,
+                           check_options=check_options, recreate_on_loss=False, in_flight=in_flight)
