@@ -307,6 +307,20 @@ def _connect(address=None, scheduler_file=None, timeout=10.0):
                           f"within {timeout:g} s ({first})") from None
 
 
+def jobqueue_cluster(options: dict):
+    """The dask-jobqueue cluster of `options['jobqueue']`, not scaled yet (no job submitted)."""
+    import dask_jobqueue
+
+    jq = dict(options["jobqueue"])
+    cls = getattr(dask_jobqueue, JOBQUEUE_KINDS[jq.pop("kind")])
+    if jq.get("cores") is not None:
+        jq.setdefault("processes", jq["cores"])  # single-threaded workers
+    prologue = [f"export {k}={v}" for k, v in WORKER_ENV.items()]
+    jq["job_script_prologue"] = [*prologue, *(jq.get("job_script_prologue") or [])]
+    jq.setdefault("dashboard_address", options.get("dashboard_address"))
+    return cls(**jq)
+
+
 def _start_cluster(workers: int, options: dict):
     import dask
 
@@ -315,16 +329,7 @@ def _start_cluster(workers: int, options: dict):
               "distributed.scheduler.worker-saturation": 1.0}
     with dask.config.set(config):
         if options.get("jobqueue"):
-            import dask_jobqueue
-
-            jq = dict(options["jobqueue"])
-            cls = getattr(dask_jobqueue, JOBQUEUE_KINDS[jq.pop("kind")])
-            if jq.get("cores") is not None:
-                jq.setdefault("processes", jq["cores"])  # single-threaded workers
-            prologue = [f"export {k}={v}" for k, v in WORKER_ENV.items()]
-            jq["job_script_prologue"] = [*prologue, *(jq.get("job_script_prologue") or [])]
-            jq.setdefault("dashboard_address", options.get("dashboard_address"))
-            cluster = cls(**jq)
+            cluster = jobqueue_cluster(options)
         else:
             from distributed import LocalCluster
 

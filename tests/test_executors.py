@@ -1,0 +1,404 @@
+"""Executor backends with real processes: Dask (LocalCluster), Slurm via submitit's local executor, the
+local pool's orphans, shard timeouts, worker loss, the sbatch scripts (golden files), option errors."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from io import StringIO
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from gtl_pipeline.checks import ConfigError
+from gtl_pipeline.config import ExecutionConfig, build_dataclass
+from orchestrator.dispatch import DispatchError, Progress, ShardJob, dispatch_shards
+from orchestrator.executors import check_execution, make_backend
+from storage import RunDir, read_task_shard, read_trajectory_shard, summarize
+from workers.solve_shard import ShardReport
+
+pytestmark = pytest.mark.slow
+
+GOLDEN = Path(__file__).parent / "golden"
+
+
+def _gtl(*args, check=True, env=None, timeout=240):
+    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)], capture_output=True,
+                          text=True, env=env, timeout=timeout)
+    if check:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _check_run(run_dir: Path, k: int = 0) -> None:
+    """The integration check every backend must pass: every task id exactly once, manifest consistent."""
+    rd = RunDir(run_dir)
+    task_ids = np.concatenate([read_task_shard(p)[1].task_id for p in sorted(rd.tasks_dir(k).glob("shard_*.parquet"))])
+    solved = np.concatenate([read_trajectory_shard(p)[1].task_id
+                             for p in sorted(rd.trajectories_dir(k).glob("shard_*.parquet"))])
+    assert len(solved) == len(task_ids) == len(np.unique(solved))
+    np.testing.assert_array_equal(np.sort(solved), np.sort(task_ids))
+    recorded = rd.shards(k, "trajectories")
+    assert len(recorded) == len(list(rd.trajectories_dir(k).glob("shard_*.parquet")))
+    assert len(rd.shards(k, "mcap")) == len(recorded)
+    for rel in recorded:
+        rd.verify(rd.root / rel)
+    checks = summarize(run_dir)["checksums"]
+    assert checks["mismatched"] == [] and checks["unrecorded"] == []
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------- whole runs
+def test_gtl_run_on_a_dask_local_cluster(tmp_path, tiny_config):
+    cfg_path, cfg = tiny_config()
+    run_dir = tmp_path / "run"
+    proc = _gtl("run", "--config", cfg_path, "--run-dir", run_dir, "--executor", "dask")
+    assert "iteration 0" in proc.stdout
+    # stderr is not a terminal: plain progress lines, no tqdm frames
+    assert re.search(r"iter 0 solve: 12/12 tasks \(solved \d+, acceptable \d+, failed \d+\), [\d.]+ s", proc.stderr)
+    _check_run(run_dir)
+    # the executor chosen for an invocation is not part of the run: the stored config is unchanged ...
+    assert RunDir(run_dir).config()["execution"] == cfg["execution"]
+    # ... and a config that differs only in its execution section resumes the run
+    other = tmp_path / "other_exec.yaml"
+    other.write_text(yaml.safe_dump({**cfg, "execution": {"executor": "serial"}}))
+    proc = _gtl("iteration", "--config", other, "--run-dir", run_dir, "--no-progress")
+    assert "iteration 1" in proc.stdout
+    assert RunDir(run_dir).config()["execution"] == cfg["execution"]
+
+
+def test_gtl_run_with_submitit_local_jobs(tmp_path, tiny_config):
+    cfg_path, _ = tiny_config(execution={"executor": "slurm", "workers": 2,
+                                         "options": {"cluster": "local", "poll_s": 0.2, "time": 10}})
+    run_dir = tmp_path / "run"
+    _gtl("run", "--config", cfg_path, "--run-dir", run_dir, "--executor", "slurm", "--no-progress")
+    _check_run(run_dir)
+    logs = run_dir / "slurm_logs"
+    assert len(list(logs.glob("*_result.pkl"))) == 2  # one job per shard, logs under the run
+
+
+# ------------------------------------------------------------------------------- dispatch
+def fake_worker(task_shard, output, problem_config, warm_from_targets):
+    """A stand-in for solve_shard (importable by spawned workers): shard 1 hangs when asked to."""
+    if "shard_00001" in str(task_shard) and problem_config.get("hang"):
+        time.sleep(300)
+    return ShardReport(str(task_shard), str(output), 3, {"solved": 3}, 0.0, 0.0, 0.0)
+
+
+def _fake_jobs(tmp_path, n=3):
+    return [ShardJob(i, str(tmp_path / f"shard_{i:05d}.parquet"), str(tmp_path / f"out_{i:05d}.parquet"), 3)
+            for i in range(n)]
+
+
+def _children(pid: int) -> set[int]:
+    """Live (non-zombie) descendants of pid, from /proc."""
+    parent_of = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            if fields[0] != "Z":
+                parent_of[int(d.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parent_of.items() if pp in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_a_hung_shard_times_out_and_the_others_land(tmp_path, executor):
+    backend = make_backend(ExecutionConfig(executor=executor, workers=2))
+    landed = []
+    t0 = time.perf_counter()
+    with pytest.raises(DispatchError) as err:
+        dispatch_shards(backend, _fake_jobs(tmp_path, 4), {"hang": True}, lambda job, rep: landed.append(job.index),
+                        show_progress=False, shard_timeout_s=3, worker_fn=fake_worker)
+    assert time.perf_counter() - t0 < 60
+    assert sorted(landed) == [0, 2, 3]
+    msg = str(err.value)
+    assert "1 of 4 shards failed" in msg and "shard 00001: timed out" in msg and "shard_timeout_s" in msg
+    deadline = time.time() + 10
+    while _children(os.getpid()) - _resource_trackers() and time.time() < deadline:
+        time.sleep(0.1)
+    assert not _children(os.getpid()) - _resource_trackers()  # the stuck worker was stopped
+
+
+def _resource_trackers() -> set[int]:
+    out = set()
+    for pid in _children(os.getpid()):
+        try:
+            if b"resource_tracker" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                out.add(pid)
+        except OSError:
+            pass
+    return out
+
+
+def test_progress_is_plain_lines_off_a_terminal(tmp_path, capsys):
+    stream = StringIO()
+    p = Progress(12, "iter 0 solve", True, interval_s=0.0, stream=stream)
+    p.update(6, {"solved": 5, "failed": 1})
+    p.close()
+    lines = stream.getvalue().splitlines()
+    assert lines and re.fullmatch(r"iter 0 solve: 6/12 tasks \(solved 5, acceptable 0, failed 1\), [\d.]+ s", lines[0])
+    assert "\r" not in stream.getvalue()
+    # through the dispatcher (capsys' stderr is no terminal either)
+    dispatch_shards(make_backend(ExecutionConfig(executor="serial")), _fake_jobs(tmp_path), {}, lambda j, r: None,
+                    desc="iter 3 solve", worker_fn=fake_worker)
+    err = capsys.readouterr().err
+    assert "iter 3 solve: 9/9 tasks (solved 9, acceptable 0, failed 0)" in err and "\r" not in err
+
+
+def test_dask_worker_loss_every_task_lands_once(tmp_path, tiny_config):
+    from orchestrator.sampling import sample_tasks
+    from orchestrator.stages import TaskSet, open_run, write_tasks
+
+    n, size = 32, 4
+    cfg_path, _ = tiny_config(gtl={"n_tasks": n, "shard_size": size}, problem={"intervals": 50})
+    ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)
+    rd = ctx.rd
+    shards = write_tasks(ctx, rd.shards_of(0, "tasks"), TaskSet(*sample_tasks(ctx.problem.task_space, n, 0, 0)), 0)
+    out = rd.shards_of(0, "trajectories")
+    jobs = [ShardJob(i, str(s), str(out.path(i)), size) for i, s in enumerate(shards)]
+    backend = make_backend(ExecutionConfig(executor="dask", workers=2))
+    executors, killed = [], []
+    create = backend.create
+
+    def factory():
+        executors.append(create())
+        return executors[-1]
+
+    backend.create = factory
+
+    def killer():
+        deadline = time.time() + 120
+        while not rd.shards(0, "trajectories") and time.time() < deadline:
+            time.sleep(0.01)
+        pids = executors[0].client.run(os.getpid)  # worker address -> pid
+        pid = next(iter(pids.values()))
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+    threading.Thread(target=killer, daemon=True).start()
+    landed = []
+
+    def on_done(job, rep):
+        out.record(rep["output"], rep["rows"])
+        landed.append(job.index)
+
+    dispatch_shards(backend, jobs, ctx.cfg.problem, on_done, show_progress=False)
+    assert killed and len(executors) == 1  # Dask rescheduled the lost worker's shard by itself
+    assert sorted(landed) == list(range(len(jobs)))
+    ids = np.concatenate([read_trajectory_shard(out.path(i))[1].task_id for i in range(len(jobs))])
+    assert len(ids) == n == len(np.unique(ids))
+
+
+ORPHAN_SCRIPT = """
+import sys
+from orchestrator.iteration import run_iteration
+if __name__ == "__main__":
+    run_iteration(sys.argv[1], sys.argv[2], show_progress=False)
+"""
+
+
+def test_local_workers_exit_when_the_orchestrator_is_killed(tmp_path, tiny_config):
+    cfg_path, _ = tiny_config(gtl={"n_tasks": 400, "shard_size": 20}, problem={"intervals": 50})
+    script = tmp_path / "orchestrate.py"
+    script.write_text(ORPHAN_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "run"), str(cfg_path)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        workers: set[int] = set()
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            workers = {p for p in _children(proc.pid)
+                       if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()} if _alive(proc.pid) else set()
+            if len(workers) >= 2 and list((tmp_path / "run").glob("iter_000/trajectories/shard_*.parquet")):
+                break
+            time.sleep(0.1)
+        assert len(workers) >= 2, "the pool never started"
+        os.kill(proc.pid, signal.SIGKILL)  # mid-solve: no clean-up runs in the orchestrator
+        proc.wait(10)
+        deadline = time.time() + 5
+        while time.time() < deadline and any(_alive(p) for p in workers):
+            time.sleep(0.05)
+        assert not [p for p in workers if _alive(p)], "worker processes outlived the orchestrator"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+# ------------------------------------------------------------------------------- option errors
+@pytest.mark.parametrize("execution, field", [
+    ({"executor": "dask", "options": {"bogus": 1}}, "execution.options.bogus"),
+    ({"executor": "dask", "options": {"run_dir": "/x"}}, "execution.options.run_dir"),
+    ({"executor": "dask", "options": {"jobqueue": {"kind": "kubernetes"}}}, "execution.options.jobqueue.kind"),
+    ({"executor": "dask", "options": {"jobqueue": {"kind": "slurm", "cpus": 4}}}, "execution.options.jobqueue.cpus"),
+    ({"executor": "dask", "options": {"adapt": {"minimum": 4, "maximum": 2}}}, "execution.options.adapt"),
+    ({"executor": "dask", "options": {"scheduler": "tcp://127.0.0.1:1", "jobqueue": {"kind": "slurm"}}},
+     "execution.options.jobqueue"),
+    ({"executor": "slurm", "options": {"cluster": "local", "time": 0}}, "execution.options.time"),
+    ({"executor": "slurm", "options": {"cluster": "local", "setup": "source x"}}, "execution.options.setup"),
+    ({"executor": "slurm", "options": {"cluster": "pbs"}}, "execution.options.cluster"),
+    ({"executor": "local", "shard_timeout_s": -1}, "execution.shard_timeout_s"),
+])
+def test_bad_execution_options_name_the_field(execution, field):
+    with pytest.raises(ConfigError) as err:
+        check_execution(build_dataclass(ExecutionConfig, execution, "execution"))
+    assert str(err.value).startswith(field + ":") and "\n" not in str(err.value)
+
+
+def test_cli_execution_errors_are_one_line_and_write_nothing(tmp_path, tiny_config):
+    cfg_path, _ = tiny_config()
+    run_dir = tmp_path / "run"
+    port = _free_port()  # nothing listens there
+    cases = [(["--scheduler", f"tcp://127.0.0.1:{port}"], "execution.options.scheduler: no Dask scheduler reachable"),
+             (["--executor", "nonesuch"], "execution.executor: unknown executor 'nonesuch'"),
+             (["--executor", "local", "--scheduler", "tcp://127.0.0.1:1"], "--scheduler:")]
+    if not __import__("shutil").which("sbatch"):
+        cases.append((["--executor", "slurm"], "execution.options.cluster: no Slurm on this machine"))
+    for flags, message in cases:
+        proc = _gtl("run", "--config", cfg_path, "--run-dir", run_dir, *flags, check=False)
+        assert proc.returncode == 2 and message in proc.stderr, (flags, proc.stderr)
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert not run_dir.exists()
+
+
+def test_solve_time_limit_records_the_status_and_leaves_it_out_of_training(tmp_path):
+    from gtl_pipeline.problems.registry import make_problem
+    from orchestrator.stages import fit_targets
+    from tests.conftest import TINY_SWINGUP
+
+    with pytest.raises(ConfigError, match=r"^problem.solve_time_limit_s:"):
+        make_problem({**TINY_SWINGUP["problem"], "solve_time_limit_s": -1})
+    problem = make_problem({**TINY_SWINGUP["problem"], "solve_time_limit_s": 1e-6})
+    res = problem.build().solve(problem.task_space.sample(1, 0)[0])
+    assert res.status == "Maximum_WallTime_Exceeded" and res.outcome == "failed"
+
+    from orchestrator.sampling import sample_tasks
+    from orchestrator.stages import TaskSet, open_run, solve_stage, write_tasks
+
+    cfg = {**TINY_SWINGUP, "problem": {**TINY_SWINGUP["problem"], "solve_time_limit_s": 1e-6},
+           "execution": {"executor": "serial"}}
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    ctx = open_run(tmp_path / "run", path, show_progress=False)
+    shards = write_tasks(ctx, ctx.rd.shards_of(0, "tasks"), TaskSet(*sample_tasks(ctx.problem.task_space, 4, 0, 0)), 0)
+    solve_stage(ctx, 0, shards)
+    batch = ctx.rd.shards_of(0, "trajectories").read_trajectories()
+    assert set(batch.status) == {"Maximum_WallTime_Exceeded"} and set(batch.outcome) == {"failed"}
+    tau, _, _, n_failed = fit_targets([batch])
+    assert len(tau) == 0 and n_failed == 4
+
+
+def test_execution_section_is_not_part_of_the_run(tmp_path, tiny_config):
+    from orchestrator.stages import open_run
+    from storage import RunDirError
+
+    cfg_path, cfg = tiny_config()
+    ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)
+    other, _ = tiny_config(execution={"executor": "dask", "workers": 3, "shard_timeout_s": 60,
+                                      "options": {"memory_limit": "2GB"}})
+    ctx2 = open_run(tmp_path / "run", other, show_progress=False)
+    assert (ctx2.cfg.execution.executor, ctx2.cfg.execution.workers) == ("dask", 3)
+    assert ctx.rd.config()["execution"] == cfg["execution"]  # the snapshot is unchanged
+    ctx3 = open_run(tmp_path / "run", show_progress=False, execution={"executor": "serial"})
+    assert ctx3.cfg.execution.executor == "serial" and ctx3.cfg.execution.options == {}
+    meaning, _ = tiny_config(gtl={"n_tasks": 13})
+    with pytest.raises(RunDirError, match="gtl"):
+        open_run(tmp_path / "run", meaning, show_progress=False)
+
+
+# ------------------------------------------------------------------------------- sbatch scripts
+def _normalised(text: str, run_dir: Path) -> str:
+    return text.replace(str(run_dir), "<RUN_DIR>").replace(sys.executable, "<PYTHON>")
+
+
+def _golden(name: str, text: str) -> None:
+    path = GOLDEN / name
+    if os.environ.get("GTL_UPDATE_GOLDEN"):
+        path.write_text(text)
+    assert text == path.read_text(), f"{name} changed (GTL_UPDATE_GOLDEN=1 rewrites tests/golden/)"
+
+
+SLURM_OPTIONS = {"partition": "cpu", "time": 30, "mem": "4G", "account": "gtl", "array_parallelism": 64,
+                 "setup": ["source /opt/venv/bin/activate"], "additional": {"constraint": "avx2"}}
+
+
+def test_submitit_sbatch_script_golden():
+    from orchestrator.executors.slurm import sbatch_script
+
+    run_dir = Path("/scratch/runs/walk")
+    text = sbatch_script({**SLURM_OPTIONS, "run_dir": run_dir}, 12)
+    _golden("submitit_array.sbatch", _normalised(text, run_dir))
+
+
+def test_dask_jobqueue_job_script():
+    from orchestrator.executors.dask import check_options, jobqueue_cluster
+
+    options = {"jobqueue": {"kind": "slurm", "cores": 4, "memory": "8GB", "queue": "cpu", "walltime": "01:00:00",
+                            "job_script_prologue": ["source /opt/venv/bin/activate"],
+                            "scheduler_options": {"host": "127.0.0.1"}}}
+    check_options(options)
+    cluster = jobqueue_cluster(options)
+    try:
+        script = cluster.job_script()
+    finally:
+        cluster.close()
+    for line in ("#SBATCH -p cpu", "#SBATCH --cpus-per-task=4", "#SBATCH -t 01:00:00", "export OMP_NUM_THREADS=1",
+                 "source /opt/venv/bin/activate", "--nthreads 1", "--nworkers 4"):
+        assert line in script, (line, script)
+
+
+def test_gtl_submit_prints_an_array_script_that_solves_and_records(tmp_path, tiny_config):
+    from orchestrator.stages import open_run, solve_stage
+
+    options = {**SLURM_OPTIONS, "cluster": "local", "setup": ['echo "array element $SLURM_ARRAY_TASK_ID" >&2']}
+    cfg_path, _ = tiny_config(execution={"executor": "slurm", "options": options})
+    run_dir = tmp_path / "run"
+    open_run(run_dir, cfg_path, show_progress=False)
+    script = _gtl("submit", "--print-script", "--run-dir", run_dir, "--time", 20).stdout
+    _golden("array_script.sbatch", _normalised(script, run_dir.absolute()))
+    assert (run_dir / "slurm_logs").is_dir()
+    # what Slurm would do: run the script once per array element (the #SBATCH lines are comments to bash)
+    path = tmp_path / "array.sbatch"
+    path.write_text(script)
+    for i in range(2):
+        proc = subprocess.run(["bash", str(path)], env={**os.environ, "SLURM_ARRAY_TASK_ID": str(i)},
+                              capture_output=True, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert json.loads(proc.stdout)["rows"] == 6
+    _check_run(run_dir)
+    # the orchestrator finds them solved (nothing is dispatched again) and goes on from there
+    ctx = open_run(run_dir, show_progress=False)
+    from orchestrator.iteration import task_shards_for
+    from orchestrator.methods import get_method
+
+    assert solve_stage(ctx, 0, task_shards_for(ctx, get_method(ctx.cfg), 0)) == []
+    proc = _gtl("submit", "--print-script", "--run-dir", run_dir, check=False)
+    assert proc.returncode == 2 and "nothing to submit" in proc.stderr
