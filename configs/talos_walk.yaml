@@ -1,32 +1,46 @@
-# Periodic flat-foot walking of Talos' legs (12 joints), morphology in the task: the flagship problem.
+# Periodic flat-foot walking of Talos' legs (12 joints): patient morphology and 12 gait features in the task.
 # Formulation, constraints and measured numbers: docs/walking.md.
 problem:
   name: talos_walk
-  knots: 20              # trapezoidal collocation intervals (21 knot points)
+  variant: energy        # 16 task parameters, energy cost (configs/talos_walk_smooth.yaml: the earlier 8-parameter one)
+  knots: 20              # collocation intervals (21 knot points), 'linear_acceleration' scheme
   L_T: 200               # samples per trajectory (what the network outputs)
   task_space:            # [low, high]; uniform sampling. All are NLP parameters (the NLP is built once).
-    step_length: [0.06, 0.16]    # m, half stride: swing sole from x = -step_length to +step_length
-    step_width: [0.17, 0.22]     # m, lateral distance between the sole centres
-    clearance: [0.03, 0.07]      # m, swing sole height at mid-step (profile clearance * (4s(1-s))^2)
-    T_min: [0.6, 0.7]            # s, duration lower bound
-    T_max: [0.9, 1.1]            # s, duration upper bound
-    thigh_scale: [0.9, 1.1]      # hip-knee length scale
-    shank_scale: [0.9, 1.1]      # knee-ankle length scale
-    payload_mass: [0.0, 10.0]    # kg, point mass on the pelvis (robots.talos.PAYLOAD_OFFSET)
-  min_normal_force: 50.0         # N, stance normal force lower bound
-  friction_mu: 0.6               # friction pyramid (stance wrench and impact impulse)
-  cop_margin: 0.02               # m, CoP stays this far inside the sole
-  knee_min: 0.2                  # rad, stance knee lower bound (no straight-knee singularity)
-  max_pelvis_tilt: 0.3           # rad
+    height: [1.6, 1.9]           # m, patient: HAT COM height and inertia (Winter's tables)
+    weight: [55.0, 90.0]         # kg, patient: HAT mass 0.678 W
+    thigh_length: [0.35, 0.41]   # m, hip-knee
+    shank_length: [0.30, 0.35]   # m, knee-ankle
+    step_length: [0.08, 0.16]    # m, swing sole from x = -step_length to +step_length
+    step_width: [0.18, 0.22]     # m, lateral distance between the sole centres
+    duration: [0.6, 0.9]         # s, step duration
+    clearance: [0.03, 0.07]      # m, swing sole above the terrain line at the apex
+    step_height: [0.0, 0.06]     # m, stairs: landing sole at +h, trailing one at -h
+    apex_timing: [0.4, 0.6]      # fraction of the step at the clearance apex
+    ground_slope: [-0.05, 0.05]  # rad, uphill > 0
+    pelvis_height: [0.91, 0.95]  # mean pelvis height / straight-leg pelvis height
+    trunk_pitch: [0.0, 0.08]     # rad, mean forward lean of the pelvis (upper body)
+    pelvis_sway: [0.15, 0.30]    # mean lateral pelvis shift towards the swing foot / step_width
+    pelvic_rotation: [0.0, 0.06] # rad, pelvis yaw at touchdown
+    touchdown_speed: [0.02, 0.10] # m/s, sole speed along the ground normal at touchdown
+  # Everything below repeats the 'energy' preset (problem.py VARIANTS) so that the config says it.
+  effort_coefficient: 0.01       # W/(N m)^2: Joule losses = 0.01 * integral ||u||^2 dt (joint-level K_m = 10 N m/sqrt(W))
+  impact_weight: 1.0             # impact loss 1/2 dv^T M dv [J]
+  friction_mu: 0.6               # inscribed pyramid |f_x|, |f_y| <= mu f_z / sqrt 2 (wrench and impulse)
+  yaw_torque_mu: 0.02            # m, |t_z| <= 0.02 f_z (and for the impulse)
+  min_normal_force: 50.0         # N
+  cop_margin: 0.02               # m, CoP (and impulse CoP) this far inside the sole
+  knee_min: 0.2                  # rad, stance knee lower bound
+  max_pelvis_tilt: 0.3           # rad, from the vertical (gravity)
   max_pelvis_yaw: 0.3            # rad
-  foot_separation: 0.14          # m, swing sole centre at y <= -foot_separation
-  max_landing_speed: 0.3         # m/s per axis, swing sole before impact
-  max_landing_angular_speed: 1.0 # rad/s per axis
+  foot_separation: 0.14          # m, swing sole centre at y <= -0.14 (knots and interval midpoints)
+  max_landing_speed: 1.0         # m/s per axis (a safety bound: the impact loss keeps the landing soft)
+  max_landing_angular_speed: 3.0 # rad/s per axis
   limit_margin: 0.97             # fraction of the URDF velocity / torque limits used in the NLP
-  posture_weight: 0.1            # regulariser towards half-sitting (removes a solution-map jump)
-  torque_ref: 100.0              # N m, unit of the posture / acceleration regularisers
-  accel_weight: 1.0e-4
-  cost_scale: 1600.0             # J0, nominal cost
+  position_limit_margin: 0.005   # rad, URDF joint range shrunk at both ends (the samples between knots stay inside)
+  posture_weight: 1.0e-3         # regularisers (<= 5 % of J at the median task, docs/walking.md)
+  jerk_weight: 2.0e-6
+  accel_weight: 0.0
+  cost_scale: 100.0              # J0 [J], nominal cost (median J)
   T_scale: 0.1
   ipopt:
     mumps_pivot_order: 5         # METIS ordering: 2-4x faster per iteration than the default
@@ -35,7 +49,7 @@ problem:
     max_iter: 500
 gtl:
   method: gtl0
-  n_tasks: 200           # ~1 CPU s per cold solve: 200 tasks take ~2 min on 2 cores
+  n_tasks: 200           # ~1 CPU s per cold solve (docs/walking.md): 200 tasks take ~2 min on 2 cores
   shard_size: 25
   rho: 1.0
   gamma: 1.0

@@ -212,7 +212,7 @@ def test_walking_shards_through_the_cli(tmp_path):
     meta, batch = read_trajectory_shard(out / "iter_000/trajectories/shard_00000.parquet")
     assert meta.state_names[0] == "leg_left_1_joint" and batch.X.shape == (2, 50, 24)
     assert {k: v.shape for k, v in batch.extras.items()} == {"base_q": (2, 50, 7), "base_v": (2, 50, 6),
-                                                            "stance_wrench": (2, 50, 6)}
+                                                            "stance_wrench": (2, 50, 6), "cost_terms": (2, 50, 6)}
     mc = read_mcap_joint_states(out / "iter_000/trajectories/shard_00000.mcap")
     first = next(iter(mc.values()))
     assert first["position"].shape == (50, 12) and first["effort"].shape == (50, 12)  # 12 torques = efforts

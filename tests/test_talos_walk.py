@@ -1,114 +1,188 @@
-"""A short solve of a reduced-size walking problem, checked with Pinocchio (not the CasADi code)."""
+"""Short solves of reduced-size walking problems (8 knots), checked with Pinocchio (not the CasADi code)."""
+import casadi as ca
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from gtl_pipeline.config import ConfigError
 from gtl_pipeline.problems.talos_walk import TalosWalkProblem
+from gtl_pipeline.problems.talos_walk.problem import COST_TERMS, cost_split
+from gtl_pipeline.problems.talos_walk.validator import VALIDATOR, impact_loss, morphology, validate_walking_trajectory
 from gtl_pipeline.robots import (
-    LEFT_SOLE_FRAME, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, load_talos_legs, mirror_joints,
+    LEFT_SOLE_FRAME, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, load_talos_legs, mirror_joints, talos,
 )
+from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
 
 CONFIG = {"name": "talos_walk", "knots": 8, "L_T": 50}
+SMOOTH = {**CONFIG, "variant": "smooth"}
+# The 'linear_acceleration' scheme's samples are its interpolant (a linear, v quadratic, q cubic):
+# the default tolerances hold at 8 knots too (the 'smooth' variant's trapezoidal samples need more).
+TOL8 = {}
+TOL8_TRAPEZOIDAL = {"inverse_dynamics_joints": 15.0, "inverse_dynamics_base_force": 150.0,
+                    "inverse_dynamics_base_moment": 30.0}
 
 
-def test_config_errors():
+def test_config_errors_and_variants():
     with pytest.raises(ConfigError, match="problem.bogus"):
         TalosWalkProblem({**CONFIG, "bogus": 1})
     with pytest.raises(ConfigError, match="problem.task_space.step_length"):
         TalosWalkProblem({**CONFIG, "task_space": {"step_length": [0.2, 0.1]}})
     with pytest.raises(ConfigError, match="problem.task_space.T_min"):
-        TalosWalkProblem({**CONFIG, "task_space": {"T_min": [0.6, 0.9], "T_max": [0.8, 1.0]}})
+        TalosWalkProblem({**SMOOTH, "task_space": {"T_min": [0.6, 0.9], "T_max": [0.8, 1.0]}})
+    with pytest.raises(ConfigError, match="problem.task_space.T_min"):  # not a task of the energy variant
+        TalosWalkProblem({**CONFIG, "task_space": {"T_min": [0.6, 0.7]}})
     with pytest.raises(ConfigError, match="problem.knots"):
         TalosWalkProblem({**CONFIG, "knots": 2})
+    with pytest.raises(ConfigError, match="problem.variant"):
+        TalosWalkProblem({**CONFIG, "variant": "fast"})
+    with pytest.raises(ConfigError, match="problem.friction_model"):
+        TalosWalkProblem({**CONFIG, "friction_model": "cone"})
     pb = TalosWalkProblem(CONFIG)
-    assert pb.task_space.m >= 7 and len(pb.state_names) == 24 and pb.state_names[12] == "leg_left_1_joint_vel"
+    assert pb.task_space.m == 16 and len(pb.state_names) == 24 and pb.state_names[12] == "leg_left_1_joint_vel"
+    assert {"height", "weight", "thigh_length", "shank_length", "step_length", "step_width", "duration",
+            "clearance", "step_height"} <= set(pb.task_space.names)
+    assert pb.opts["friction_model"] == "inscribed" and pb.opts["cost"] == "energy"
+    sm = TalosWalkProblem(SMOOTH)
+    assert sm.task_space.names == ["step_length", "step_width", "clearance", "T_min", "T_max",
+                                   "thigh_scale", "shank_scale", "payload_mass"]
+    assert sm.opts["posture_weight"] == 0.1 and sm.opts["yaw_torque_mu"] is None
+    # an explicit option overrides the variant's preset
+    assert TalosWalkProblem({**SMOOTH, "posture_weight": 0.05}).opts["posture_weight"] == 0.05
+
+
+def test_patient_model_and_slope_gravity_match_pinocchio():
+    """The 9-entry morphology (patient HAT on the pelvis) and a tilted gravity, CasADi vs Pinocchio."""
+    morph = talos.patient_morphology(1.8, 80.0, 0.40, 0.31)
+    ub = morph["upper_body"]
+    m9 = [morph["thigh_scale"], morph["shank_scale"], 0.0, *ub]
+    model = load_talos_legs(**morph)
+    assert sum(I.mass for I in model.inertias) == pytest.approx(
+        90.272192 - 55.123 + talos.pelvis_inertia().mass + 0.678 * 80.0, abs=1e-2)
+    a = 0.1
+    gvec = 9.81 * np.array([-np.sin(a), 0.0, -np.cos(a)])
+    model.gravity = pin.Motion(gvec, np.zeros(3))
+    data = model.createData()
+    sm = SymbolicModel()
+    q, v, ac = ca.SX.sym("q", 19), ca.SX.sym("v", 18), ca.SX.sym("a", 18)
+    F = ca.Function("f", [q, v, ac], [sm.rnea(q, v, ac, ca.DM(m9), gravity=ca.DM(gvec)), sm.total_mass(ca.DM(m9))])
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        qn = pin.randomConfiguration(model, -np.ones(19), np.ones(19))
+        vn, an = rng.normal(size=18), rng.normal(size=18)
+        tau, mass = (np.asarray(x).ravel() for x in F(qn, vn, an))
+        np.testing.assert_allclose(tau, pin.rnea(model, data, qn, vn, an), atol=1e-9)
+    assert mass[0] == pytest.approx(sum(I.mass for I in model.inertias))
+    assert morphology({"height": 1.8, "weight": 80.0, "thigh_length": 0.40, "shank_length": 0.31}) == morph
 
 
 @pytest.fixture(scope="module")
-def solved():
+def energy():
     pb = TalosWalkProblem(CONFIG)
-    solver = pb.build()
+    return pb, pb.build()
+
+
+def _centre(pb, **changes):
+    t = dict(zip(pb.task_space.names, 0.5 * (pb.task_space.low + pb.task_space.high)))
+    t.update(changes)
+    return t, np.array([t[n] for n in pb.task_space.names])
+
+
+@pytest.fixture(scope="module")
+def flat(energy):
+    pb, solver = energy
+    t, tau = _centre(pb)
+    return t, solver.solve(tau)
+
+
+@pytest.fixture(scope="module")
+def stairs(energy):
+    pb, solver = energy
+    t, tau = _centre(pb, step_height=0.08, ground_slope=0.05, apex_timing=0.6)
+    return t, solver.solve(tau)
+
+
+def test_energy_step_converges_and_validates(energy, flat):
+    pb, _ = energy
+    t, res = flat
+    assert res.outcome == "solved", res.status
+    assert res.X.shape == (50, 24) and res.U.shape == (50, 12) and res.extras["cost_terms"].shape == (50, len(COST_TERMS))
+    assert res.T == pytest.approx(t["duration"], abs=1e-9)  # the duration is a task parameter
+    tol = VALIDATOR.tolerances(CONFIG, TOL8)
+    rep = validate_walking_trajectory(VALIDATOR.model_cache, t, res.X, res.T, res.U, res.extras, tol=tol)
+    assert rep.passed, rep.summary()
+    # the NLP's contact model: inscribed pyramid, yaw torque limit (stored wrench, between knots too)
+    F = res.extras["stance_wrench"]
+    assert np.all(np.abs(F[:, :2]).max(1) <= 0.6 / np.sqrt(2) * F[:, 2] + 2.0)
+    assert np.all(np.abs(F[:, 5]) <= 0.02 * F[:, 2] + 3.0)
+    assert rep.details["min_stance_knee"] > 0.2  # the pelvis height, not the knee bound, bends the knee
+
+
+def test_cost_split(energy, flat):
+    """Stored cumulative terms: the last row is the split of J; the impact term is Pinocchio's loss."""
+    pb, _ = energy
+    t, res = flat
+    split = cost_split(res.extras["cost_terms"])
+    assert split["total"] == pytest.approx(res.cost, rel=1e-9)
+    assert sum(v for k, v in split.items() if k != "total") == pytest.approx(res.cost, rel=1e-9)
+    assert np.all(np.diff(res.extras["cost_terms"][:, 0]) >= -1e-12)  # cumulative, non-decreasing
+    assert split["impact_loss"] > 0
+    wm = VALIDATOR.model_cache.get(**morphology(t))
+    from gtl_pipeline.problems.talos_walk.validator import stance_dynamics
+
+    sd = stance_dynamics(wm, res.X, res.T)
+    assert split["impact_loss"] == pytest.approx(impact_loss(wm, sd.q[-1], sd.v[-1]), rel=1e-5)
+    reg = split["posture_reg"] + split["accel_reg"] + split["jerk_reg"]
+    assert reg < 0.1 * res.cost  # 8 knots; at the default 20 knots < 5 % (docs/walking.md)
+
+
+def test_stairs_on_a_slope(energy, stairs):
+    """Stairs: the landing sole at z = +h, the trailing one at -h, the pelvis climbs h per step;
+    periodic through the mirror map (the vertical shift is invisible to the joints)."""
+    pb, _ = energy
+    t, res = stairs
+    assert res.outcome == "solved", res.status
+    tol = VALIDATOR.tolerances(CONFIG, TOL8)
+    rep = validate_walking_trajectory(VALIDATOR.model_cache, t, res.X, res.T, res.U, res.extras, tol=tol)
+    assert rep.passed, rep.summary()
+    assert rep.violations["landing_position"] < 1e-6 and rep.violations["initial_foot_position"] < 1e-6
+    bz = res.extras["base_q"][:, 2]
+    assert bz[-1] - bz[0] == pytest.approx(0.08, abs=1e-6)
+    # a flat-ground check of the same step fails: the feet are not where a flat step puts them
+    flat_t = dict(t, step_height=0.0)
+    rep = validate_walking_trajectory(VALIDATOR.model_cache, flat_t, res.X, res.T, tol=tol)
+    assert "landing_position" in rep.failed_checks
+    # ... and with vertical gravity the implied stance wrench no longer matches the stored one
+    rep = validate_walking_trajectory(VALIDATOR.model_cache, dict(t, ground_slope=0.0), res.X, res.T, res.U,
+                                      res.extras, tol=tol)
+    assert rep.violations["inverse_dynamics_base_force"] > 40.0, rep.violations  # ~ m g sin(0.05)
+
+
+def test_smooth_variant_stance_landing_periodicity_impact():
+    pb = TalosWalkProblem(SMOOTH)
     tau = np.array([0.12, 0.2, 0.05, 0.6, 1.0, 1.08, 0.93, 6.0])
-    assert pb.task_space.names == ["step_length", "step_width", "clearance", "T_min", "T_max",
-                                   "thigh_scale", "shank_scale", "payload_mass"]
-    res = solver.solve(tau)
-    return pb, solver, pb.task_space.as_dict(tau), res
-
-
-def test_converges(solved):
-    pb, solver, t, res = solved
+    res = pb.build().solve(tau)
+    t = pb.task_space.as_dict(tau)
     assert res.outcome in ("solved", "acceptable"), res.status
-    assert res.X.shape == (50, 24) and res.U.shape == (50, 12)
-    assert res.extras["base_q"].shape == (50, 7) and res.extras["stance_wrench"].shape == (50, 6)
     assert t["T_min"] - 1e-6 <= res.T <= t["T_max"] + 1e-6
     assert np.abs(res.X[0, 12:]).max() > 0.05  # periodic gait: not starting at rest
-
-
-def _full(model, data, qj, vj=None):
-    """Base pose putting the left sole at the origin; base velocity keeping it still."""
-    q = np.concatenate([[0, 0, 0, 0, 0, 0, 1.0], qj])
-    pin.framesForwardKinematics(model, data, q)
-    q[:7] = pin.SE3ToXYZQUAT(data.oMf[model.getFrameId(LEFT_SOLE_FRAME)].inverse())
-    if vj is None:
-        return q
-    J = pin.computeFrameJacobian(model, data, q, model.getFrameId(LEFT_SOLE_FRAME), pin.LOCAL)
-    return q, np.concatenate([-np.linalg.solve(J[:, :6], J[:, 6:] @ vj), vj])
-
-
-def test_stance_landing_periodicity_impact(solved):
-    pb, solver, t, res = solved
     model = load_talos_legs(t["thigh_scale"], t["shank_scale"], t["payload_mass"])
     data = model.createData()
     lf, rf = model.getFrameId(LEFT_SOLE_FRAME), model.getFrameId(RIGHT_SOLE_FRAME)
     X = res.X
-    # stored base pose keeps the left sole at the origin, flat
-    for k in range(0, 50, 7):
+    for k in range(0, 50, 7):  # stored base pose keeps the left sole at the origin, flat
         q = np.concatenate([res.extras["base_q"][k], X[k, :12]])
         pin.framesForwardKinematics(model, data, q)
         assert np.abs(data.oMf[lf].translation).max() < 1e-6
-        assert np.abs(data.oMf[lf].rotation - np.eye(3)).max() < 1e-6
-    # right foot: lifts from (-L, -W, 0), lands flat at (+L, -W, 0), clears the ground mid-step
-    for k, x in ((0, -t["step_length"]), (-1, t["step_length"])):
-        pin.framesForwardKinematics(model, data, _full(model, data, X[k, :12]))
-        M = data.oMf[rf]
-        assert np.abs(M.translation - [x, -t["step_width"], 0.0]).max() < 1e-5
-        assert np.abs(M.rotation - np.eye(3)).max() < 1e-5
-    z = []
-    for k in range(50):
-        pin.framesForwardKinematics(model, data, _full(model, data, X[k, :12]))
-        z.append(data.oMf[rf].translation[2])
-    assert np.interp(res.T / 2, np.linspace(0, res.T, 50), z) >= t["clearance"] - 2e-3
-    assert min(z) > -1e-3
-    # stance wrench: unilateral, friction pyramid, CoP in the sole
+    q = np.concatenate([res.extras["base_q"][-1], X[-1, :12]])
+    pin.framesForwardKinematics(model, data, q)
+    assert np.abs(data.oMf[rf].translation - [t["step_length"], -t["step_width"], 0.0]).max() < 1e-5
     F = res.extras["stance_wrench"]
-    mu, m = pb.opts["friction_mu"], pb.opts["cop_margin"]
-    assert F[:, 2].min() >= pb.opts["min_normal_force"] - 1.0
-    assert np.all(np.abs(F[:, :2]).max(1) <= mu * F[:, 2] + 1.0)
+    m = pb.opts["cop_margin"]
     assert np.all(np.abs(-F[:, 4] / F[:, 2]) <= SOLE_HALF_LENGTH - m + 1e-3)
     assert np.all(np.abs(F[:, 3] / F[:, 2]) <= SOLE_HALF_WIDTH - m + 1e-3)
-    # the stored torques and wrench satisfy the whole-body dynamics (within an interval, where the
-    # interpolant's acceleration is the constant slope of the velocity samples)
-    h = res.T / 49
-    k = 3
-    q, v = _full(model, data, X[k, :12], X[k, 12:])
-    a_j = (X[k + 1, 12:] - X[k, 12:]) / h  # samples 3 and 4 lie in the same interval
-    J = pin.computeFrameJacobian(model, data, q, lf, pin.LOCAL)
-    pin.forwardKinematics(model, data, q, v, np.zeros(18))
-    drift = pin.getFrameAcceleration(model, data, lf, pin.LOCAL).vector
-    a = np.concatenate([-np.linalg.solve(J[:, :6], J[:, 6:] @ a_j + drift), a_j])
-    rhs = pin.rnea(model, data, q, v, a)
-    assert np.abs(rhs - np.concatenate([np.zeros(6), res.U[k]]) - J.T @ F[k]).max() < 1e-3
-    # plastic impact of the right foot, solved with Pinocchio (CRBA + Jacobian)
-    q, vm = _full(model, data, X[-1, :12], X[-1, 12:])
-    Mm = pin.crba(model, data, q)
-    Mm = np.triu(Mm) + np.triu(Mm, 1).T
-    Jr = pin.computeFrameJacobian(model, data, q, rf, pin.LOCAL)
-    K = np.block([[Mm, -Jr.T], [Jr, np.zeros((6, 6))]])
-    sol = np.linalg.solve(K, np.concatenate([Mm @ vm, np.zeros(6)]))
-    vp, impulse = sol[:18], sol[18:]
-    assert impulse[2] >= -1e-6  # non-negative normal impulse
-    # periodicity: mirrored post-impact state = initial state
-    qm, vpm = mirror_joints(X[-1, :12], vp[6:])
-    assert np.abs(qm - X[0, :12]).max() < 1e-6
-    assert np.abs(vpm - X[0, 12:]).max() < 1e-5
+    split = cost_split(res.extras["cost_terms"])
+    assert split["posture_reg"] > 0.2 * res.cost and split["impact_loss"] == 0.0  # the earlier cost
+    assert np.abs(mirror_joints(X[-1, :12]) - X[0, :12]).max() < 1e-6
+    rep = validate_walking_trajectory(VALIDATOR.model_cache, t, res.X, res.T, res.U, res.extras,
+                                      tol=VALIDATOR.tolerances(SMOOTH, TOL8_TRAPEZOIDAL))
+    assert rep.passed, rep.summary()

@@ -16,7 +16,7 @@ from orchestrator.validate import find_run_config, validate_shard
 from storage import ShardMeta, TrajectoryBatch, write_trajectory_shard
 
 SW_NAMES = get_bundle("swingup").make_problem().task_space.names
-WALK_NAMES = get_bundle("talos_walk").make_problem().task_space.names
+WALK_NAMES = get_bundle("talos_walk").make_problem({"name": "talos_walk", "variant": "smooth"}).task_space.names  # the synthetic step's 8 task names
 SW = get_bundle("swingup").get_validator()
 WALK = get_bundle("talos_walk").get_validator()
 

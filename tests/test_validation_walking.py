@@ -246,3 +246,126 @@ def test_real_solved_step_passes_and_perturbations_fail(cache):
     U[:, 10] -= 10.0
     rep = validate_walking_trajectory(cache, tau_d, res.X, res.T, U, res.extras, tol=tol)
     assert rep.failed_checks == ["inverse_dynamics_joints"]
+
+
+# ---------------------------------------------------------------------------------------------
+# The checks added with the 16-parameter problem: each perturbation must fail its check.
+# ---------------------------------------------------------------------------------------------
+
+def _gait_tau(ref, **changes):
+    """The synthetic step's task with its own gait features (robot morphology kept)."""
+    t = {k: v for k, v in ref.tau.items() if k not in ("T_min", "T_max")}
+    return {**t, **ref.gait, **changes}
+
+
+def _bump(n, lo=0.2, hi=0.8):
+    """A smooth bump on [lo, hi] of the step, 1 at its middle, 0 (with zero slope) outside."""
+    s = np.linspace(0, 1, n)
+    x = np.clip((s - lo) / (hi - lo), 0, 1)
+    return np.sin(np.pi * x) ** 2
+
+
+def _with_bump(ref, joint, amp):
+    """X with a smooth bump added to one joint's position and the matching velocity."""
+    X = ref.X.copy()
+    b = amp * _bump(len(X))
+    X[:, joint] += b
+    X[:, 12 + joint] += np.gradient(b, ref.t)
+    return X
+
+
+def test_gait_features_pass_with_their_own_values(cache, ref):
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), ref.X, ref.T, ref.U, ref.extras, tol=TOL)
+    assert rep.passed, rep.summary()
+    for name in ("stance_knee", "pelvis_tilt", "pelvis_yaw", "foot_separation", "landing_speed",
+                 "landing_angular_speed", "yaw_torque", "touchdown_speed", "pelvic_rotation", "pelvis_height",
+                 "trunk_pitch", "pelvis_sway", "duration", "clearance", "swing_foot_penetration"):
+        assert name in rep.violations, name
+
+
+@pytest.mark.parametrize("change, check, amount", [
+    ({"touchdown_speed": 0.05}, "touchdown_speed", 0.05),
+    ({"pelvic_rotation": 0.04}, "pelvic_rotation", np.sin(0.04)),
+    ({"trunk_pitch": 0.05}, "trunk_pitch", np.sin(0.05)),
+    ({"duration": 0.7}, "duration", 0.1),
+])
+def test_gait_feature_mismatch_fails(cache, ref, change, check, amount):
+    rep = validate_walking_trajectory(cache, _gait_tau(ref, **change), ref.X, ref.T, tol=TOL)
+    assert check in rep.failed_checks
+    assert rep.violations[check] == pytest.approx(amount, rel=1e-3, abs=1e-6)
+
+
+def test_pelvis_height_and_sway_mismatch_fail(cache, ref):
+    t = _gait_tau(ref)
+    rep = validate_walking_trajectory(cache, dict(t, pelvis_height=t["pelvis_height"] - 0.01,
+                                                  pelvis_sway=t["pelvis_sway"] + 0.05), ref.X, ref.T, tol=TOL)
+    straight = 0.27105 + 0.38 + 0.325 + 0.107
+    assert rep.violations["pelvis_height"] == pytest.approx(0.01 * straight, rel=1e-6)
+    assert rep.violations["pelvis_sway"] == pytest.approx(0.05 * t["step_width"], rel=1e-6)
+    assert {"pelvis_height", "pelvis_sway"} <= set(rep.failed_checks)
+
+
+def test_stairs_and_apex_timing_change_the_swing_checks(cache, ref):
+    # the flat synthetic step is not a stair step: its footprints are 4 cm off, the terrain line too
+    rep = validate_walking_trajectory(cache, _gait_tau(ref, step_height=0.04), ref.X, ref.T, tol=TOL)
+    assert {"landing_position", "initial_foot_position"} <= set(rep.failed_checks)
+    assert rep.violations["landing_position"] == pytest.approx(0.04, abs=1e-6)
+    # an early apex: the profile c (4 w (1 - w))^2 peaks at 30% of the step, where the foot is lower
+    rep = validate_walking_trajectory(cache, _gait_tau(ref, apex_timing=0.3), ref.X, ref.T, tol=TOL)
+    assert "clearance" in rep.failed_checks and rep.violations["clearance"] > 0.01
+
+
+def test_foot_separation_fails_between_knots(cache, ref):
+    X = _with_bump(ref, 7, 0.12)  # right hip roll: the swing foot swings in towards the stance foot
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), X, ref.T, tol=TOL)
+    assert "foot_separation" in rep.failed_checks
+    assert rep.details["max_swing_y"] > -0.14
+
+
+def test_pelvis_tilt_and_yaw_fail(cache, ref):
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), _with_bump(ref, 5, 0.35), ref.T, tol=TOL)
+    assert "pelvis_tilt" in rep.failed_checks  # stance ankle roll: the pelvis rolls 0.35 rad
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), _with_bump(ref, 0, 0.35), ref.T, tol=TOL)
+    assert "pelvis_yaw" in rep.failed_checks  # stance hip yaw: the pelvis turns 0.35 rad
+    assert rep.violations["pelvis_yaw"] == pytest.approx(0.05, abs=2e-3)
+
+
+def test_stance_knee_bound_fails(cache, ref):
+    X = ref.X.copy()
+    X[:, 3] = 0.15  # straight stance knee (the joint limit is 0, the NLP's bound 0.2)
+    X[:, 15] = 0.0
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), X, ref.T, tol=TOL)
+    assert "stance_knee" in rep.failed_checks
+    assert rep.violations["stance_knee"] == pytest.approx(0.05)
+    assert rep.violations["joint_position_limit"] == 0.0
+
+
+def test_landing_speed_fails(cache, ref):
+    X = ref.X.copy()
+    X[-1, 12:] = X[-2, 12:]
+    X[-1, 18:24] += 3.0  # the swing leg still moving at touchdown
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), X, ref.T, tol=TOL)
+    assert {"landing_speed", "landing_angular_speed", "touchdown_speed"} <= set(rep.failed_checks)
+
+
+def test_yaw_torque_and_friction_cone_fail(cache, ref):
+    Fs = ref.extras["stance_wrench"].copy()
+    Fs[:, 5] += 30.0  # 30 N m about the sole normal: beyond 0.02 m * ~900 N
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), ref.X, ref.T, extras=dict(ref.extras, stance_wrench=Fs), tol=TOL)
+    assert "yaw_torque" in rep.failed_checks
+    # the physical cone: f_x = f_y = 0.6 f_z passes the pyramid of the 'smooth' NLP but not the cone
+    Fs = ref.extras["stance_wrench"].copy()
+    Fs[:, 0] = Fs[:, 1] = 0.6 * Fs[:, 2]
+    tol = dataclasses.replace(TOL, friction_mu=0.7)
+    rep = validate_walking_trajectory(cache, _gait_tau(ref), ref.X, ref.T, extras=dict(ref.extras, stance_wrench=Fs), tol=tol)
+    assert rep.violations["friction"] == pytest.approx(((0.6 * np.sqrt(2)) - 0.7) * Fs[:, 2].max(), rel=1e-6)
+
+
+def test_tolerances_follow_the_problem_variant():
+    from gtl_pipeline.problems.talos_walk.validator import VALIDATOR
+
+    energy = VALIDATOR.tolerances({"name": "talos_walk"})
+    smooth = VALIDATOR.tolerances({"name": "talos_walk", "variant": "smooth"})
+    assert energy.yaw_torque_mu == 0.02 and smooth.yaw_torque_mu is None
+    assert energy.max_landing_speed == 1.0 and smooth.max_landing_speed == 0.3
+    assert VALIDATOR.tolerances({"name": "talos_walk", "knee_min": 0.3}).knee_min == 0.3

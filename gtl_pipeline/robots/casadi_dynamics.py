@@ -3,9 +3,13 @@
 An immutable :class:`SymbolicModel` is built once from the numeric (default-morphology) Pinocchio
 model: joint placements, revolute axes, spatial inertias, frames.  Its methods evaluate symbolic
 (or numeric) expressions: forward kinematics, frame placements/velocities/accelerations, frame
-Jacobians, centre of mass and RNEA with external 6D wrenches on frames.  The morphology
-``morph = (thigh_scale, shank_scale, payload_kg)`` enters symbolically (see robots/talos.py for its
-meaning), so an NLP built once can be re-solved for any morphology.
+Jacobians, centre of mass and RNEA with external 6D wrenches on frames.  The morphology enters
+symbolically (see robots/talos.py for its meaning), so an NLP built once can be re-solved for any
+morphology: ``morph = (thigh_scale, shank_scale, payload_kg)`` keeps the robot's aggregated upper
+body; the 9-vector ``(thigh_scale, shank_scale, payload_kg, m, c_x, c_z, I_xx, I_yy, I_zz)``
+replaces it by the (symmetrised) pelvis link plus a body of mass m, COM (c_x, 0, c_z) and principal
+inertia diag(I) (`talos.load_talos_legs(..., upper_body=...)`).  ``gravity`` may be a 3-vector
+(the gravity acceleration in the world frame, e.g. on a slope) instead of True / False.
 
 Conventions are Pinocchio's: q = [base xyz, quaternion xyzw, 12 joints], v/a = [base linear, base
 angular (base frame), 12 joints], motions and forces stacked (linear, angular), gravity -9.81 z.
@@ -178,6 +182,9 @@ class SymbolicModel:
         self.gravity = float(-model.gravity.linear[2])
         self.payload_offset = talos.PAYLOAD_OFFSET.copy()
         self.total_mass_default = float(sum(I.mass for I in model.inertias))
+        P = talos.pelvis_inertia()
+        self._pelvis = (float(P.mass), P.lever.copy(), P.inertia.copy())
+        self.legs_mass = self.total_mass_default - float(model.inertias[1].mass)
 
     # ---------------------------------------------------------------- morphology
     @staticmethod
@@ -186,8 +193,23 @@ class SymbolicModel:
             return 1.0, 1.0, 0.0
         return morph[0], morph[1], morph[2]
 
+    @staticmethod
+    def _upper_body(morph):
+        """(m, c_x, c_z, Ixx, Iyy, Izz) of a 9-entry morphology, None for the robot's own upper body."""
+        if morph is None:
+            return None
+        n = morph.numel() if hasattr(morph, "numel") else len(morph)
+        if n == 3:
+            return None
+        if n != 9:
+            raise ValueError(f"morph must have 3 or 9 entries, got {n}")
+        return tuple(morph[i] for i in range(3, 9))
+
     def total_mass(self, morph=None):
-        return self.total_mass_default + self._morph(morph)[2]
+        ub = self._upper_body(morph)
+        if ub is None:
+            return self.total_mass_default + self._morph(morph)[2]
+        return self.legs_mass + self._pelvis[0] + self._morph(morph)[2] + ub[0]
 
     def _placement(self, i, morph):
         J = self._joints[i]
@@ -201,9 +223,17 @@ class SymbolicModel:
         st, ss, mp = self._morph(morph)
         s = 1.0 if J.com_scale == 0 else (st if J.com_scale == 1 else ss)
         c = ca.vertcat(float(J.com[0]), float(J.com[1]), float(J.com[2]) * s)
-        terms = [(J.mass, c, ca.DM(J.Ic))]
-        if J.kind == "ff":
-            terms.append((mp, ca.DM(self.payload_offset), ca.DM.zeros(3, 3)))
+        if J.kind != "ff":
+            return [(J.mass, c, ca.DM(J.Ic))]
+        ub = self._upper_body(morph)
+        if ub is None:
+            terms = [(J.mass, c, ca.DM(J.Ic))]
+        else:
+            pm, pc, pI = self._pelvis
+            m, cx, cz, ixx, iyy, izz = ub
+            Iub = ca.diag(ca.vertcat(ixx, iyy, izz)) if isinstance(ixx, (ca.SX, ca.MX)) else ca.DM(np.diag([float(ixx), float(iyy), float(izz)]))
+            terms = [(pm, ca.DM(pc), ca.DM(pI)), (m, ca.vertcat(cx, 0.0, cz), Iub)]
+        terms.append((mp, ca.DM(self.payload_offset), ca.DM.zeros(3, 3)))
         return terms
 
     # ---------------------------------------------------------------- kinematics
@@ -293,7 +323,10 @@ class SymbolicModel:
         v = _vec(v) if not isinstance(v, (ca.SX, ca.MX, ca.DM)) else v
         a = _vec(a) if not isinstance(a, (ca.SX, ca.MX, ca.DM)) else a
         zero = ca.DM.zeros(3)
-        g = ca.DM([0.0, 0.0, self.gravity if gravity else 0.0])
+        if isinstance(gravity, bool):
+            g = ca.DM([0.0, 0.0, self.gravity if gravity else 0.0])
+        else:  # a gravity acceleration vector (world frame): a_0 = -gravity
+            g = -ca.vertcat(gravity[0], gravity[1], gravity[2])
         oM = [(ca.DM.eye(3), zero)]
         liM = [None]
         vel = [(zero, zero)]

@@ -51,6 +51,23 @@ SHANK_BODIES = ("leg_left_4_joint", "leg_right_4_joint")
 
 PAYLOAD_OFFSET = np.array([0.0, 0.0, 0.20])  # payload COM in the base (pelvis) frame [m]
 
+# Nominal segment lengths of the URDF (knee and ankle joint placements) and fixed leg geometry.
+THIGH_LENGTH = 0.38   # m, hip -> knee (leg_*_4_joint placement)
+SHANK_LENGTH = 0.325  # m, knee -> ankle (leg_*_5_joint placement)
+ANKLE_HEIGHT = 0.107  # m, ankle -> sole frame
+HIP_OFFSET = np.array([-0.02, 0.085, -0.27105])  # left hip (leg_left_1_joint) in the base frame
+
+# Patient upper body from anthropometric tables: D. A. Winter, Biomechanics and Motor Control of Human
+# Movement (4th ed., 2009), Table 4.1 (segment mass fractions, COM location, radius of gyration) and
+# Fig. 4.1 (segment lengths as fractions of the body height H).  HAT = head, arms and trunk,
+# segment from the greater trochanter (hip) to the glenohumeral joint, length 0.288 H
+# (0.818 H - 0.530 H); mass 0.678 W; COM 0.626 of the segment length from the hip; radius of
+# gyration about the COM 0.496 of the segment length (sagittal and frontal axes).  The table has
+# no value about the vertical axis: we take 0.25 of the segment length (a trunk cylinder of
+# radius ~0.35 L, an assumption stated in docs/walking.md).
+WINTER_HAT = {"mass_fraction": 0.678, "length_fraction": 0.288, "com_fraction": 0.626,
+              "gyration_transverse": 0.496, "gyration_vertical": 0.25}
+
 
 def robots_dir() -> Path:
     """The ``robots`` folder of the installed example-robot-data."""
@@ -121,11 +138,56 @@ def half_sitting() -> np.ndarray:
     return _reduced_base()[1].copy()
 
 
+@functools.lru_cache(maxsize=1)
+def pelvis_inertia() -> pin.Inertia:
+    """The pelvis link alone (``base_link`` of the full URDF), made exactly left/right symmetric
+    (COM y = 0, no xy / yz products), so that the patient model's dynamics are mirror symmetric."""
+    I = _full_model().inertias[1]
+    c = I.lever.copy()
+    c[1] = 0.0
+    Ic = I.inertia.copy()
+    Ic[0, 1] = Ic[1, 0] = Ic[1, 2] = Ic[2, 1] = 0.0
+    return pin.Inertia(float(I.mass), c, Ic)
+
+
+def upper_body_from_anthropometry(height, weight):
+    """Patient HAT (head, arms, trunk) from body height [m] and weight [kg] (Winter's tables).
+
+    Returns ``(mass, com_x, com_z, Ixx, Iyy, Izz)``: COM in the base (pelvis) frame (x over the
+    hip axis, z = hip height + 0.626 * 0.288 H) and the principal inertia about the COM.  Plain
+    arithmetic: works on floats and on CasADi symbols (the NLP has H and W as parameters).
+    """
+    w = WINTER_HAT
+    L = w["length_fraction"] * height
+    m = w["mass_fraction"] * weight
+    cz = float(HIP_OFFSET[2]) + w["com_fraction"] * L
+    it = m * (w["gyration_transverse"] * L) ** 2
+    iz = m * (w["gyration_vertical"] * L) ** 2
+    return (m, float(HIP_OFFSET[0]), cz, it, it, iz)
+
+
+def patient_morphology(height: float, weight: float, thigh_length: float, shank_length: float) -> dict:
+    """Keywords of `load_talos_legs` for a patient (robot legs scaled to the patient's segments,
+    the robot's upper body replaced by the patient's HAT on the robot's pelvis)."""
+    ub = tuple(float(x) for x in upper_body_from_anthropometry(float(height), float(weight)))
+    return {"thigh_scale": float(thigh_length) / THIGH_LENGTH, "shank_scale": float(shank_length) / SHANK_LENGTH,
+            "payload_kg": 0.0, "upper_body": ub}
+
+
 def apply_morphology(
-    model: pin.Model, thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0
+    model: pin.Model, thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0,
+    upper_body: tuple | None = None,
 ) -> pin.Model:
-    """Return a copy of the (default-morphology) reduced model with the morphology applied."""
+    """Return a copy of the (default-morphology) reduced model with the morphology applied.
+
+    ``upper_body = (mass, com_x, com_z, Ixx, Iyy, Izz)`` replaces the robot's aggregated upper body:
+    the base body becomes the (symmetrised) pelvis link plus this body (see
+    `upper_body_from_anthropometry`)."""
     m = model.copy()
+    if upper_body is not None:
+        mass, cx, cz, ixx, iyy, izz = (float(x) for x in upper_body)
+        m.inertias[m.getJointId(BASE_JOINT_NAME)] = pelvis_inertia() + pin.Inertia(
+            mass, np.array([cx, 0.0, cz]), np.diag([ixx, iyy, izz]))
     for names, s in ((THIGH_SCALED_JOINTS, thigh_scale), (SHANK_SCALED_JOINTS, shank_scale)):
         for n in names:
             j = m.getJointId(n)
@@ -146,11 +208,14 @@ def apply_morphology(
     return m
 
 
-def load_talos_legs(thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0) -> pin.Model:
+def load_talos_legs(thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0,
+                    upper_body: tuple | None = None) -> pin.Model:
     """Free-flyer Talos reduced to its 12 leg joints (nq 19, nv 18), morphology applied."""
     if not (thigh_scale > 0 and shank_scale > 0 and payload_kg >= 0):
         raise ValueError("thigh_scale, shank_scale must be > 0 and payload_kg >= 0")
-    return apply_morphology(_reduced_base()[0], thigh_scale, shank_scale, payload_kg)
+    if upper_body is not None and (len(upper_body) != 6 or not float(upper_body[0]) > 0):
+        raise ValueError("upper_body must be (mass > 0, com_x, com_z, Ixx, Iyy, Izz)")
+    return apply_morphology(_reduced_base()[0], thigh_scale, shank_scale, payload_kg, upper_body)
 
 
 def sole_patch_from_mesh(tol: float = 0.005) -> dict[str, float]:

@@ -11,7 +11,7 @@ BUNDLE = ProblemBundle(
     trajectory_figure="gtl_pipeline.problems.talos_walk.figures:trajectory_figure",
     report_channels=("leg_left_5_joint", "leg_right_5_joint"),  # the ankle pitch joints (the paper's Fig. 3)
     sweep_parameter="step_length",
-    smoke_options={"knots": 8, "L_T": 50},
+    smoke_options={"knots": 8, "L_T": 50, "interior_wrench": True},  # 8 knots: the wrench between knots too
     doc=__doc__,
 )
 

@@ -1,25 +1,33 @@
-"""Periodic flat-foot walking of Talos' legs (12 joints), morphology in the task.
+"""Periodic flat-foot walking of Talos' legs (12 joints): one problem class, two variants.
 
-One single-support step: the LEFT foot is flat and fixed (world frame = left sole frame), the right
-foot lifts from (-step_length, -step_width, 0), clears the ground and lands flat at
-(+step_length, -step_width, 0) with a plastic 6D impact.  The post-impact state, mirrored
-left/right, is the initial state (periodic gait).  See docs/walking.md for the formulation, the
-constraints, the regularisers and the measured between-knot violations.
+One single-support step: the LEFT foot is flat and fixed (world frame = left sole frame, on the
+ground plane), the right foot lifts from (-step_length, -step_width, -step_height), clears the
+ground and lands flat at (+step_length, -step_width, +step_height) with a plastic 6D impact.  The
+post-impact state, mirrored left/right, is the initial state (periodic gait; on stairs the whole
+robot climbs by step_height per step, which the mirror map does not see).
 
-Transcription: trapezoidal collocation on ``knots`` intervals (N), free duration T in
-[T_min, T_max].  Inverse-dynamics form: per knot the variables are the joint positions q, velocities
-v and accelerations a (12 each), the base twist and spatial acceleration (6 + 6) and the stance
-wrench (6); the base pose is the inverse of the left-leg forward kinematics (the stance sole is the
-world origin by construction), the joint torques are the joint rows of the RNEA (explicit).
-Equalities per knot: base rows of the RNEA = 0, stance-sole twist = 0, stance-sole acceleration = 0.
-Impact: post-impact velocity v+ (18) and impulse (6) with M (v+ - v-) = J_R^T Lambda, J_R v+ = 0.
-All task parameters (step_length, step_width, clearance, T_min, T_max, thigh_scale, shank_scale,
-payload_mass) are NLP parameters or tau-dependent bounds: the NLP is built once.
+Variants (option ``variant``; every option can still be overridden, see ``VARIANTS``):
 
-Samples: X at L_T uniform times, consistent with the scheme: velocities piecewise linear between
-knots, positions piecewise quadratic (their exact integral); U and the stance wrench are
-interpolated linearly between knots; ``base_q``/``base_v`` are the stance-leg kinematics evaluated at
-the interpolated joint samples.
+* ``energy`` (default, ``configs/talos_walk.yaml``): 16 task parameters (patient height and weight,
+  thigh and shank lengths, 12 gait features), energy cost = Joule losses of the motors
+  (``effort_coefficient`` * integral ||u||^2 dt) + the kinetic energy lost at the impact
+  (1/2 dv^T M dv = -1/2 v_sole^- . Lambda), tiny regularisers; inscribed friction pyramid, yaw
+  torque limit, CoP margin, minimum normal force, the same for the impact impulse; swing-foot path
+  constraints at the knots AND at the midpoints of the intervals.
+* ``smooth`` (``configs/talos_walk_smooth.yaml``): the earlier 8-parameter problem (step length /
+  width, clearance, T_min, T_max, thigh / shank scale, payload), torque^2 + posture regulariser.
+
+Transcription: trapezoidal collocation on ``knots`` intervals (N).  Inverse-dynamics form: per
+knot the joint positions q, velocities v and accelerations a (12 each), the base twist and spatial
+acceleration (6 + 6) and the stance wrench (6); the base pose is the inverse of the left-leg
+forward kinematics, the joint torques are the joint rows of the RNEA (explicit).  Impact:
+post-impact velocity v+ (18) and impulse Lambda (6).  All task parameters are NLP parameters or
+tau-dependent bounds: the NLP is built once.  See docs/walking.md.
+
+Samples: X at L_T uniform times, consistent with the scheme (velocities piecewise linear, positions
+their exact integral); U, the stance wrench, base_q / base_v are the whole-body inverse dynamics /
+stance-leg kinematics of the interpolant; ``cost_terms`` are the cumulative cost terms (their last
+row is the split of J).
 """
 from __future__ import annotations
 
@@ -27,56 +35,131 @@ import math
 
 import numpy as np
 
-from gtl_pipeline.config import check
+from gtl_pipeline.checks import check
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS, mirror_joints_casadi
 
+from .profile import swing_profile
+
 NJ = 12
 F_SCALE = 100.0  # stance wrench variables are in units of 100 N (N m)
 L_SCALE = 10.0  # impact impulse variables are in units of 10 N s
+SQRT2 = math.sqrt(2.0)
 
-DEFAULT_TASK_SPACE = {
-    "step_length": TaskParameter("step_length", 0.05, 0.20, "m",
-                                 "half stride: the swing sole goes from x = -step_length to +step_length"),
-    "step_width": TaskParameter("step_width", 0.16, 0.24, "m", "lateral distance between the sole centres"),
-    "clearance": TaskParameter("clearance", 0.02, 0.08, "m", "minimum swing sole height at mid-step"),
-    "T_min": TaskParameter("T_min", 0.5, 0.9, "s", "lower bound of the step duration"),
-    "T_max": TaskParameter("T_max", 0.7, 1.3, "s", "upper bound of the step duration"),
-    "thigh_scale": TaskParameter("thigh_scale", 0.85, 1.15, "", "scale of the thigh (hip-knee) length"),
-    "shank_scale": TaskParameter("shank_scale", 0.85, 1.15, "", "scale of the shank (knee-ankle) length"),
-    "payload_mass": TaskParameter("payload_mass", 0.0, 20.0, "kg",
-                                  "point mass on the pelvis at robots.talos.PAYLOAD_OFFSET"),
+TP = TaskParameter
+GAIT16_TASK_SPACE = {
+    # patient / exoskeleton morphology
+    "height": TP("height", 1.50, 1.95, "m", "patient height: HAT COM height and inertia (Winter's tables)"),
+    "weight": TP("weight", 45.0, 100.0, "kg", "patient weight: HAT mass 0.678 W (Winter's tables)"),
+    "thigh_length": TP("thigh_length", 0.32, 0.44, "m", "hip-knee length of the (exoskeleton) leg"),
+    "shank_length": TP("shank_length", 0.27, 0.38, "m", "knee-ankle length"),
+    # gait features
+    "step_length": TP("step_length", 0.04, 0.24, "m", "swing sole from x = -step_length to +step_length"),
+    "step_width": TP("step_width", 0.16, 0.26, "m", "lateral distance between the sole centres"),
+    "duration": TP("duration", 0.45, 1.4, "s", "step duration T (single support)"),
+    "clearance": TP("clearance", 0.01, 0.10, "m", "swing sole height above the terrain line at the apex"),
+    "step_height": TP("step_height", -0.05, 0.12, "m", "stairs: landing sole at z = +h (ground normal)"),
+    "apex_timing": TP("apex_timing", 0.3, 0.7, "", "fraction of the step at which the clearance profile peaks"),
+    "ground_slope": TP("ground_slope", -0.15, 0.15, "rad", "ground inclination (uphill > 0) about the lateral axis"),
+    "pelvis_height": TP("pelvis_height", 0.85, 0.985, "", "mean pelvis height / straight-leg pelvis height"),
+    "trunk_pitch": TP("trunk_pitch", -0.1, 0.2, "rad", "mean forward lean of the pelvis/trunk from the vertical"),
+    "pelvis_sway": TP("pelvis_sway", 0.0, 0.5, "", "mean lateral pelvis shift towards the swing side / step_width"),
+    "pelvic_rotation": TP("pelvic_rotation", -0.1, 0.2, "rad", "pelvis yaw at touchdown (the swing hip forward > 0)"),
+    "touchdown_speed": TP("touchdown_speed", 0.0, 0.3, "m/s", "landing softness: sole speed along the ground normal at touchdown"),
 }
-DEFAULT_RANGES = {
+GAIT16_RANGES = {
+    "height": [1.6, 1.9], "weight": [55.0, 90.0], "thigh_length": [0.35, 0.41], "shank_length": [0.30, 0.35],
+    "step_length": [0.08, 0.16], "step_width": [0.18, 0.22], "duration": [0.6, 0.9], "clearance": [0.03, 0.07],
+    "step_height": [0.0, 0.06], "apex_timing": [0.4, 0.6], "ground_slope": [-0.05, 0.05],
+    "pelvis_height": [0.91, 0.95], "trunk_pitch": [0.0, 0.08], "pelvis_sway": [0.15, 0.30],
+    "pelvic_rotation": [0.0, 0.06], "touchdown_speed": [0.02, 0.10],
+}
+LEGACY8_TASK_SPACE = {
+    "step_length": TP("step_length", 0.05, 0.20, "m",
+                      "half stride: the swing sole goes from x = -step_length to +step_length"),
+    "step_width": TP("step_width", 0.16, 0.24, "m", "lateral distance between the sole centres"),
+    "clearance": TP("clearance", 0.02, 0.08, "m", "minimum swing sole height at mid-step"),
+    "T_min": TP("T_min", 0.5, 0.9, "s", "lower bound of the step duration"),
+    "T_max": TP("T_max", 0.7, 1.3, "s", "upper bound of the step duration"),
+    "thigh_scale": TP("thigh_scale", 0.85, 1.15, "", "scale of the thigh (hip-knee) length"),
+    "shank_scale": TP("shank_scale", 0.85, 1.15, "", "scale of the shank (knee-ankle) length"),
+    "payload_mass": TP("payload_mass", 0.0, 20.0, "kg", "point mass on the pelvis at robots.talos.PAYLOAD_OFFSET"),
+}
+LEGACY8_RANGES = {
     "step_length": [0.06, 0.16], "step_width": [0.17, 0.22], "clearance": [0.03, 0.07],
     "T_min": [0.6, 0.7], "T_max": [0.9, 1.1], "thigh_scale": [0.9, 1.1], "shank_scale": [0.9, 1.1],
     "payload_mass": [0.0, 10.0],
 }
+TASK_SETS = {"gait16": (GAIT16_TASK_SPACE, GAIT16_RANGES), "legacy8": (LEGACY8_TASK_SPACE, LEGACY8_RANGES)}
+# kept for importers of the earlier module
+DEFAULT_TASK_SPACE, DEFAULT_RANGES = GAIT16_TASK_SPACE, GAIT16_RANGES
 
 OPTIONS = {
     "name": "talos_walk",
+    "variant": "energy",         # preset of the options below (VARIANTS); explicit keys override it
     "knots": 20,                 # number of collocation intervals N (N + 1 knot points)
+    "scheme": None,              # 'linear_acceleration' (a linear between knots: v quadratic, q cubic, exact)
+                                 # | 'trapezoidal' (v linear between knots, q its integral, a_k at knots only)
     "L_T": 200,
-    "task_space": None,
+    "tasks": None,               # 'gait16' | 'legacy8'
+    "task_space": None,          # ranges {name: [low, high]} within the supported ones
+    "cost": None,                # 'energy' (Joule losses + impact loss) | 'smooth' (torque^2 + posture)
+    "effort_coefficient": None,  # W / (N m)^2: Joule losses = effort_coefficient * integral ||u||^2 dt
+    "impact_weight": None,       # weight of the impact loss 1/2 dv^T M dv (J) in J
     "min_normal_force": 50.0,    # N, stance normal force lower bound
-    "friction_mu": 0.6,          # friction pyramid coefficient (stance wrench and impact impulse)
+    "friction_mu": 0.6,          # friction coefficient (stance wrench and impact impulse)
+    "friction_model": None,      # 'inscribed' (|f_x|, |f_y| <= mu f_z / sqrt 2) | 'pyramid' (<= mu f_z)
+    "yaw_torque_mu": None,       # m: |t_z| <= yaw_torque_mu * f_z (None: no limit)
     "cop_margin": 0.02,          # m, CoP stays this far inside the sole rectangle
+    "min_impulse": None,         # N s, lower bound of the normal impact impulse
+    "impulse_cop": None,         # bool: impulse CoP inside the sole (margin) and yaw limit
     "knee_min": 0.2,             # rad, stance knee lower bound (no straight-knee singularity)
-    "max_pelvis_tilt": 0.3,      # rad, angle between the pelvis z axis and the vertical
+    "max_pelvis_tilt": 0.3,      # rad, angle between the pelvis z axis and the vertical (gravity)
     "max_pelvis_yaw": 0.3,       # rad (as |sin| of the heading)
     "foot_separation": 0.14,     # m, swing sole centre stays at y <= -foot_separation (no foot collision)
-    "max_landing_speed": 0.3,    # m/s per axis, swing sole linear velocity just before impact
-    "max_landing_angular_speed": 1.0,  # rad/s per axis, swing sole angular velocity before impact
+    "max_landing_speed": None,   # m/s per axis, swing sole linear velocity just before impact
+    "max_landing_angular_speed": None,  # rad/s per axis, swing sole angular velocity before impact
+    "interior_points": None,     # bool: swing-foot path constraints also at the interval midpoints
+    "interior_wrench": None,     # bool: stance wrench constraints also at the interval midpoints
     "limit_margin": 0.97,        # fraction of the URDF velocity / torque limits used in the NLP
-    "posture_weight": 0.1,       # posture regulariser towards half-sitting (see docs/walking.md)
+    "position_limit_margin": None,  # rad, the NLP's joint range is the URDF one shrunk by this at both ends
+    "posture_weight": None,      # posture regulariser towards half-sitting (units of effort * torque_ref^2)
     "torque_ref": 100.0,         # N m, scale converting the posture term to torque^2 units
-    "accel_weight": 1e-4,        # tiny joint acceleration regulariser (N^2 m^2 s^4 / rad^2 units of torque_ref^2)
+    "accel_weight": None,        # joint acceleration regulariser (same units)
+    "jerk_weight": None,         # regulariser on the knot-to-knot acceleration changes (same units, s^2):
+                                 # removes the alternating a_k mode that the trapezoidal scheme leaves free
     "channel_scales": [0.2] * NJ + [1.5] * NJ,
     "T_scale": 0.1,
-    "cost_scale": 1600.0,        # J0: nominal cost (measured median over the default task space, N^2 m^2 s)
+    "cost_scale": None,          # J0: nominal cost (measured median over the default task space)
+    "store_cost_terms": True,    # extra 'cost_terms' [L_T, 6]: cumulative cost terms (COST_TERMS)
     "ipopt": None,               # extra Ipopt options (override ipopt_options())
 }
+
+VARIANTS = {
+    "energy": {"scheme": "linear_acceleration", "tasks": "gait16", "cost": "energy", "effort_coefficient": 0.01, "impact_weight": 1.0,
+               "friction_model": "inscribed", "yaw_torque_mu": 0.02, "min_impulse": 0.0, "impulse_cop": True,
+               "max_landing_speed": 1.0, "max_landing_angular_speed": 3.0, "interior_points": True,
+               "interior_wrench": False, "position_limit_margin": 0.005, "posture_weight": 1e-3, "accel_weight": 0.0, "jerk_weight": 2e-6,
+               "cost_scale": 100.0},
+    "smooth": {"scheme": "trapezoidal", "tasks": "legacy8", "cost": "smooth", "effort_coefficient": 1.0, "impact_weight": 0.0,
+               "friction_model": "pyramid", "yaw_torque_mu": None, "min_impulse": 0.0, "impulse_cop": False,
+               "max_landing_speed": 0.3, "max_landing_angular_speed": 1.0, "interior_points": False,
+               "interior_wrench": False, "position_limit_margin": 0.0, "posture_weight": 0.1, "accel_weight": 1e-4, "jerk_weight": 0.0,
+               "cost_scale": 1600.0},
+}
+COST_TERMS = ["effort", "impact_loss", "posture_reg", "accel_reg", "jerk_reg", "total"]
+
+
+def resolve_options(config: dict | None) -> dict:
+    """The config's problem section over the variant's preset over OPTIONS (unknown keys are errors)."""
+    config = dict(config or {})
+    opts = merge_options("talos_walk", OPTIONS, config)
+    check(opts["variant"] in VARIANTS, "problem.variant", f"must be one of {sorted(VARIANTS)}, got {opts['variant']!r}")
+    for k, v in VARIANTS[opts["variant"]].items():
+        if config.get(k) is None:
+            opts[k] = v
+    return opts
 
 
 def _as_int(opts, key, lo, hi):
@@ -86,25 +169,42 @@ def _as_int(opts, key, lo, hi):
     return v
 
 
+def _positive(opts, key, allow_zero=False, allow_none=False):
+    v = opts[key]
+    if v is None and allow_none:
+        return
+    try:
+        x = float(v)
+        ok = math.isfinite(x) and (x >= 0 if allow_zero else x > 0) and not isinstance(v, bool)
+    except (TypeError, ValueError):
+        ok = False
+    check(ok, f"problem.{key}", f"must be a {'number >= 0' if allow_zero else 'positive number'}, got {v!r}")
+
+
 class TalosWalkProblem(Problem):
     name = "talos_walk"
 
     def __init__(self, config: dict | None = None):
-        opts = merge_options(self.name, OPTIONS, config)
+        opts = resolve_options(config)
         check(opts["name"] == self.name, "problem.name", f"expected {self.name!r}")
         self.N = _as_int(opts, "knots", 4, 200)
         self.L_T = _as_int(opts, "L_T", 8, 4000)
+        check(opts["tasks"] in TASK_SETS, "problem.tasks", f"must be one of {sorted(TASK_SETS)}")
+        check(opts["cost"] in ("energy", "smooth"), "problem.cost", "must be 'energy' or 'smooth'")
+        check(opts["scheme"] in ("linear_acceleration", "trapezoidal"), "problem.scheme",
+              "must be 'linear_acceleration' or 'trapezoidal'")
+        check(opts["friction_model"] in ("inscribed", "pyramid"), "problem.friction_model",
+              "must be 'inscribed' or 'pyramid'")
         for key in ("min_normal_force", "friction_mu", "knee_min", "max_pelvis_tilt", "max_pelvis_yaw",
                     "foot_separation", "max_landing_speed", "max_landing_angular_speed", "torque_ref",
-                    "T_scale", "cost_scale"):
-            try:
-                ok = float(opts[key]) > 0 and math.isfinite(float(opts[key]))
-            except (TypeError, ValueError):
-                ok = False
-            check(ok, f"problem.{key}", f"must be a positive number, got {opts[key]!r}")
-        for key in ("posture_weight", "accel_weight", "cop_margin"):
-            check(isinstance(opts[key], (int, float)) and opts[key] >= 0, f"problem.{key}",
-                  f"must be a number >= 0, got {opts[key]!r}")
+                    "T_scale", "cost_scale", "effort_coefficient"):
+            _positive(opts, key)
+        for key in ("posture_weight", "accel_weight", "jerk_weight", "cop_margin", "impact_weight", "min_impulse",
+                    "position_limit_margin"):
+            _positive(opts, key, allow_zero=True)
+        _positive(opts, "yaw_torque_mu", allow_none=True)
+        for key in ("impulse_cop", "interior_points", "interior_wrench", "store_cost_terms"):
+            check(isinstance(opts[key], bool), f"problem.{key}", "must be true or false")
         check(opts["cop_margin"] < min(talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH), "problem.cop_margin",
               "must be smaller than the sole half-width")
         check(0 < float(opts["limit_margin"]) <= 1, "problem.limit_margin", "must be in (0, 1]")
@@ -112,18 +212,21 @@ class TalosWalkProblem(Problem):
         check(isinstance(cs, (list, tuple)) and len(cs) == 2 * NJ and all(float(s) > 0 for s in cs),
               "problem.channel_scales", f"must be {2 * NJ} positive numbers")
         check(opts["ipopt"] is None or isinstance(opts["ipopt"], dict), "problem.ipopt", "must be a mapping")
-        ranges = dict(DEFAULT_RANGES)
+        supported, default_ranges = TASK_SETS[opts["tasks"]]
+        ranges = dict(default_ranges)
         if opts["task_space"] is not None:
             check(isinstance(opts["task_space"], dict), "problem.task_space", "must be a mapping name -> [low, high]")
             ranges.update(opts["task_space"])
-        self.task_space = TaskSpace.from_config(DEFAULT_TASK_SPACE, ranges, "problem.task_space")
+        self.task_space = TaskSpace.from_config(supported, ranges, "problem.task_space")
         lo = dict(zip(self.task_space.names, self.task_space.low))
         hi = dict(zip(self.task_space.names, self.task_space.high))
-        check(hi["T_min"] <= lo["T_max"], "problem.task_space.T_min",
-              "every sampled T_min must be <= every sampled T_max (ranges overlap)")
+        if opts["tasks"] == "legacy8":
+            check(hi["T_min"] <= lo["T_max"], "problem.task_space.T_min",
+                  "every sampled T_min must be <= every sampled T_max (ranges overlap)")
         check(2 * talos.SOLE_HALF_WIDTH < lo["step_width"] and float(opts["foot_separation"]) < lo["step_width"],
               "problem.task_space.step_width", "must exceed the foot width and foot_separation")
         self.opts = opts
+        self.gait16 = opts["tasks"] == "gait16"
         self.state_names = list(talos.LEG_JOINT_NAMES) + [f"{n}_vel" for n in talos.LEG_JOINT_NAMES]
         self.control_names = [f"{n}_torque" for n in talos.LEG_JOINT_NAMES]
         self.channel_scales = np.asarray(cs, float)
@@ -134,12 +237,46 @@ class TalosWalkProblem(Problem):
             "base_v": ["base_vx", "base_vy", "base_vz", "base_wx", "base_wy", "base_wz"],
             "stance_wrench": ["fx", "fy", "fz", "tx", "ty", "tz"],
         }
+        if opts["store_cost_terms"]:
+            self.extra_names["cost_terms"] = list(COST_TERMS)
         self._sym = None
 
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_sym"] = None
         return d
+
+    # ------------------------------------------------------------------ task -> model quantities
+    def task_quantities(self, tau) -> dict:
+        """Model quantities of a task (CasADi symbols or floats): morphology vector, geometry, gravity."""
+        import casadi as ca
+        tn = {n: tau[i] for i, n in enumerate(self.task_space.names)}
+        g0 = talos.GRAVITY
+        if self.gait16:
+            ub = talos.upper_body_from_anthropometry(tn["height"], tn["weight"])
+            st, ss = tn["thigh_length"] / talos.THIGH_LENGTH, tn["shank_length"] / talos.SHANK_LENGTH
+            morph = ca.vertcat(st, ss, 0.0, *ub)
+            al = tn["ground_slope"]
+            q = {"morph": morph, "L": tn["step_length"], "W": tn["step_width"], "c": tn["clearance"],
+                 "h": tn["step_height"], "apex": tn["apex_timing"], "slope": al,
+                 "gravity": ca.vertcat(-g0 * ca.sin(al), 0.0, -g0 * ca.cos(al)),
+                 "up": ca.vertcat(ca.sin(al), 0.0, ca.cos(al)), "fwd": ca.vertcat(ca.cos(al), 0.0, -ca.sin(al)),
+                 "straight_height": -talos.HIP_OFFSET[2] + tn["thigh_length"] + tn["shank_length"] + talos.ANKLE_HEIGHT}
+        else:
+            morph = ca.vertcat(tn["thigh_scale"], tn["shank_scale"], tn["payload_mass"])
+            q = {"morph": morph, "L": tn["step_length"], "W": tn["step_width"], "c": tn["clearance"], "h": 0.0,
+                 "apex": 0.5, "slope": 0.0, "gravity": ca.DM([0.0, 0.0, -g0]), "up": ca.DM([0, 0, 1.0]),
+                 "fwd": ca.DM([1.0, 0, 0])}
+        q["tn"] = tn
+        return q
+
+    def duration_bounds(self, t: dict) -> tuple[float, float]:
+        return (t["duration"], t["duration"]) if self.gait16 else (t["T_min"], t["T_max"])
+
+    def total_mass(self, t: dict) -> float:
+        import casadi as ca
+        tau = np.array([t[n] for n in self.task_space.names])
+        return float(ca.DM(self.symbolic_model().total_mass(ca.DM(self.task_quantities(tau)["morph"]))))
 
     # ------------------------------------------------------------------ layout
     PER_KNOT = 3 * NJ + 18  # q, v, a, vb, ab, f
@@ -158,6 +295,10 @@ class TalosWalkProblem(Problem):
             "f": K[48:54, :], "T": w[i], "vplus": w[i + 1: i + 19], "lam": w[i + 19: i + 25],
         }
 
+    def split_numeric(self, w) -> dict:
+        import casadi as ca
+        return {k: np.asarray(v) for k, v in self._split(ca.DM(np.asarray(w, float))).items()}
+
     def _pack(self, q, v, a, vb, ab, f, T, vplus, lam) -> np.ndarray:
         K = np.vstack([q, v, a, vb, ab, f])  # [54, N+1]
         return np.concatenate([K.ravel(order="F"), [T], vplus, lam])
@@ -167,7 +308,7 @@ class TalosWalkProblem(Problem):
         k = np.minimum(np.floor(s).astype(int), self.N - 1)
         return k, s - k
 
-    def symbolic_model(self) -> SymbolicModel:
+    def symbolic_model(self):
         from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
         if self._sym is None:
             self._sym = SymbolicModel()
@@ -186,24 +327,30 @@ class TalosWalkProblem(Problem):
         LF, RF = talos.LEFT_SOLE_FRAME, talos.RIGHT_SOLE_FRAME
         hl, hw = talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH
         corners = [ca.DM([sx * hl, sy * hw, 0.0]) for sx in (-1, 1) for sy in (-1, 1)]
+        nm = 9 if self.gait16 else 3
         q, v, a = ca.SX.sym("q", NJ), ca.SX.sym("v", NJ), ca.SX.sym("a", NJ)
-        vb, ab, f, morph = ca.SX.sym("vb", 6), ca.SX.sym("ab", 6), ca.SX.sym("f", 6), ca.SX.sym("morph", 3)
+        vb, ab, f, morph = ca.SX.sym("vb", 6), ca.SX.sym("ab", 6), ca.SX.sym("f", 6), ca.SX.sym("morph", nm)
+        grav = ca.SX.sym("grav", 3)
         bMl = sm.relative_placement(q, LF, morph)
         oMb = se3_inv(bMl)  # the left sole at the origin
         vfull, afull = ca.vertcat(vb, v), ca.vertcat(ab, a)
-        fp = sm.forward_pass(q, vfull, afull, morph, base=oMb, gravity=True)
+        fp = sm.forward_pass(q, vfull, afull, morph, base=oMb, gravity=grav)
         tau_all = sm.rnea(q, vfull, afull, morph, fext={LF: f}, base=oMb, fp=fp)
         vl, al = sm.frame_motion(fp, LF)
-        al = al - ca.DM([0, 0, sm.gravity, 0, 0, 0])  # the forward pass starts from a_0 = -gravity
+        al = al - ca.vertcat(-grav, ca.DM.zeros(3))  # the forward pass starts from a_0 = -gravity
         jR, jMr = sm.frame_of(RF)
         oMr = se3_mul(fp[0][jR], jMr)
         vr, _ = sm.frame_motion(fp, RF)
         cz = ca.vertcat(*[(oMr[1] + mv(oMr[0], c))[2] for c in corners])
         cvz = ca.vertcat(*[(mv(oMr[0], vr[0:3] + cross(vr[3:6], c)))[2] for c in corners])
         Rb = oMb[0]
-        knot = ca.Function("knot", [q, v, a, vb, ab, f, morph],
+        knot = ca.Function("knot", [q, v, a, vb, ab, f, morph, grav],
                            [tau_all[:6], vl, al, tau_all[6:], oMr[1], ca.vec(oMr[0]), cz, cvz, vr,
-                            ca.vertcat(Rb[2, 2], Rb[1, 0])])
+                            ca.vec(Rb), oMb[1]])
+        # swing sole position and corner heights only (path constraints between knots)
+        oMr_k = se3_mul(oMb, sm.relative_placement(q, RF, morph))
+        swing = ca.Function("swing", [q, morph], [oMr_k[1], ca.vertcat(*[(oMr_k[1] + mv(oMr_k[0], c))[2] for c in corners]),
+                                                  ca.vec(Rb)])
         vm, vp, lam = ca.SX.sym("vm", 18), ca.SX.sym("vp", 18), ca.SX.sym("lam", 6)
         fpi = sm.forward_pass(q, ca.DM.zeros(18), vp - vm, morph, base=oMb, gravity=False)
         res = sm.rnea(q, None, None, morph, fext={RF: lam}, base=oMb, fp=fpi)
@@ -220,131 +367,224 @@ class TalosWalkProblem(Problem):
         abs_ = se3_act_motion(bMl, (drift[0:3], drift[3:6]))
         abs_ = -ca.vertcat(abs_[0], abs_[1])  # ... nor accelerate
         vf, af = ca.vertcat(vbs, v), ca.vertcat(abs_, a)
-        fp1 = sm.forward_pass(q, vf, af, morph, base=oMb, gravity=True)
+        fp1 = sm.forward_pass(q, vf, af, morph, base=oMb, gravity=grav)
         tb = sm.rnea(q, vf, af, morph, base=oMb, fp=fp1)[:6]
         fs = se3_actinv_force(bMl, (tb[0:3], tb[3:6]))  # base rows = bMl.act(f)
         fs = ca.vertcat(fs[0], fs[1])
         us = sm.rnea(q, vf, af, morph, fext={LF: fs}, base=oMb, fp=fp1)[6:]
-        sample = ca.Function("sample", [q, v, a, morph],
+        sample = ca.Function("sample", [q, v, a, morph, grav],
                              [ca.vertcat(oMb[1], rot_to_quat(oMb[0])), vbs, us, fs])
-        return {"knot": knot, "impact": impact, "sample": sample}
+        return {"knot": knot, "impact": impact, "sample": sample, "swing": swing}
 
     # ------------------------------------------------------------------ transcription
+    def wrench_constraints(self, f, margin_min=None):
+        """Linear inequalities (>= 0) of a stance wrench or an impulse (sole frame): friction, CoP, yaw."""
+        import casadi as ca
+        o = self.opts
+        mu = float(o["friction_mu"]) / (SQRT2 if o["friction_model"] == "inscribed" else 1.0)
+        hl, hw = talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH
+        m = float(o["cop_margin"])
+        fx, fy, fz, tx, ty, tz = (f[i] for i in range(6))
+        rows = [mu * fz - fx, mu * fz + fx, mu * fz - fy, mu * fz + fy,
+                (hw - m) * fz - tx, (hw - m) * fz + tx, (hl - m) * fz - ty, (hl - m) * fz + ty]
+        if o["yaw_torque_mu"] is not None:
+            ym = float(o["yaw_torque_mu"])
+            rows += [ym * fz - tz, ym * fz + tz]
+        return ca.vertcat(*rows)
+
     def transcribe(self) -> Transcription:
         import casadi as ca
-        sm = self.symbolic_model()
         o = self.opts
         N = self.N
-        LF, RF = talos.LEFT_SOLE_FRAME, talos.RIGHT_SOLE_FRAME
-        hl, hw = talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH
-        g0 = sm.gravity
         w = ca.SX.sym("w", self.n_w)
         tau = ca.SX.sym("tau", self.task_space.m)
-        tn = {n: tau[i] for i, n in enumerate(self.task_space.names)}
-        morph = ca.vertcat(tn["thigh_scale"], tn["shank_scale"], tn["payload_mass"])
+        tq = self.task_quantities(tau)
+        tn, morph, grav, up, fwd = tq["tn"], tq["morph"], tq["gravity"], tq["up"], tq["fwd"]
         V = self._split(w)
         T = V["T"]
-        h = T / N
-        mu = float(o["friction_mu"])
-        corners = [ca.DM([sx * hl, sy * hw, 0.0]) for sx in (-1, 1) for sy in (-1, 1)]
+        # gait16: T is fixed to the task's duration (its bounds), so the step h is a parameter and the
+        # collocation constraints and samples are linear in w (fewer Hessian entries)
+        h = (tn["duration"] if self.gait16 else T) / N
+        mu = float(o["friction_mu"]) / (SQRT2 if o["friction_model"] == "inscribed" else 1.0)
+        g, lbg, ubg = [], [], []
+        self.constraint_groups = []  # (name, start, stop, kind) for the active-set report
 
-        g, lbg, ubg = [], [], []  # numeric bounds, except the tau-dependent ones below
-
-        def add(expr, lo, hi):
+        def add(expr, lo, hi, name="other"):
             expr = ca.vec(expr)
             n = expr.numel()
+            start = sum(x.numel() for x in g)
             g.append(expr)
             lbg.append(np.broadcast_to(np.asarray(lo, float), (n,)).copy())
             ubg.append(np.broadcast_to(np.asarray(hi, float), (n,)).copy())
+            self.constraint_groups.append((name, start, start + n))
 
         lim = talos.joint_limits()
         tau_max = lim["tau_max"] * float(o["limit_margin"])
         cos_tilt = math.cos(float(o["max_pelvis_tilt"]))
         sin_yaw = math.sin(float(o["max_pelvis_yaw"]))
+        sep = float(o["foot_separation"])
 
         fns = self._functions()
         u_knots = []
         q_ref = ca.DM(self.q_reference())
-        J_u, J_post, J_acc = 0, 0, 0
-        m_cop = float(o["cop_margin"])
+        e_u, e_post, e_acc = [], [], []
+        mean_pz, mean_pitch, mean_py = 0, 0, 0
+
+        def swing_path(pr, cz, s, kind):
+            line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"]) if self.gait16 else swing_profile(s, tq["c"])
+            add(pr[2] - req, 0.0, np.inf, f"clearance{kind}")  # clearance profile
+            add(cz - line, 0.0, np.inf, f"sole_corners_above_terrain{kind}")
+            add(pr[1], -np.inf, -sep, f"foot_separation{kind}")  # no foot collision
+
+        def pelvis(Rb, kind):  # pelvis orientation: tilt of its z axis from the vertical, heading
+            add(ca.dot(Rb[6:9], up) - cos_tilt, 0.0, np.inf, f"pelvis_tilt{kind}")
+            add(Rb[1], -sin_yaw, sin_yaw, f"pelvis_yaw{kind}")  # R[1,0] (column-major)
+
         for k in range(N + 1):
             qk, vk, ak = V["q"][:, k], V["v"][:, k], V["a"][:, k]
             vb, ab, fk = V["vb"][:, k], V["ab"][:, k], V["f"][:, k] * F_SCALE
-            base_rows, vl, al, uk, pr, Rr, cz, cvz, vr, Rb = fns["knot"](qk, vk, ak, vb, ab, fk, morph)
+            base_rows, vl, al, uk, pr, Rr, cz, cvz, vr, Rb, pb = fns["knot"](qk, vk, ak, vb, ab, fk, morph, grav)
             u_knots.append(uk)
-            add(base_rows, 0.0, 0.0)  # base rows of the RNEA (unactuated)
-            add(vl, 0.0, 0.0)  # stance sole does not move
-            add(al, 0.0, 0.0)  # ... nor accelerate
-            add(uk, -tau_max, tau_max)
-            # stance wrench: unilateral, friction pyramid, CoP inside the sole (linear in f)
-            fx, fy, fz, tx, ty = fk[0], fk[1], fk[2], fk[3], fk[4]
-            add(fz, o["min_normal_force"], np.inf)
-            add(ca.vertcat(mu * fz - fx, mu * fz + fx, mu * fz - fy, mu * fz + fy,
-                           (hw - m_cop) * fz - tx, (hw - m_cop) * fz + tx,
-                           (hl - m_cop) * fz - ty, (hl - m_cop) * fz + ty), 0.0, np.inf)
-            # pelvis orientation: tilt of its z axis, heading
-            add(ca.vertcat(Rb[0] - cos_tilt, sin_yaw - Rb[1], sin_yaw + Rb[1]), 0.0, np.inf)
-            if 0 < k < N:  # swing foot
-                s = k / N
-                prof = (4 * s * (1 - s)) ** 2
-                add(pr[2] - tn["clearance"] * prof, 0.0, np.inf)  # clearance profile
-                add(cz, 0.0, np.inf)  # no sole corner under the ground
-                add(pr[1], -np.inf, -float(o["foot_separation"]))  # no foot collision
+            add(base_rows, 0.0, 0.0, "dynamics_base_rows")  # base rows of the RNEA (unactuated)
+            add(vl, 0.0, 0.0, "stance_sole_velocity")  # stance sole does not move
+            add(al, 0.0, 0.0, "stance_sole_acceleration")  # ... nor accelerate
+            add(uk, -tau_max, tau_max, "torque_limit")
+            add(fk[2], o["min_normal_force"], np.inf, "min_normal_force")
+            W = self.wrench_constraints(fk)
+            add(W[0:4], 0.0, np.inf, "friction")
+            add(W[4:8], 0.0, np.inf, "cop")
+            if W.numel() > 8:
+                add(W[8:10], 0.0, np.inf, "yaw_torque")
+            pelvis(Rb, "")
+            zb = Rb[6:9]
+            wq = (0.5 if k in (0, N) else 1.0) / N
+            mean_pz += wq * ca.dot(pb, up)
+            mean_pitch += wq * ca.dot(zb, fwd)
+            mean_py += wq * pb[1]
+            if 0 < k < N:
+                swing_path(pr, cz, k / N, "")
             if k == 0:  # the trailing foot lifts: no sole corner moves down at lift-off
-                add(cvz, 0.0, np.inf)
+                add(cvz, 0.0, np.inf, "trailing_foot_lift")
             if k == N:
-                # flat landing at (+L, -W, 0) (6 equalities; the initial footprint follows by periodicity)
-                add(pr - ca.vertcat(tn["step_length"], -tn["step_width"], 0), 0.0, 0.0)
-                add(ca.vertcat(Rr[2], Rr[5], Rr[1]), 0.0, 0.0)  # R[2,0], R[2,1], R[1,0] (column-major)
+                # flat landing at (+L, -W, h) (6 equalities; the initial footprint follows by periodicity)
+                add(pr - ca.vertcat(tq["L"], -tq["W"], tq["h"]), 0.0, 0.0, "landing_position")
+                add(ca.vertcat(Rr[2], Rr[5], Rr[1]), 0.0, 0.0, "landing_orientation")
                 vmax, wmax = float(o["max_landing_speed"]), float(o["max_landing_angular_speed"])
-                add(vr[0:3], -vmax, vmax)
-                add(vr[3:6], -wmax, wmax)
+                add(vr[0:3], -vmax, vmax, "landing_speed")
+                add(vr[3:6], -wmax, wmax, "landing_angular_speed")
+                if self.gait16:
+                    add(vr[2] + tn["touchdown_speed"], 0.0, 0.0, "touchdown_speed")
+                    add(Rb[1] - ca.sin(tn["pelvic_rotation"]), 0.0, 0.0, "pelvic_rotation")
                 # plastic impact of the right sole
                 vplus, lam = V["vplus"], V["lam"] * L_SCALE
                 res, vrp = fns["impact"](qk, ca.vertcat(vb, vk), vplus, lam, morph)
-                add(res, 0.0, 0.0)
-                add(vrp, 0.0, 0.0)
-                add(ca.vertcat(lam[2], mu * lam[2] - lam[0], mu * lam[2] + lam[0],
-                               mu * lam[2] - lam[1], mu * lam[2] + lam[1]), 0.0, np.inf)
+                add(res, 0.0, 0.0, "impact_dynamics")
+                add(vrp, 0.0, 0.0, "impact_sole_stops")
+                add(lam[2], float(o["min_impulse"]), np.inf, "impulse_normal")
+                Wl = self.wrench_constraints(lam)
+                add(Wl[0:4], 0.0, np.inf, "impulse_friction")
+                if o["impulse_cop"]:
+                    add(Wl[4:], 0.0, np.inf, "impulse_cop_yaw")
+                e_imp = -0.5 * ca.dot(vr, lam)  # 1/2 dv^T M dv = -1/2 (J v-)^T Lambda (J v+ = 0)
                 # periodicity: mirrored post-impact state = initial state
-                add(mirror_joints_casadi(qk) - V["q"][:, 0], 0.0, 0.0)
-                add(mirror_joints_casadi(vplus[6:]) - V["v"][:, 0], 0.0, 0.0)
-            wq = 0.5 if k in (0, N) else 1.0
-            J_u += wq * h * ca.sumsqr(uk)
-            J_post += wq * h * ca.sumsqr(qk - q_ref)
-            J_acc += wq * h * ca.sumsqr(ak)
-        # collocation (trapezoidal)
+                add(mirror_joints_casadi(qk) - V["q"][:, 0], 0.0, 0.0, "periodicity")
+                add(mirror_joints_casadi(vplus[6:]) - V["v"][:, 0], 0.0, 0.0, "impact_periodicity")
+            e_u.append(ca.sumsqr(uk))
+            e_post.append(ca.sumsqr(qk - q_ref))
+            e_acc.append(ca.sumsqr(ak))
+        if self.gait16:  # gait features imposed as means over the step (trapezoid)
+            add(mean_pz - tn["pelvis_height"] * tq["straight_height"], 0.0, 0.0, "pelvis_height")
+            add(mean_pitch - ca.sin(tn["trunk_pitch"]), 0.0, 0.0, "trunk_pitch")
+            add(mean_py + tn["pelvis_sway"] * tq["W"], 0.0, 0.0, "pelvis_sway")
+        # collocation and the path constraints at the interval midpoints
+        fns_s = fns["sample"]
+        lin_acc = o["scheme"] == "linear_acceleration"
+        pm = float(o["position_limit_margin"])
+        q_lo, q_hi = lim["q_min"] + pm, lim["q_max"] - pm
+        q_lo_m = q_lo.copy()
+        q_lo_m[3] = max(q_lo_m[3], float(o["knee_min"]))  # the stance knee bound
+        v_max = lim["v_max"] * float(o["limit_margin"])
+        Q, Vv, A = V["q"], V["v"], V["a"]
+
+        def interp(k, s):
+            """(q, v, a) of the scheme's interpolant at the fraction s of interval k."""
+            if lin_acc:
+                da = A[:, k + 1] - A[:, k]
+                qs = Q[:, k] + h * (s * Vv[:, k] + h * (s * s / 2 * A[:, k] + s ** 3 / 6 * da))
+                vs = Vv[:, k] + h * (s * A[:, k] + s * s / 2 * da)
+                return qs, vs, A[:, k] + s * da
+            dv = Vv[:, k + 1] - Vv[:, k]
+            qs = Q[:, k] + h * (s * Vv[:, k] + s * s / 2 * dv)
+            return qs, Vv[:, k] + s * dv, dv / h  # = (a_k + a_k+1) / 2: the interpolant's acceleration
+
         for k in range(N):
-            add(V["q"][:, k + 1] - V["q"][:, k] - h / 2 * (V["v"][:, k] + V["v"][:, k + 1]), 0.0, 0.0)
-            add(V["v"][:, k + 1] - V["v"][:, k] - h / 2 * (V["a"][:, k] + V["a"][:, k + 1]), 0.0, 0.0)
+            q0, q1, v0, v1 = V["q"][:, k], V["q"][:, k + 1], V["v"][:, k], V["v"][:, k + 1]
+            a0, a1 = V["a"][:, k], V["a"][:, k + 1]
+            if lin_acc:  # exact integration of a linear acceleration
+                add(q1 - q0 - h * v0 - h * h / 6 * (2 * a0 + a1), 0.0, 0.0, "collocation")
+            else:
+                add(q1 - q0 - h / 2 * (v0 + v1), 0.0, 0.0, "collocation")
+            add(v1 - v0 - h / 2 * (a0 + a1), 0.0, 0.0, "collocation")
+            if o["interior_points"] or o["interior_wrench"]:
+                qm, vm_, am = interp(k, 0.5)
+                if o["interior_points"]:
+                    add(qm, q_lo_m, q_hi, "joint_position_limit_midpoint")
+                    add(vm_, -v_max, v_max, "joint_velocity_limit_midpoint")
+                    prm, czm, Rbm = fns["swing"](qm, morph)
+                    swing_path(prm, czm, (k + 0.5) / N, "_midpoint")
+                    pelvis(Rbm, "_midpoint")
+                if o["interior_wrench"]:
+                    _, _, _, fm = fns_s(qm, vm_, am, morph, grav)
+                    add(fm[2], o["min_normal_force"], np.inf, "min_normal_force_midpoint")
+                    Wm = self.wrench_constraints(fm)
+                    add(Wm, 0.0, np.inf, "wrench_midpoint")
+        # ---- cost
         tr2 = float(o["torque_ref"]) ** 2
-        J = J_u + float(o["posture_weight"]) * tr2 * J_post + float(o["accel_weight"]) * tr2 * J_acc
+        c_e = float(o["effort_coefficient"])
+
+        def integral(e):
+            inc = [h / 2 * (e[k] + e[k + 1]) for k in range(N)]
+            cum = [0]
+            for x in inc:
+                cum.append(cum[-1] + x)
+            return cum
+
+        C_u = [c_e * x for x in integral(e_u)]
+        C_p = [c_e * float(o["posture_weight"]) * tr2 * x for x in integral(e_post)]
+        C_a = [c_e * float(o["accel_weight"]) * tr2 * x for x in integral(e_acc)]
+        C_j = [0]
+        for k in range(N):  # sum_k h ||(a_k+1 - a_k) / h||^2
+            C_j.append(C_j[-1] + c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(V["a"][:, k + 1] - V["a"][:, k]) / h)
+        E_imp = float(o["impact_weight"]) * e_imp
+        J = C_u[-1] + E_imp + C_p[-1] + C_a[-1] + C_j[-1]
         g = ca.vertcat(*g)
         lbg_c, ubg_c = np.concatenate(lbg), np.concatenate(ubg)
 
         # ---- samples
         kk, sig = self._sample_grid()
-        Q, Vv = V["q"], V["v"]
-        X_rows, U_rows, F_rows, BQ_rows, BV_rows = [], [], [], [], []
-        U = ca.horzcat(*u_knots)
-        for k, s in zip(kk, sig):
-            qs = Q[:, k] + h * (s * Vv[:, k] + s * s / 2 * (Vv[:, k + 1] - Vv[:, k]))
-            vs = Vv[:, k] + s * (Vv[:, k + 1] - Vv[:, k])
-            As = (Vv[:, k + 1] - Vv[:, k]) / h  # = (a_k + a_k+1) / 2: the interpolant's acceleration
+        X_rows, U_rows, F_rows, BQ_rows, BV_rows, C_rows = [], [], [], [], [], []
+        for i, (k, s) in enumerate(zip(kk, sig)):
+            qs, vs, As = interp(k, s)
             X_rows.append(ca.vertcat(qs, vs).T)
-            bq, bv, us, fs = fns["sample"](qs, vs, As, morph)
+            bq, bv, us, fs = fns_s(qs, vs, As, morph, grav)
             BQ_rows.append(bq.T)
             BV_rows.append(bv.T)
             U_rows.append(us.T)
             F_rows.append(fs.T)
+            if o["store_cost_terms"]:
+                cu, cp, ca_, cj = ((1 - s) * C[k] + s * C[k + 1] for C in (C_u, C_p, C_a, C_j))
+                ci = E_imp if i == self.L_T - 1 else 0.0
+                C_rows.append(ca.horzcat(cu, ci, cp, ca_, cj, cu + ci + cp + ca_ + cj))
         extras = {"base_q": ca.vertcat(*BQ_rows), "base_v": ca.vertcat(*BV_rows), "stance_wrench": ca.vertcat(*F_rows)}
+        if o["store_cost_terms"]:
+            extras["cost_terms"] = ca.vertcat(*C_rows)
         X_samples, U_samples = ca.vertcat(*X_rows), ca.vertcat(*U_rows)
+        self.cost_terms_fn = ca.Function("cost_terms", [w, tau], [ca.vertcat(C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J)])
 
-        q_lo, q_hi = lim["q_min"].copy(), lim["q_max"].copy()
         knee_min = float(o["knee_min"])
-        v_max = lim["v_max"] * float(o["limit_margin"])
         names = self.task_space.names
         n_w = self.n_w
+        self.bound_groups = {"joint_position_limit": (q_lo, q_hi), "stance_knee_min": knee_min}
 
         def bounds(tau_num):
             t = dict(zip(names, np.asarray(tau_num, float).ravel()))
@@ -357,8 +597,9 @@ class TalosWalkProblem(Problem):
             fl = np.full((6, N + 1), -inf)
             fl[2, :] = 0.0
             freej = np.full((NJ, N + 1), inf)
-            lbw = self._pack(ql, vl, -freej, -free, -free, fl, t["T_min"], np.full(18, -inf), np.full(6, -inf))
-            ubw = self._pack(qh, -vl, freej, free, free, free, t["T_max"], np.full(18, inf), np.full(6, inf))
+            T_lo, T_hi = self.duration_bounds(t)
+            lbw = self._pack(ql, vl, -freej, -free, -free, fl, T_lo, np.full(18, -inf), np.full(6, -inf))
+            ubw = self._pack(qh, -vl, freej, free, free, free, T_hi, np.full(18, inf), np.full(6, inf))
             assert lbw.size == n_w
             return lbw, ubw, lbg_c, ubg_c
 
@@ -374,15 +615,18 @@ class TalosWalkProblem(Problem):
         z = np.zeros((NJ, N + 1))
         z6 = np.zeros((6, N + 1))
         f = z6.copy()
-        f[2, :] = (self.symbolic_model().total_mass_default + t["payload_mass"]) * talos.GRAVITY / F_SCALE
-        T = 0.5 * (t["T_min"] + t["T_max"])
+        m = self.total_mass(t)
+        al = t.get("ground_slope", 0.0)
+        f[0, :] = m * talos.GRAVITY * math.sin(al) / F_SCALE
+        f[2, :] = m * talos.GRAVITY * math.cos(al) / F_SCALE
+        T = 0.5 * sum(self.duration_bounds(t))
         return self._pack(q, z, z, z6, z6, f, T, np.zeros(18), np.zeros(6))
 
     def guess_from_trajectory(self, tau, X, T) -> np.ndarray:
         """Resample an L_T-sample trajectory on the knots (accelerations by differentiation)."""
         import casadi as ca
         t = self.task_space.as_dict(tau)
-        T = float(np.clip(T, t["T_min"], t["T_max"]))
+        T = float(np.clip(T, *self.duration_bounds(t)))
         X = np.asarray(X, float)
         s = np.linspace(0, 1, X.shape[0])
         sk = np.linspace(0, 1, self.N + 1)
@@ -401,3 +645,9 @@ class TalosWalkProblem(Problem):
                 "mumps_pivot_order": 5, "linear_solver": "mumps"}
         opts.update(self.opts.get("ipopt") or {})
         return opts
+
+
+def cost_split(cost_terms: np.ndarray) -> dict[str, float]:
+    """Per-trajectory cost terms from the stored extra ``cost_terms`` [L_T, 6] (its last row)."""
+    last = np.asarray(cost_terms, float)[-1]
+    return dict(zip(COST_TERMS, (float(x) for x in last)))

@@ -19,6 +19,7 @@ import pinocchio as pin
 
 from gtl_pipeline.robots import half_sitting
 from gtl_pipeline.robots.legs_model import N_JOINTS, WalkingModel
+from gtl_pipeline.robots.talos import ANKLE_HEIGHT, HIP_OFFSET, SHANK_LENGTH, THIGH_LENGTH
 
 
 
@@ -29,7 +30,8 @@ class WalkingReference:
     T: float
     U: np.ndarray        # [L_T, 12]
     extras: dict         # base_q [L_T,7], base_v [L_T,6], stance_wrench [L_T,6]
-    tau: dict
+    tau: dict            # the 8 task names of the 'smooth' variant (robot morphology)
+    gait: dict           # the step's own values of the gait features of the 16-parameter task
 
 
 def _min_jerk(s):
@@ -109,6 +111,13 @@ def walking_reference(wm: WalkingModel, L_T: int = 41, T: float = 0.8, step_leng
     X = np.hstack([Q[:, wm.idx_q], V[:, wm.idx_v]])
     tau = {"step_length": step_length, "step_width": step_width, "clearance": clearance,
            "T_min": T_min, "T_max": T_max, "thigh_scale": 1.0, "shank_scale": 1.0, "payload_mass": 0.0}
-    return WalkingReference(t=tf[idx], X=X, T=T, U=U,
+    # the synthetic step's gait features (16-parameter task names, robot morphology kept)
+    t = tf[idx]
+    mean = lambda y: float(np.trapezoid(y, t) / T) if hasattr(np, "trapezoid") else float(np.trapz(y, t) / T)  # noqa: E731
+    straight = -HIP_OFFSET[2] + THIGH_LENGTH + SHANK_LENGTH + ANKLE_HEIGHT
+    gait = {"duration": T, "step_height": 0.0, "apex_timing": 0.5, "ground_slope": 0.0,
+            "pelvis_height": mean(Q[:, 2]) / straight, "trunk_pitch": 0.0,
+            "pelvis_sway": -mean(Q[:, 1]) / step_width, "pelvic_rotation": 0.0, "touchdown_speed": 0.0}
+    return WalkingReference(t=t, X=X, T=T, U=U,
                             extras={"base_q": Q[:, :7].copy(), "base_v": V[:, :6].copy(), "stance_wrench": W},
-                            tau=tau)
+                            tau=tau, gait=gait)

@@ -44,10 +44,13 @@ from typing import Mapping
 import numpy as np
 import pinocchio as pin
 
-from gtl_pipeline.robots import SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, mirror_joints
+from gtl_pipeline.robots import GRAVITY, SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, mirror_joints
+from gtl_pipeline.robots.talos import ANKLE_HEIGHT, HIP_OFFSET, SHANK_LENGTH, THIGH_LENGTH, patient_morphology
 from gtl_pipeline.robots.legs_model import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
 from gtl_pipeline.validation.base import Validator
 from gtl_pipeline.validation.report import Tolerances, ValidationReport
+
+from .profile import swing_profile
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,16 @@ class WalkingTolerances(Tolerances):
     sole_half_length: float | None = None
     sole_half_width: float | None = None
     limit_scale: float = 1.0
+    # modelling bounds of the NLP, checked as they are (taken from the problem config by
+    # WalkingValidator.tolerances; None: not checked)
+    yaw_torque_mu: float | None = 0.02          # m, |t_z| <= yaw_torque_mu f_z (stance wrench and impulse)
+    knee_min: float | None = 0.2                 # rad, stance (left) knee lower bound
+    max_pelvis_tilt: float | None = 0.3          # rad, pelvis z axis from the vertical (gravity)
+    max_pelvis_yaw: float | None = 0.3           # rad, |asin R[1,0]|
+    min_foot_separation: float | None = 0.14     # m, swing sole centre at y <= -min_foot_separation
+    max_landing_speed: float | None = 1.0        # m/s per axis, swing sole before impact
+    max_landing_angular_speed: float | None = 3.0  # rad/s per axis
+    min_impulse: float = 0.0                     # N s, normal impact impulse
     # tolerances, one per check (the names of the report entries)
     # inverse-dynamics residual r = M a + h - S^T U - J^T f (stored solutions only), by row group.
     # A trapezoidal solution's samples (v piecewise linear, U and f linear between knots) carry an
@@ -93,7 +106,23 @@ class WalkingTolerances(Tolerances):
     initial_foot_orientation: float = 5e-3   # rad
     clearance: float = 2e-3                  # m below the required mid-step height
     swing_foot_penetration: float = 2e-3     # m, lowest right-sole corner below the ground
-    duration: float = 1e-6                   # s outside [T_min, T_max]
+    duration: float = 1e-6                   # s outside [T_min, T_max] / away from the task's duration
+    yaw_torque: float = 2.0                  # N m beyond yaw_torque_mu * f_z (~0.2 % of f_z)
+    stance_knee: float = 1e-3                # rad below knee_min
+    pelvis_tilt: float = 1e-3                # rad beyond max_pelvis_tilt
+    pelvis_yaw: float = 1e-3                 # rad beyond max_pelvis_yaw
+    foot_separation: float = 1e-3            # m, swing sole centre closer than min_foot_separation
+    landing_speed: float = 1e-2              # m/s beyond max_landing_speed (per axis)
+    landing_angular_speed: float = 1e-2      # rad/s beyond max_landing_angular_speed
+    # gait features of the 16-parameter task (checked when the task names them); the means are
+    # trapezoid means over the samples, the NLP's over the knots: they differ by O(h^2)
+    touchdown_speed: float = 1e-2            # m/s, sole normal speed before impact vs the task's
+    pelvic_rotation: float = 2e-3            # rad, pelvis yaw at touchdown vs the task's
+    pelvis_height: float = 3e-3              # m, mean pelvis height vs the task's
+    trunk_pitch: float = 3e-3                # rad (as sin), mean trunk pitch vs the task's
+    pelvis_sway: float = 3e-3                # m, mean lateral pelvis position vs the task's
+    impulse_cop: float = 2e-3                # m, impulse CoP outside the (shrunk) sole
+    impulse_yaw: float = 1e-3                # N s m beyond yaw_torque_mu * Lambda_z
     periodicity: float | None = 1e-3         # rad, |mirror(q(T)) - q(0)| (None: not checked)
     # plastic impact of the right sole at T (M (v+ - v-) = J_R^T Lambda, J_R v+ = 0), then the mirror
     # map: |mirror(v+) - v(0)| (rad/s), the impulse in the friction pyramid (N s), and the trailing
@@ -171,10 +200,13 @@ def sole_corners(M: pin.SE3, half_length: float, half_width: float) -> np.ndarra
 
 
 def wrench_checks(F: np.ndarray, tol: WalkingTolerances, hl: float, hw: float) -> tuple[dict, dict]:
-    """Normal force, friction pyramid, CoP violations of stance wrenches [n, 6] (sole frame)."""
+    """Normal force, friction cone, CoP and yaw-torque violations of stance wrenches [n, 6] (sole frame).
+
+    The friction check is the physical cone sqrt(f_x^2 + f_y^2) <= mu f_z (the NLP imposes the
+    inscribed pyramid, or the circumscribed one in the 'smooth' variant)."""
     fz = F[:, 2]
     normal = max(0.0, float(tol.min_normal_force - fz.min()))
-    fric = float(np.max(np.maximum(np.abs(F[:, 0]), np.abs(F[:, 1])) - tol.friction_mu * fz))
+    fric = float(np.max(np.hypot(F[:, 0], F[:, 1]) - tol.friction_mu * fz))
     safe = np.where(fz > 1e-9, fz, np.nan)
     cop_x = -F[:, 4] / safe
     cop_y = F[:, 3] / safe
@@ -183,8 +215,13 @@ def wrench_checks(F: np.ndarray, tol: WalkingTolerances, hl: float, hw: float) -
     if np.any(~np.isfinite(safe)):
         cx = cy = math.inf  # no (or pulling) contact: the CoP is undefined
     cop = max(0.0, cx - (hl - tol.cop_margin), cy - (hw - tol.cop_margin))
-    details = {"min_normal_force": float(fz.min()), "max_cop_x": float(cx), "max_cop_y": float(cy)}
-    return {"normal_force": normal, "friction": max(0.0, fric), "cop": cop}, details
+    out = {"normal_force": normal, "friction": max(0.0, fric), "cop": cop}
+    details = {"min_normal_force": float(fz.min()), "max_cop_x": float(cx), "max_cop_y": float(cy),
+               "max_yaw_torque": float(np.abs(F[:, 5]).max()),
+               "max_friction_ratio": float(np.nanmax(np.hypot(F[:, 0], F[:, 1]) / safe))}
+    if tol.yaw_torque_mu is not None:
+        out["yaw_torque"] = max(0.0, float(np.max(np.abs(F[:, 5]) - tol.yaw_torque_mu * fz)))
+    return out, details
 
 
 def plastic_impact(wm: WalkingModel, q: np.ndarray, v_minus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,12 +237,24 @@ def plastic_impact(wm: WalkingModel, q: np.ndarray, v_minus: np.ndarray) -> tupl
     return sol[:nv], sol[nv:]
 
 
-def impact_checks(wm: WalkingModel, sd: StanceDynamics, mu: float, hl: float, hw: float) -> dict:
-    """Impact + mirror periodicity of the velocities, impulse cone, trailing-foot lift-off."""
+def impact_loss(wm: WalkingModel, q: np.ndarray, v_minus: np.ndarray) -> float:
+    """Kinetic energy lost in the plastic impact, 1/2 (v+ - v-)^T M (v+ - v-) [J]."""
+    v_plus, _ = plastic_impact(wm, q, v_minus)
+    M = pin.crba(wm.model, wm.data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    dv = v_plus - v_minus
+    return float(0.5 * dv @ M @ dv)
+
+
+def impact_checks(wm: WalkingModel, sd: StanceDynamics, tol: WalkingTolerances, hl: float, hw: float) -> dict:
+    """Impact + mirror periodicity of the velocities, impulse (cone, CoP, yaw), trailing-foot lift-off."""
+    mu = tol.friction_mu
     v_plus, lam = plastic_impact(wm, sd.q[-1], sd.v[-1])
     vj0 = sd.v[0, wm.idx_v]
     per = float(np.max(np.abs(mirror_joints(v_plus[wm.idx_v]) - vj0)))
-    cone = max(0.0, -lam[2], abs(lam[0]) - mu * lam[2], abs(lam[1]) - mu * lam[2])
+    cone = max(0.0, tol.min_impulse - lam[2], float(np.hypot(lam[0], lam[1]) - mu * lam[2]))
+    lz = max(lam[2], 1e-12)
+    icop = max(0.0, abs(lam[4]) / lz - (hl - tol.cop_margin), abs(lam[3]) / lz - (hw - tol.cop_margin))
     # right sole corner velocities at t = 0 (the trailing foot lifts off, no corner moves down)
     model, data = wm.model, wm.data
     pin.forwardKinematics(model, data, sd.q[0], sd.v[0])
@@ -214,12 +263,15 @@ def impact_checks(wm: WalkingModel, sd: StanceDynamics, mu: float, hl: float, hw
     R = data.oMf[wm.right].rotation
     corners = np.array([[sx * hl, sy * hw, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
     vz = np.array([(R @ (vr.linear + np.cross(vr.angular, c)))[2] for c in corners])
-    pin.forwardKinematics(model, data, sd.q[-1], sd.v[-1])
-    vland = pin.getFrameVelocity(model, data, wm.right, pin.LOCAL_WORLD_ALIGNED)
-    return {"violations": {"impact_periodicity": per, "impact_impulse": float(cone),
-                           "trailing_foot_lift": max(0.0, float(-vz.min()))},
-            "details": {"impact_impulse_z": float(lam[2]), "landing_speed": float(np.linalg.norm(vland.linear)),
-                        "landing_angular_speed": float(np.linalg.norm(vland.angular))}}
+    viol = {"impact_periodicity": per, "impact_impulse": float(cone), "impulse_cop": float(icop),
+            "trailing_foot_lift": max(0.0, float(-vz.min()))}
+    if tol.yaw_torque_mu is not None:
+        viol["impulse_yaw"] = max(0.0, float(abs(lam[5]) - tol.yaw_torque_mu * lam[2]))
+    dv = v_plus - sd.v[-1]
+    M = pin.crba(model, data, sd.q[-1])
+    M = np.triu(M) + np.triu(M, 1).T
+    return {"violations": viol,
+            "details": {"impact_impulse_z": float(lam[2]), "impact_loss": float(0.5 * dv @ M @ dv)}}
 
 
 def _rot_angle(R: np.ndarray) -> float:
@@ -228,15 +280,30 @@ def _rot_angle(R: np.ndarray) -> float:
 
 # Task parameters (names of the problem's task space) -> keyword of talos.load_talos_legs.
 MORPHOLOGY_PARAMS = {"thigh_scale": "thigh_scale", "shank_scale": "shank_scale", "payload_mass": "payload_kg"}
+PATIENT_PARAMS = ("height", "weight", "thigh_length", "shank_length")
 
 
-def morphology(tau: Mapping[str, float]) -> dict[str, float]:
-    """The morphology of a task, read by the task space's own parameter names."""
+def morphology(tau: Mapping[str, float]) -> dict:
+    """The morphology of a task (keywords of `talos.load_talos_legs`), read by the task space's own
+    parameter names: the patient parameters (height, weight, thigh / shank lengths) or the scales."""
+    if all(n in tau for n in PATIENT_PARAMS):
+        return patient_morphology(*(float(tau[n]) for n in PATIENT_PARAMS))
     return {kw: float(tau[name]) for name, kw in MORPHOLOGY_PARAMS.items() if name in tau}
 
 
 def _task_value(tau: Mapping, name: str):
     return float(tau[name]) if name in tau else None
+
+
+def ground_frame(tau: Mapping) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(gravity, up, forward) in the stance sole frame for the task's ground slope."""
+    a = float(tau.get("ground_slope", 0.0))
+    g = GRAVITY * np.array([-math.sin(a), 0.0, -math.cos(a)])
+    return g, np.array([math.sin(a), 0.0, math.cos(a)]), np.array([math.cos(a), 0.0, -math.sin(a)])
+
+
+def _mean(t, y):
+    return float(np.trapezoid(y, t) / (t[-1] - t[0])) if hasattr(np, "trapezoid") else float(np.trapz(y, t) / (t[-1] - t[0]))
 
 
 def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str, float], X, T,
@@ -246,13 +313,14 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
 
     Works for a stored solution (X, T, U, extras) and for a network prediction (X and T only): the
     checks that need U / base_q / base_v / stance_wrench are only run when those are given.
-    ``tau`` maps the task space's parameter names to values (step_length, step_width, clearance,
-    T_min, T_max, thigh_scale, shank_scale, payload_mass); a name absent from ``tau`` skips its check
-    or takes the nominal morphology.
+    ``tau`` maps the task space's parameter names to values (either task set of problem.py); a name
+    absent from ``tau`` skips its check or takes the nominal value.
     """
     tol = WalkingTolerances.from_dict(tol)
     cache = model_cache if model_cache is not None else ModelCache()
     wm = cache.get(**morphology(tau))
+    gvec, up, fwd = ground_frame(tau)
+    wm.model.gravity = pin.Motion(gvec, np.zeros(3))  # per task (the cached model is shared)
     X = np.asarray(X, dtype=float)
     T = float(np.asarray(T).reshape(()))
     extras = dict(extras or {})
@@ -308,73 +376,145 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
                 sv.append(np.max(np.abs(J @ wm.full_v(bv[k], vj[k]))))
             viol["stance_foot_velocity"] = float(max(sv))
 
-    # contact wrench: unilateral, friction pyramid, CoP in the sole (implied and, if given, stored)
+    # contact wrench: unilateral, friction cone, CoP in the sole, yaw torque (implied and, if given, stored)
     per = [wrench_checks(F, tol, hl, hw) for F in wrench_sets]
-    for name in ("normal_force", "friction", "cop"):
+    for name in per[0][0]:
         viol[name] = max(p[0][name] for p in per)
     details.update(per[0][1])
 
-    # joint limits
+    # joint limits, stance knee bound
     ls = tol.limit_scale
     viol["joint_position_limit"] = float(max(0.0, np.max(wm.q_lower - qj), np.max(qj - wm.q_upper)))
     viol["joint_velocity_limit"] = float(max(0.0, np.max(np.abs(vj) - ls * wm.v_limit)))
     torques = [sd.tau] + ([np.asarray(U, dtype=float)] if U is not None else [])
     viol["torque_limit"] = float(max(0.0, max(np.max(np.abs(tq) - ls * wm.tau_limit) for tq in torques)))
     details["max_implied_torque"] = float(np.max(np.abs(sd.tau)))
+    if tol.knee_min is not None:
+        viol["stance_knee"] = max(0.0, float(tol.knee_min - qj[:, 3].min()))
+    details["min_stance_knee"] = float(qj[:, 3].min())
+
+    # pelvis: tilt from the vertical, heading
+    Pb = np.array([pin.XYZQUATToSE3(q[:7]).translation for q in sd.q])
+    Rb = np.array([pin.XYZQUATToSE3(q[:7]).rotation for q in sd.q])
+    tilt = np.arccos(np.clip(Rb[:, :, 2] @ up, -1.0, 1.0))
+    yaw = np.arcsin(np.clip(Rb[:, 1, 0], -1.0, 1.0))
+    if tol.max_pelvis_tilt is not None:
+        viol["pelvis_tilt"] = max(0.0, float(tilt.max() - tol.max_pelvis_tilt))
+    if tol.max_pelvis_yaw is not None:
+        viol["pelvis_yaw"] = max(0.0, float(np.abs(yaw).max() - tol.max_pelvis_yaw))
+    details["max_pelvis_tilt"] = float(tilt.max())
+    details["max_pelvis_yaw"] = float(np.abs(yaw).max())
 
     # swing foot (on the FK-derived base: the stance foot is at the origin)
     Mr = frame_placements(wm, sd.q, wm.right)
     step_length = _task_value(tau, "step_length")
     step_width = _task_value(tau, "step_width")
+    sh = float(tau.get("step_height", 0.0))
     if step_length is not None and step_width is not None:
-        target_end = np.array([step_length, -step_width, 0.0])
-        target_start = np.array([-step_length, -step_width, 0.0])
+        target_end = np.array([step_length, -step_width, sh])
+        target_start = np.array([-step_length, -step_width, -sh])
         viol["landing_position"] = float(np.linalg.norm(Mr[-1].translation - target_end))
         viol["initial_foot_position"] = float(np.linalg.norm(Mr[0].translation - target_start))
     viol["landing_orientation"] = _rot_angle(Mr[-1].rotation)
     viol["initial_foot_orientation"] = _rot_angle(Mr[0].rotation)
-    z = np.array([M.translation[2] for M in Mr])
-    # height at mid-step: linear interpolation of the sole height between the samples around T/2
-    z_mid = float(np.interp(0.5 * T, sd.t, z))
-    details["swing_height_mid"] = z_mid
-    details["swing_height_max"] = float(z.max())
+    P = np.array([M.translation for M in Mr])
+    s = sd.t / T
     clearance = _task_value(tau, "clearance")
-    if clearance is not None:
-        viol["clearance"] = max(0.0, clearance - z_mid)
-    lowest = min(float(sole_corners(M, hl, hw)[:, 2].min()) for M in Mr)
-    viol["swing_foot_penetration"] = max(0.0, -lowest)
+    line, req = swing_profile(s, clearance if clearance is not None else 0.0, sh,
+                              float(tau.get("apex_timing", 0.5)))
+    details["swing_height_mid"] = float(np.interp(0.5 * T, sd.t, P[:, 2]))
+    details["swing_height_max"] = float(P[:, 2].max())
+    if clearance is not None:  # the clearance profile over the whole swing (all samples)
+        viol["clearance"] = max(0.0, float(np.max(req[1:-1] - P[1:-1, 2])))
+    lowest = np.array([sole_corners(M, hl, hw)[:, 2].min() for M in Mr])
+    viol["swing_foot_penetration"] = max(0.0, float(np.max(line - lowest)))
+    if tol.min_foot_separation is not None:
+        viol["foot_separation"] = max(0.0, float(np.max(P[1:-1, 1] + tol.min_foot_separation)))
+    details["max_swing_y"] = float(P[1:-1, 1].max())
+    # landing speed: the swing sole's velocity just before impact (LOCAL = ground axes when flat)
+    pin.forwardKinematics(wm.model, wm.data, sd.q[-1], sd.v[-1])
+    vland = pin.getFrameVelocity(wm.model, wm.data, wm.right, pin.LOCAL_WORLD_ALIGNED)
+    if tol.max_landing_speed is not None:
+        viol["landing_speed"] = max(0.0, float(np.abs(vland.linear).max() - tol.max_landing_speed))
+    if tol.max_landing_angular_speed is not None:
+        viol["landing_angular_speed"] = max(0.0, float(np.abs(vland.angular).max() - tol.max_landing_angular_speed))
+    details["landing_speed"] = float(np.linalg.norm(vland.linear))
+    details["landing_angular_speed"] = float(np.linalg.norm(vland.angular))
+
+    # gait features of the 16-parameter task
+    if "touchdown_speed" in tau:
+        viol["touchdown_speed"] = abs(float(vland.linear[2]) + float(tau["touchdown_speed"]))
+    if "pelvic_rotation" in tau:
+        viol["pelvic_rotation"] = abs(float(Rb[-1, 1, 0]) - math.sin(float(tau["pelvic_rotation"])))
+    if "pelvis_height" in tau:
+        thigh = float(tau.get("thigh_length", THIGH_LENGTH * float(tau.get("thigh_scale", 1.0))))
+        shank = float(tau.get("shank_length", SHANK_LENGTH * float(tau.get("shank_scale", 1.0))))
+        straight = -HIP_OFFSET[2] + thigh + shank + ANKLE_HEIGHT
+        viol["pelvis_height"] = abs(_mean(sd.t, Pb @ up) - float(tau["pelvis_height"]) * straight)
+    if "trunk_pitch" in tau:
+        viol["trunk_pitch"] = abs(_mean(sd.t, Rb[:, :, 2] @ fwd) - math.sin(float(tau["trunk_pitch"])))
+    if "pelvis_sway" in tau and step_width is not None:
+        viol["pelvis_sway"] = abs(_mean(sd.t, Pb[:, 1]) + float(tau["pelvis_sway"]) * step_width)
 
     # periodicity of the joint positions through the mirror map (positions are continuous at impact)
     if tol.periodicity is not None:
         viol["periodicity"] = float(np.max(np.abs(mirror_joints(qj[-1]) - qj[0])))
-        imp = impact_checks(wm, sd, tol.friction_mu, hl, hw)
+        imp = impact_checks(wm, sd, tol, hl, hw)
         viol.update(imp["violations"])
         details.update(imp["details"])
 
     # duration
-    T_min, T_max = _task_value(tau, "T_min"), _task_value(tau, "T_max")
-    if T_min is not None or T_max is not None:
-        lo = T_min if T_min is not None else -math.inf
-        hi = T_max if T_max is not None else math.inf
-        viol["duration"] = max(0.0, lo - T, T - hi)
+    if "duration" in tau:
+        viol["duration"] = abs(T - float(tau["duration"]))
+    else:
+        T_min, T_max = _task_value(tau, "T_min"), _task_value(tau, "T_max")
+        if T_min is not None or T_max is not None:
+            lo = T_min if T_min is not None else -math.inf
+            hi = T_max if T_max is not None else math.inf
+            viol["duration"] = max(0.0, lo - T, T - hi)
 
     limits = {k: getattr(tol, k) for k in viol}
     return ValidationReport.from_checks(viol, limits, details)
 
 
+# problem option -> tolerance field (the NLP's modelling bounds, checked as the NLP has them)
+CONFIG_TOLERANCES = {"friction_mu": "friction_mu", "yaw_torque_mu": "yaw_torque_mu", "knee_min": "knee_min",
+                     "max_pelvis_tilt": "max_pelvis_tilt", "max_pelvis_yaw": "max_pelvis_yaw",
+                     "foot_separation": "min_foot_separation", "max_landing_speed": "max_landing_speed",
+                     "max_landing_angular_speed": "max_landing_angular_speed", "min_impulse": "min_impulse"}
+
+
 class WalkingValidator(Validator):
     """The walking step's validator for the pipeline, with one model cache per process.
 
-    Only the physical friction coefficient is taken over from the problem config: the NLP's
-    min_normal_force (50 N) and cop_margin (2 cm) are robustness margins; validation checks the
+    The NLP's modelling bounds (yaw torque, knee, pelvis, foot separation, landing speed, friction
+    coefficient) are taken from the problem config, resolved with its variant's preset; its
+    robustness margins (min_normal_force 50 N, cop_margin 2 cm) are not: validation checks the
     physical limits (WalkingTolerances).
     """
 
     tolerances_cls = WalkingTolerances
-    config_tolerances = {"friction_mu": "friction_mu"}
+    config_tolerances = CONFIG_TOLERANCES
 
     def __init__(self, model_cache: ModelCache | None = None):
         self._cache = model_cache
+
+    def tolerances(self, problem_config: Mapping | None = None, overrides=None) -> WalkingTolerances:
+        if problem_config and not isinstance(overrides, WalkingTolerances):
+            from .problem import resolve_options
+
+            try:
+                opts = resolve_options({k: v for k, v in dict(problem_config).items()})
+            except Exception:  # a foreign or partial section: take what it names
+                opts = dict(problem_config)
+            from_cfg = {tol: (None if opts.get(key) is None else float(opts[key]))
+                        for key, tol in CONFIG_TOLERANCES.items() if key in opts}
+            if from_cfg.get("friction_mu") is None:
+                from_cfg.pop("friction_mu", None)
+            if from_cfg.get("min_impulse") is None:
+                from_cfg.pop("min_impulse", None)
+            return WalkingTolerances.from_dict({**from_cfg, **dict(overrides or {})})
+        return super().tolerances(problem_config, overrides)
 
     @property
     def model_cache(self) -> ModelCache:
