@@ -49,9 +49,8 @@ def plot_curve(path, history, best_step, stat, baselines, title, ylabel) -> None
                               ("val_metric_mean", "validation (mean)", "--")):
         ax.plot(steps, [e[key] for e in history], style, marker=".", ms=3, label=label)
     ax.axvline(best_step, color="grey", lw=0.8, ls=":", label=f"selected step {best_step}")
-    for name, level in baselines:
-        ax.axhline(level, lw=0.8, ls="-.", color="k" if "split" in name else "tab:red",
-                   label=f"{name} (validation {stat})")
+    for (name, level), color in zip(baselines, ("tab:red", "tab:purple", "k", "tab:brown")):
+        ax.axhline(level, lw=0.9, ls="-.", color=color, label=f"baseline {name} (validation {stat})")
     ax.set_yscale("log")
     ax.set_xlabel("gradient step")
     ax.set_ylabel(ylabel)

@@ -28,11 +28,23 @@ network:
   n_up: 5
   kernel_size: 5
 training:
-  epochs: 600
-  batch_size: 32          # 32 vs 64: held-out median error 0.19 vs 0.27 rad on 1000 swing-up tasks
-  lr: 0.001
-  patience: 60
-  lr_patience: 20
+  # A budget in gradient steps with a cosine schedule; the returned weights are those of the evaluation
+  # with the best validation median of the metric (norm-inf on pole_theta, rad); no early stopping.
+  # Chosen on the validation split (100 of 1000 optima, benchmarks/learning_curve.py): median 0.023 rad
+  # (train 0.023: no overfitting); lr 1e-3: 0.032; lr 1e-3 and the standardised loss instead of the
+  # penalty's norm: 0.050; early stopping on the validation loss (the old settings): 0.197.
+  steps: 30000
+  batch_size: 32
+  lr: 0.003
+  warmup_steps: 500
+  lr_schedule: cosine
+  min_lr: 1.0e-5
+  eval_every: 500
+  patience: 0             # 0: train the whole budget (the validation loss is dominated by a few tasks
+                          # near the switching surface and rises while the metric still improves)
+  loss: problem           # the guided penalty's norm: problem.channel_scales / T_scale (pole_theta: 1 rad)
+  select: metric
+  select_statistic: median
   seed: 0
   num_threads: 0      # 0: the orchestrator gives training every core (solvers are idle then)
 execution:
