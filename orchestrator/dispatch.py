@@ -93,11 +93,15 @@ def _isatty(stream) -> bool:
 
 
 def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict,
-                    on_done: Callable[[ShardJob, dict], None], warm_from_targets: bool = True,
+                    on_done: Callable[[ShardJob, dict], None] | None, warm_from_targets: bool = True,
                     retries: int = 1, show_progress: bool = True, desc: str = "solve",
                     shard_timeout_s: float | None = None, progress_interval_s: float = PROGRESS_INTERVAL_S,
-                    worker_fn: Callable = solve_shard) -> list[dict]:
+                    worker_fn: Callable = solve_shard,
+                    on_done_many: Callable[[list[tuple[ShardJob, dict]]], None] | None = None) -> list[dict]:
     """Solve `jobs` on `backend`; `on_done(job, report)` runs in this process for every finished shard.
+
+    `on_done_many([(job, report), ...])` instead gets every shard that landed since the last call at
+    once (one manifest update for all of them: its cost grows with the manifest, see RunDir.record_shards).
 
     `worker_fn(task_shard, output, problem_config, warm_from_targets) -> ShardReport` is what each
     worker runs (solve_shard; tests pass a stand-in, importable by the workers)."""
@@ -107,10 +111,12 @@ def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict
     errors: dict[int, str] = {}
     losses: Counter = Counter()
     queue = deque(jobs)
+    if on_done_many is None:
+        on_done_many = (lambda landed: [on_done(job, rep) for job, rep in landed]) if on_done else (lambda landed: None)
     try:
         while queue:
-            _run_executor(backend, queue, (problem_config, warm_from_targets), worker_fn, on_done, retries, timeout,
-                          progress, reports, errors, losses)
+            _run_executor(backend, queue, (problem_config, warm_from_targets), worker_fn, on_done_many, retries,
+                          timeout, progress, reports, errors, losses)
     finally:
         progress.close()
     if errors:
@@ -120,7 +126,7 @@ def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict
     return sorted(reports, key=lambda r: r["output"])
 
 
-def _run_executor(backend, queue, common, worker_fn, on_done, retries, timeout, progress, reports, errors,
+def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, timeout, progress, reports, errors,
                   losses) -> None:
     """One executor's life: submit from `queue` until it is empty or the executor must be replaced."""
     executor = backend.create()
@@ -149,6 +155,7 @@ def _run_executor(backend, queue, common, worker_fn, on_done, retries, timeout, 
             if not in_flight:
                 break
             done, _ = wait(list(in_flight), timeout=TICK_S, return_when=FIRST_COMPLETED)
+            landed = []
             for fut in done:
                 job, _started = in_flight.pop(fut)
                 try:
@@ -163,10 +170,13 @@ def _run_executor(backend, queue, common, worker_fn, on_done, retries, timeout, 
                     else:
                         errors[job.index] = f"{type(exc).__name__}: {exc}"
                     continue
-                errors.pop(job.index, None)
-                on_done(job, rep)
-                reports.append(rep)
-                progress.update(rep["rows"], rep["counts"])
+                landed.append((job, rep))
+            if landed:
+                on_done_many(landed)  # recorded before anything else can fail
+                for job, rep in landed:
+                    errors.pop(job.index, None)
+                    reports.append(rep)
+                    progress.update(rep["rows"], rep["counts"])
             if timeout:
                 now = time.perf_counter()
                 for fut, entry in list(in_flight.items()):

@@ -182,15 +182,21 @@ def solve_stage(ctx: Context, k: int, task_shards: list, out: ShardFolder | None
         out.prepare_mcap(i)
         jobs.append(ShardJob(i, str(ts), str(out.path(i)), read_shard_info(ts)["rows"]))  # footer only
 
-    def on_done(job: ShardJob, rep: dict) -> None:
-        out.record(rep["output"], rep["rows"], extra={"counts": rep["counts"], "cpu_s": rep["cpu_s"],
-                                                       "wall_s": rep["wall_s"]})
-        out.record_mcap(rep["output"], rep["rows"])
-
-    return dispatch_shards(make_backend(ctx.cfg.execution, run_dir=ctx.rd.root), jobs, ctx.cfg.problem, on_done,
+    return dispatch_shards(make_backend(ctx.cfg.execution, run_dir=ctx.rd.root), jobs, ctx.cfg.problem, None,
                            warm_from_targets=ctx.cfg.gtl.warm_start_from_targets,
                            show_progress=ctx.show_progress, desc=desc or f"iter {k} solve",
-                           shard_timeout_s=ctx.cfg.execution.shard_timeout_s)
+                           shard_timeout_s=ctx.cfg.execution.shard_timeout_s,
+                           on_done_many=lambda landed: record_solved(out, [rep for _, rep in landed]))
+
+
+def record_solved(out: ShardFolder, reports: list[dict]) -> None:
+    """Record solved shards (Parquet + MCAP, with the worker's counts and times) in one manifest update."""
+    items = []
+    for rep in reports:
+        extra = {"counts": rep["counts"], "cpu_s": rep["cpu_s"], "wall_s": rep["wall_s"]}
+        items += [(out.iteration, out.kind, rep["output"], rep["rows"], extra),
+                  (out.iteration, "mcap", ShardFolder.mcap_path_of(rep["output"]), rep["rows"], None)]
+    out.run_dir.record_shards(items)
 
 
 def _rewrite_mcap(out: ShardFolder, i: int) -> None:

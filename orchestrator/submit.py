@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from orchestrator.stages import StageError
+from orchestrator.stages import StageError, record_solved
 
 LOG_FOLDER = "slurm_logs"
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -123,9 +123,7 @@ def record_worker_output(report: dict) -> Path:
         raise RunDirError(f"--record: {out} is not inside a run directory (no manifest.json above it)")
     rel = out.relative_to(root).parts
     if len(rel) != 3 or not rel[0].startswith("iter_") or not rel[0][5:].isdigit() or rel[1] != "trajectories":
-        raise RunDirError(f"--record: {out} is not a trajectory shard of {root} (iter_NNN/trajectories/shard_*.parquet)")
-    folder = RunDir(root).shards_of(int(rel[0][5:]), "trajectories")
-    folder.record(out, report["rows"], extra={"counts": report["counts"], "cpu_s": report["cpu_s"],
-                                              "wall_s": report["wall_s"]})
-    folder.record_mcap(out, report["rows"])
+        raise RunDirError(f"--record: {out} is not a trajectory shard of {root} "
+                          "(iter_NNN/trajectories/shard_*.parquet)")
+    record_solved(RunDir(root).shards_of(int(rel[0][5:]), "trajectories"), [{**report, "output": str(out)}])
     return root

@@ -303,22 +303,39 @@ class RunDir:
         `path` may be absolute or relative to the run root (not to the working directory); the
         manifest stores it relative to the root so a run folder can be moved.
         """
-        rel = self._relative(path)
-        full = self.root / rel
-        if not full.is_file():
-            raise RunDirError(f"record_shard: {full} does not exist")
-        entry = {"iteration": int(iteration), "kind": str(kind), "rows": int(rows),
-                 "sha256": sha256_file(full), "bytes": full.stat().st_size,
-                 "extra": _jsonable(extra or {}, "record_shard extra")}
+        return self.record_shards([(iteration, kind, path, rows, extra)])[0]
+
+    def record_shards(self, items: list[tuple[int, str, str | os.PathLike, int, dict[str, Any] | None]]
+                      ) -> list[dict[str, Any]]:
+        """`record_shard` for several files, (iteration, kind, path, rows, extra) each, in one locked
+        read-modify-write: the manifest is rewritten whole on every update, so an update costs in
+        proportion to its size; recording the files that land together at once keeps that cost per
+        file down in a large run (docs/cluster.md)."""
+        staged = []
+        for iteration, kind, path, rows, extra in items:
+            rel = self._relative(path)
+            full = self.root / rel
+            if not full.is_file():
+                raise RunDirError(f"record_shard: {full} does not exist")
+            staged.append((rel, {"iteration": int(iteration), "kind": str(kind), "rows": int(rows),
+                                 "sha256": sha256_file(full), "bytes": full.stat().st_size,
+                                 "extra": _jsonable(extra or {}, "record_shard extra")}))
+        out = []
         with self._locked():
             manifest = self.load()
-            old = manifest["shards"].get(rel)
-            if old and all(old.get(k) == v for k, v in entry.items()):
-                return old  # unchanged: no write, original time kept
-            entry["time"] = _now()
-            manifest["shards"][rel] = entry
-            self._save(manifest)
-        return entry
+            changed = False
+            for rel, entry in staged:
+                old = manifest["shards"].get(rel)
+                if old and all(old.get(k) == v for k, v in entry.items()):
+                    out.append(old)  # unchanged: no write, original time kept
+                    continue
+                entry["time"] = _now()
+                manifest["shards"][rel] = entry
+                out.append(entry)
+                changed = True
+            if changed:
+                self._save(manifest)
+        return out
 
     def shard_entry(self, path: str | os.PathLike) -> dict[str, Any] | None:
         return self.load()["shards"].get(self._relative(path))

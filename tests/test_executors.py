@@ -402,3 +402,22 @@ def test_gtl_submit_prints_an_array_script_that_solves_and_records(tmp_path, tin
     assert solve_stage(ctx, 0, task_shards_for(ctx, get_method(ctx.cfg), 0)) == []
     proc = _gtl("submit", "--print-script", "--run-dir", run_dir, check=False)
     assert proc.returncode == 2 and "nothing to submit" in proc.stderr
+
+
+def test_record_shards_is_one_manifest_update(tmp_path, monkeypatch):
+    rd = RunDir(tmp_path / "run")
+    rd.create({"a": 1}, "a: 1\n")
+    folder = rd.trajectories_dir(0)
+    folder.mkdir(parents=True)
+    items = []
+    for i in range(3):
+        (folder / f"shard_{i:05d}.parquet").write_bytes(bytes([i]) * 10)
+        items.append((0, "trajectories", folder / f"shard_{i:05d}.parquet", 5, {"counts": {"solved": 5}}))
+    saves = []
+    save = rd._save
+    monkeypatch.setattr(rd, "_save", lambda m: (saves.append(1), save(m)))
+    entries = rd.record_shards(items)
+    assert len(saves) == 1 and [e["rows"] for e in entries] == [5, 5, 5]
+    assert rd.record_shards(items) == entries and len(saves) == 1  # unchanged: no write
+    assert rd.record_shard(*items[0]) == entries[0]
+    assert set(rd.shards(0, "trajectories")) == {f"iter_000/trajectories/shard_{i:05d}.parquet" for i in range(3)}
