@@ -32,7 +32,8 @@ training:
   # with the best validation median of the metric (norm-inf on pole_theta, rad); no early stopping.
   # Chosen on the validation split (100 of 1000 optima, benchmarks/learning_curve.py): median 0.023 rad
   # (train 0.023: no overfitting); lr 1e-3: 0.032; lr 1e-3 and the standardised loss instead of the
-  # penalty's norm: 0.050; early stopping on the validation loss (the old settings): 0.197.
+  # penalty's norm: 0.050; 60000 steps at lr 1e-3: 0.017 (more steps still help, at twice the cost);
+  # the old settings (standardised loss, early stopping on the validation loss): 0.227, stopped at epoch 104.
   steps: 30000
   batch_size: 32
   lr: 0.003
