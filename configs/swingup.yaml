@@ -47,7 +47,8 @@ training:
   select: metric
   select_statistic: median
   seed: 0
-  num_threads: 0      # 0: the orchestrator gives training every core (solvers are idle then)
+  num_threads: 1      # this small net is no faster on 2 threads (5490 vs 5785 trajectories/s, idle machine),
+                      # and much slower when the cores are shared; 0: every core
 execution:
   executor: process
   workers: 0             # one per core
