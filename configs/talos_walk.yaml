@@ -12,14 +12,14 @@ problem:
     shank_length: [0.30, 0.35]   # m, knee-ankle
     step_length: [0.08, 0.16]    # m, swing sole from x = -step_length to +step_length
     step_width: [0.18, 0.22]     # m, lateral distance between the sole centres
-    duration: [0.6, 0.9]         # s, step duration
+    duration: [0.7, 1.0]         # s, step duration (shorter steps with little sway: violent optima, docs)
     clearance: [0.03, 0.07]      # m, swing sole above the terrain line at the apex
     step_height: [0.0, 0.06]     # m, stairs: landing sole at +h, trailing one at -h
     apex_timing: [0.4, 0.6]      # fraction of the step at the clearance apex
     ground_slope: [-0.05, 0.05]  # rad, uphill > 0
     pelvis_height: [0.91, 0.95]  # mean pelvis height / straight-leg pelvis height
     trunk_pitch: [0.0, 0.08]     # rad, mean forward lean of the pelvis (upper body)
-    pelvis_sway: [0.15, 0.30]    # mean lateral pelvis shift towards the swing foot / step_width
+    pelvis_sway: [0.20, 0.35]    # mean lateral pelvis shift towards the swing foot / step_width
     pelvic_rotation: [0.0, 0.06] # rad, pelvis yaw at touchdown
     touchdown_speed: [0.02, 0.10] # m/s, sole speed along the ground normal at touchdown
   # Everything below repeats the 'energy' preset (problem.py VARIANTS) so that the config says it.

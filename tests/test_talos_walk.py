@@ -186,3 +186,19 @@ def test_smooth_variant_stance_landing_periodicity_impact():
     rep = validate_walking_trajectory(VALIDATOR.model_cache, t, res.X, res.T, res.U, res.extras,
                                       tol=VALIDATOR.tolerances(SMOOTH, TOL8_TRAPEZOIDAL))
     assert rep.passed, rep.summary()
+
+
+def test_ik_initial_guess_is_a_geometric_step():
+    """'ik' cold start: the swing sole on the task's footprints, the stance sole at the origin."""
+    pb = TalosWalkProblem({**CONFIG, "initial_guess": "ik"})
+    t, tau = _centre(pb, step_height=0.04)
+    q = pb.split_numeric(pb.initial_guess(tau))["q"]
+    wm = VALIDATOR.model_cache.get(**morphology(t))
+    from gtl_pipeline.robots.legs_model import base_pose_from_stance
+
+    for k, x, z in ((0, -t["step_length"], -0.04), (-1, t["step_length"], 0.04)):
+        qf = wm.full_q(base_pose_from_stance(wm, q[:, k]), q[:, k])
+        pin.framesForwardKinematics(wm.model, wm.data, qf)
+        np.testing.assert_allclose(wm.data.oMf[wm.right].translation, [x, -t["step_width"], z], atol=1e-6)
+    with pytest.raises(ConfigError, match="problem.initial_guess"):
+        TalosWalkProblem({**CONFIG, "initial_guess": "zeros"})

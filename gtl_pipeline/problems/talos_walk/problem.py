@@ -70,9 +70,9 @@ GAIT16_TASK_SPACE = {
 }
 GAIT16_RANGES = {
     "height": [1.6, 1.9], "weight": [55.0, 90.0], "thigh_length": [0.35, 0.41], "shank_length": [0.30, 0.35],
-    "step_length": [0.08, 0.16], "step_width": [0.18, 0.22], "duration": [0.6, 0.9], "clearance": [0.03, 0.07],
+    "step_length": [0.08, 0.16], "step_width": [0.18, 0.22], "duration": [0.7, 1.0], "clearance": [0.03, 0.07],
     "step_height": [0.0, 0.06], "apex_timing": [0.4, 0.6], "ground_slope": [-0.05, 0.05],
-    "pelvis_height": [0.91, 0.95], "trunk_pitch": [0.0, 0.08], "pelvis_sway": [0.15, 0.30],
+    "pelvis_height": [0.91, 0.95], "trunk_pitch": [0.0, 0.08], "pelvis_sway": [0.20, 0.35],
     "pelvic_rotation": [0.0, 0.06], "touchdown_speed": [0.02, 0.10],
 }
 LEGACY8_TASK_SPACE = {
@@ -133,6 +133,7 @@ OPTIONS = {
     "T_scale": 0.1,
     "cost_scale": None,          # J0: nominal cost (measured median over the default task space)
     "store_cost_terms": True,    # extra 'cost_terms' [L_T, 6]: cumulative cost terms (COST_TERMS)
+    "initial_guess": "half_sitting",  # cold start: 'half_sitting' | 'ik' (see initial_guess)
     "ipopt": None,               # extra Ipopt options (override ipopt_options())
 }
 
@@ -212,6 +213,7 @@ class TalosWalkProblem(Problem):
         check(isinstance(cs, (list, tuple)) and len(cs) == 2 * NJ and all(float(s) > 0 for s in cs),
               "problem.channel_scales", f"must be {2 * NJ} positive numbers")
         check(opts["ipopt"] is None or isinstance(opts["ipopt"], dict), "problem.ipopt", "must be a mapping")
+        check(opts["initial_guess"] in ("half_sitting", "ik"), "problem.initial_guess", "must be 'half_sitting' or 'ik'")
         supported, default_ranges = TASK_SETS[opts["tasks"]]
         ranges = dict(default_ranges)
         if opts["task_space"] is not None:
@@ -244,6 +246,7 @@ class TalosWalkProblem(Problem):
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_sym"] = None
+        d["_ik_cache"] = None
         return d
 
     # ------------------------------------------------------------------ task -> model quantities
@@ -608,11 +611,23 @@ class TalosWalkProblem(Problem):
 
     # ------------------------------------------------------------------ guesses
     def initial_guess(self, tau) -> np.ndarray:
-        """Half-sitting at every knot, at rest, the stance foot carrying the weight."""
+        """The cold start: option ``initial_guess`` 'half_sitting' (at rest at every knot) or 'ik'
+        (inverse kinematics of a geometric step: the swing sole on the task's clearance profile, the
+        pelvis level at the task's height, the COM moving from -L/2 to +L/2; velocities and
+        accelerations by finite differences). Either way the stance foot carries the weight."""
         t = self.task_space.as_dict(tau)
         N = self.N
         q = np.tile(self.q_reference()[:, None], (1, N + 1))
         z = np.zeros((NJ, N + 1))
+        v, a = z, z
+        if self.opts["initial_guess"] == "ik":
+            qk = self._ik_guess(t)
+            if qk is not None:
+                T = 0.5 * sum(self.duration_bounds(t))
+                tk = np.linspace(0.0, T, N + 1)
+                q = qk
+                v = np.gradient(q, tk, axis=1, edge_order=2)
+                a = np.gradient(v, tk, axis=1, edge_order=2)
         z6 = np.zeros((6, N + 1))
         f = z6.copy()
         m = self.total_mass(t)
@@ -620,7 +635,39 @@ class TalosWalkProblem(Problem):
         f[0, :] = m * talos.GRAVITY * math.sin(al) / F_SCALE
         f[2, :] = m * talos.GRAVITY * math.cos(al) / F_SCALE
         T = 0.5 * sum(self.duration_bounds(t))
-        return self._pack(q, z, z, z6, z6, f, T, np.zeros(18), np.zeros(6))
+        return self._pack(q, v, a, z6, z6, f, T, np.zeros(18), np.zeros(6))
+
+    def _ik_guess(self, t: dict):
+        import pinocchio as pin
+
+        from gtl_pipeline.robots.legs_model import ModelCache
+
+        from .synthetic import _ik
+        from .validator import morphology
+
+        if getattr(self, "_ik_cache", None) is None:
+            self._ik_cache = ModelCache(maxsize=4)
+        wm = self._ik_cache.get(**morphology(t))
+        L, W, h = t["step_length"], t["step_width"], t.get("step_height", 0.0)
+        straight = -talos.HIP_OFFSET[2] + talos.THIGH_LENGTH * wm_scale(t, "thigh") + \
+            talos.SHANK_LENGTH * wm_scale(t, "shank") + talos.ANKLE_HEIGHT
+        base_z = t.get("pelvis_height", 0.93) * straight
+        sway = t.get("pelvis_sway", 0.25)
+        q = wm.full_q(np.array([0.0, 0.0, base_z, 0, 0, 0, 1]), self.q_reference())
+        out = np.zeros((NJ, self.N + 1))
+        for k, s in enumerate(np.linspace(0.0, 1.0, self.N + 1)):
+            line, req = swing_profile(np.array(s), t["clearance"], h, t.get("apex_timing", 0.5))
+            b = 3 * s ** 2 - 2 * s ** 3
+            target = pin.SE3(np.eye(3), np.array([-L + 2 * L * b, -W, float(req) + 0.005 * (0 < s < 1)]))
+            try:
+                q = _ik(wm, q, target, base_z, np.array([-L / 2 + L * s, -sway * W]), iters=30, tol=1e-8)
+            except (RuntimeError, np.linalg.LinAlgError):
+                return None
+            out[:, k] = q[wm.idx_q]
+        lim = talos.joint_limits()
+        if np.any(out < lim["q_min"][:, None] - 1e-9) or np.any(out > lim["q_max"][:, None] + 1e-9):
+            out = np.clip(out, lim["q_min"][:, None] + 1e-3, lim["q_max"][:, None] - 1e-3)
+        return out
 
     def guess_from_trajectory(self, tau, X, T) -> np.ndarray:
         """Resample an L_T-sample trajectory on the knots (accelerations by differentiation)."""
@@ -645,6 +692,13 @@ class TalosWalkProblem(Problem):
                 "mumps_pivot_order": 5, "linear_solver": "mumps"}
         opts.update(self.opts.get("ipopt") or {})
         return opts
+
+
+def wm_scale(t: dict, seg: str) -> float:
+    """Thigh / shank scale of a task of either task set."""
+    if f"{seg}_length" in t:
+        return t[f"{seg}_length"] / (talos.THIGH_LENGTH if seg == "thigh" else talos.SHANK_LENGTH)
+    return t.get(f"{seg}_scale", 1.0)
 
 
 def cost_split(cost_terms: np.ndarray) -> dict[str, float]:
