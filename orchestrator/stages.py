@@ -173,14 +173,15 @@ def solve_stage(ctx: Context, k: int, task_shards: list, out: ShardFolder | None
     out = out if out is not None else ctx.rd.shards_of(k, "trajectories")
     out.folder.mkdir(parents=True, exist_ok=True)
     jobs = []
-    for i, ts in enumerate(task_shards):
-        if out.is_complete(i):
-            if not out.mcap_is_complete(i):
-                _rewrite_mcap(out, i)
-            continue
-        out.prepare(i)
-        out.prepare_mcap(i)
-        jobs.append(ShardJob(i, str(ts), str(out.path(i)), read_shard_info(ts)["rows"]))  # footer only
+    with out.run_dir.snapshot():  # one manifest read for the whole loop (not one per shard)
+        for i, ts in enumerate(task_shards):
+            if out.is_complete(i):
+                if not out.mcap_is_complete(i):
+                    _rewrite_mcap(out, i)
+                continue
+            out.prepare(i)
+            out.prepare_mcap(i)
+            jobs.append(ShardJob(i, str(ts), str(out.path(i)), read_shard_info(ts)["rows"]))  # footer only
 
     return dispatch_shards(make_backend(ctx.cfg.execution, run_dir=ctx.rd.root), jobs, ctx.cfg.problem, None,
                            warm_from_targets=ctx.cfg.gtl.warm_start_from_targets,

@@ -91,6 +91,7 @@ class RunDir:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root).absolute()  # paths it hands out must not depend on a later chdir
         self.removed_temporaries: list[Path] = []  # what exclusive() cleaned up (stale atomic-write temps)
+        self._snapshot: dict[str, Any] | None = None  # see snapshot()
 
     # ------------------------------------------------------------------ layout
     @staticmethod
@@ -258,6 +259,25 @@ class RunDir:
     def _save(self, manifest: dict[str, Any]) -> None:
         manifest["updated"] = _now()
         atomic_write_bytes(self.manifest_path, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+        if self._snapshot is not None:
+            self._snapshot = manifest  # this process's own updates stay visible inside snapshot()
+
+    @contextlib.contextmanager
+    def snapshot(self) -> Iterator["RunDir"]:
+        """Many lookups, one read: inside, shard_entry / shard_is_complete / verify / shards / recorded
+        read one parsed copy of the manifest (kept current by this process's own updates) instead of
+        parsing the whole file again each time; a loop over every shard of a large run (solve_stage's
+        check of what is finished) is otherwise quadratic. Updates by other processes meanwhile are not
+        seen: use it where the run lock keeps them out."""
+        outer = self._snapshot
+        self._snapshot = self.load()
+        try:
+            yield self
+        finally:
+            self._snapshot = outer
+
+    def _read(self) -> dict[str, Any]:
+        return self._snapshot if self._snapshot is not None else self.load()
 
     @contextlib.contextmanager
     def _update(self) -> Iterator[dict[str, Any]]:
@@ -338,7 +358,7 @@ class RunDir:
         return out
 
     def shard_entry(self, path: str | os.PathLike) -> dict[str, Any] | None:
-        return self.load()["shards"].get(self._relative(path))
+        return self._read()["shards"].get(self._relative(path))
 
     def shard_is_complete(self, iteration: int, kind: str, path: str | os.PathLike) -> bool:
         """True when the file exists and matches its manifest entry (so it need not be recomputed)."""
@@ -379,7 +399,7 @@ class RunDir:
 
     def shards(self, iteration: int | None = None, kind: str | None = None) -> dict[str, dict[str, Any]]:
         """Manifest entries (relative path -> entry), optionally filtered."""
-        return {rel: e for rel, e in self.load()["shards"].items()
+        return {rel: e for rel, e in self._read()["shards"].items()
                 if (iteration is None or e["iteration"] == iteration) and (kind is None or e["kind"] == kind)}
 
     # -------------------------------------------------------------- iterations
@@ -458,7 +478,7 @@ class ShardFolder:
     def recorded(self) -> list[Path]:
         """Finished shards of this folder according to the manifest, in index order."""
         prefix = self.run_dir._relative(self.folder) + "/"
-        rels = [rel for rel, e in self.run_dir.load()["shards"].items()
+        rels = [rel for rel, e in self.run_dir._read()["shards"].items()
                 if rel.startswith(prefix) and "/" not in rel[len(prefix):] and e["kind"] == self.kind
                 and e["iteration"] == self.iteration]
         return sorted(self.run_dir.root / rel for rel in rels)

@@ -421,3 +421,22 @@ def test_record_shards_is_one_manifest_update(tmp_path, monkeypatch):
     assert rd.record_shards(items) == entries and len(saves) == 1  # unchanged: no write
     assert rd.record_shard(*items[0]) == entries[0]
     assert set(rd.shards(0, "trajectories")) == {f"iter_000/trajectories/shard_{i:05d}.parquet" for i in range(3)}
+
+
+def test_manifest_snapshot_reads_once_and_sees_own_updates(tmp_path, monkeypatch):
+    rd = RunDir(tmp_path / "run")
+    rd.create({"a": 1}, "a: 1\n")
+    out = rd.shards_of(0, "trajectories")
+    out.folder.mkdir(parents=True)
+    for i in range(3):
+        out.path(i).write_bytes(bytes([i]) * 10)
+    out.record(out.path(0), 5)
+    loads = []
+    load = rd.load
+    monkeypatch.setattr(rd, "load", lambda: (loads.append(1), load())[1])
+    with rd.snapshot():
+        assert [out.is_complete(i) for i in range(3)] == [True, False, False]
+        assert len(loads) == 1
+        out.record(out.path(1), 5)  # this process's own update is seen inside
+        assert out.is_complete(1) and len(out.recorded()) == 2
+    assert out.is_complete(1) and len(loads) > 2  # outside: read from the file again
