@@ -95,6 +95,8 @@ def fake_worker(task_shard, output, problem_config, warm_from_targets):
     """A stand-in for solve_shard (importable by spawned workers): shard 1 hangs when asked to."""
     if "shard_00001" in str(task_shard) and problem_config.get("hang"):
         time.sleep(300)
+    if "shard_00001" in str(task_shard) and problem_config.get("fail"):
+        raise ValueError("shard 1 is broken")
     return ShardReport(str(task_shard), str(output), 3, {"solved": 3}, 0.0, 0.0, 0.0)
 
 
@@ -157,6 +159,18 @@ def _resource_trackers() -> set[int]:
         except OSError:
             pass
     return out
+
+
+def test_a_failing_slurm_job_is_reported_with_its_error_and_log(tmp_path):
+    options = {"cluster": "local", "poll_s": 0.1, "folder": str(tmp_path / "logs")}
+    backend = make_backend(ExecutionConfig(executor="slurm", workers=2, options=options))
+    landed = []
+    with pytest.raises(DispatchError) as err:
+        dispatch_shards(backend, _fake_jobs(tmp_path, 3), {"fail": True},
+                        lambda job, rep: landed.append(job.index), show_progress=False, worker_fn=fake_worker)
+    assert sorted(landed) == [0, 2]
+    line = next(ln for ln in str(err.value).splitlines() if "shard 00001" in ln)
+    assert "ShardJobFailed" in line and "ValueError: shard 1 is broken" in line and str(tmp_path / "logs") in line
 
 
 def test_progress_is_plain_lines_off_a_terminal(tmp_path, capsys):
@@ -226,8 +240,10 @@ if __name__ == "__main__":
 """
 
 
-def test_local_workers_exit_when_the_orchestrator_is_killed(tmp_path, tiny_config):
-    cfg_path, _ = tiny_config(gtl={"n_tasks": 400, "shard_size": 20}, problem={"intervals": 50})
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_workers_exit_when_the_orchestrator_is_killed(tmp_path, tiny_config, executor):
+    cfg_path, _ = tiny_config(gtl={"n_tasks": 400, "shard_size": 20}, problem={"intervals": 50},
+                              execution={"executor": executor})
     script = tmp_path / "orchestrate.py"
     script.write_text(ORPHAN_SCRIPT)
     proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "run"), str(cfg_path)],
