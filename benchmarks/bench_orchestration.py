@@ -11,24 +11,21 @@ import argparse
 import tempfile
 import time
 
-import numpy as np
-
 from gtl_pipeline.config import load_config
-from orchestrator.iteration import load_trajectories, open_run, solve_stage, write_tasks
 from orchestrator.sampling import sample_tasks
+from orchestrator.stages import TaskSet, load_trajectories, open_run, solve_stage, write_tasks
 
 
 def orchestration_overhead(config, n_tasks: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = load_config(config)
         t0 = time.perf_counter()
-        rd, cfg = open_run(f"{tmp}/run", config)
-        problem = cfg.make_problem()
-        ids, tau = sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0)
-        shards = write_tasks(rd, cfg, problem, rd.tasks_dir(0), 0, ids, tau)
-        reports = solve_stage(rd, cfg, problem, 0, shards, show_progress=False)
+        ctx = open_run(f"{tmp}/run", config, show_progress=False)
+        cfg, problem = ctx.cfg, ctx.problem
+        tasks = TaskSet(*sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0))
+        shards = write_tasks(ctx, ctx.rd.shards_of(0, "tasks"), tasks, 0)
+        reports = solve_stage(ctx, 0, shards)
         wall = time.perf_counter() - t0
-        batch = load_trajectories(rd, 0)
+        batch = load_trajectories(ctx, 0)
         workers = cfg.execution.n_workers
         solve_wall = float(batch.wall_time_s.sum())
         solve_cpu = float(batch.solve_time_s.sum())
