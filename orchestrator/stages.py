@@ -11,6 +11,8 @@ import contextlib
 import dataclasses
 import json
 import os
+import sys
+import time
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
@@ -256,8 +258,9 @@ def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | No
     init_state = None
     if init_from is not None:
         init_state = load_checkpoint(ctx.rd.checkpoint(init_from))[0].state_dict()
-    bar = None
-    if ctx.show_progress:
+    bar, plain = None, {"last": time.perf_counter()}
+    shown = ("train_loss", "val_loss", "val_metric_median")
+    if ctx.show_progress and sys.stderr.isatty():
         from tqdm import tqdm
 
         bar = tqdm(total=None, desc=f"iter {k} train", unit="step", dynamic_ncols=True)
@@ -266,8 +269,11 @@ def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | No
         if bar is not None:
             bar.total = info["steps_total"]
             bar.update(info["step"] - bar.n)
-            bar.set_postfix({key: f"{info[key]:.3g}" for key in ("train_loss", "val_loss", "val_metric_median")
-                             if info.get(key) is not None})
+            bar.set_postfix({key: f"{info[key]:.3g}" for key in shown if info.get(key) is not None})
+        elif ctx.show_progress and (time.perf_counter() - plain["last"] >= 5.0 or info["step"] == info["steps_total"]):
+            plain["last"] = time.perf_counter()  # a cluster log: one plain line every few seconds
+            vals = ", ".join(f"{key} {info[key]:.3g}" for key in shown if info.get(key) is not None)
+            print(f"iter {k} train: step {info['step']}/{info['steps_total']} ({vals})", file=sys.stderr, flush=True)
 
     result = train(tau, X, T, ctx.cfg.training, ctx.cfg.network, init_state=init_state, progress=progress,
                    **training_norm(ctx))
