@@ -87,8 +87,9 @@ def test_full_gtl_end_to_end(tmp_path):
     result = evaluate_run(tmp_path / "run", show_progress=False)
     last = summaries[-1]["iteration"]
     n_solved = 6 * (last + 1)
-    assert {r["model"] for r in result["rows"]} == {"regression", *(f"gtl_iter{k}" for k in range(1, last + 1)),
-                                                     f"regression_control_{n_solved}tasks"}
+    models = {r["model"] for r in result["rows"]}
+    assert {m for m in models if not m.startswith("baseline_")} == {
+        "regression", *(f"gtl_iter{k}" for k in range(1, last + 1)), f"regression_control_{n_solved}tasks"}
 
 
 def test_full_gtl_stops_when_the_multipliers_settle(tmp_path):

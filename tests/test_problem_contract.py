@@ -97,7 +97,10 @@ def test_problem_contract(name, tmp_path):
     result = evaluate_run(run_dir, show_progress=False)
     json.dumps(result)
     assert result["error_unit"] == bundle.metric.unit
-    assert {r["model"] for r in result["rows"]} == {"regression", "gtl0_iter1", "regression_control_8tasks"}
+    models = {r["model"] for r in result["rows"]}
+    assert {m for m in models if not m.startswith("baseline_")} == {"regression", "gtl0_iter1",
+                                                                    "regression_control_8tasks"}
+    assert any(m.startswith("baseline_knn") for m in models)  # the data-side baselines of every problem
     assert all(r["n"] == 2 and r["mean"] >= 0 for r in result["rows"])
     # figures: the run's evaluation and the bundle's figure of a stored trajectory
     evaluation_figure(run_dir).savefig(tmp_path / "eval.png")
