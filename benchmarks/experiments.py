@@ -30,9 +30,12 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+OVERRIDES: dict[str, dict] = {}  # --set section.key=value, applied to every run
+
+
 def _config(base: dict, root: Path, name: str, **sections) -> Path:
     cfg = json.loads(json.dumps(base))
-    for section, values in sections.items():
+    for section, values in [*OVERRIDES.items(), *sections.items()]:
         cfg.setdefault(section, {}).update(values)
     path = root / "configs" / f"{name}.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -125,7 +128,13 @@ def main():
     ap.add_argument("--rhos", type=float, nargs="+", default=[0.3, 1, 3, 10, 30])
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--sweep", type=int, default=101)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a config value in every run (YAML value), e.g. --set training.steps=10000")
     a = ap.parse_args()
+    for item in a.set:
+        key, _, value = item.partition("=")
+        section, _, field = key.partition(".")
+        OVERRIDES.setdefault(section, {})[field] = yaml.safe_load(value)
     base = yaml.safe_load(open(a.config))
     {"table2": table2, "rho-sweep": rho_sweep, "learning-curve": learning_curve}[a.experiment](a, base)
 
