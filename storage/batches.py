@@ -34,6 +34,7 @@ class ShardMeta:
     L_T: int
     iteration: int
     extra_names: dict[str, list[str]] = field(default_factory=dict)
+    scalar_names: list[str] = field(default_factory=list)  # per-trajectory scalars (columns scalar_<name>)
     rho: float = 0.0
     gamma: float = 1.0
     format_version: int = FORMAT_VERSION
@@ -45,6 +46,9 @@ class ShardMeta:
         self.state_names = [str(s) for s in self.state_names]
         self.control_names = [str(s) for s in self.control_names]
         self.extra_names = {str(k): [str(s) for s in v] for k, v in dict(self.extra_names).items()}
+        self.scalar_names = [str(s) for s in self.scalar_names]
+        if len(set(self.scalar_names)) != len(self.scalar_names) or any(not s for s in self.scalar_names):
+            raise ValueError(f"ShardMeta.scalar_names: names must be non-empty and unique, got {self.scalar_names}")
         self.L_T, self.iteration, self.format_version = int(self.L_T), int(self.iteration), int(self.format_version)
         self.rho, self.gamma = float(self.rho), float(self.gamma)
         if len(self.param_units) != len(self.param_names):
@@ -239,6 +243,7 @@ class TrajectoryBatch(_Batch):
     lam_X: np.ndarray | None = None
     lam_T: np.ndarray | None = None
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    scalars: dict[str, np.ndarray] = field(default_factory=dict)  # name -> [n]
 
     _SPEC: ClassVar = {
         "task_id": (np.int64, 1), "tau": (np.float64, 2), "X": (np.float64, 3), "U": (np.float64, 3),
@@ -250,6 +255,11 @@ class TrajectoryBatch(_Batch):
         self._coerce()
         n = len(self)
         self.extras = {str(k): _as(f"extras[{k!r}]", "TrajectoryBatch", v, np.float64, 3) for k, v in dict(self.extras).items()}
+        self.scalars = {str(k): _as(f"scalars[{k!r}]", "TrajectoryBatch", v, np.float64, 1)
+                        for k, v in dict(self.scalars).items()}
+        for k, v in self.scalars.items():
+            if v.shape[0] != n:
+                raise ValueError(f"TrajectoryBatch.scalars[{k!r}]: {v.shape[0]} rows, task_id has {n}")
         for k, v in self.extras.items():
             if v.shape[0] != n:
                 raise ValueError(f"TrajectoryBatch.extras[{k!r}]: {v.shape[0]} rows, task_id has {n}")
@@ -264,6 +274,8 @@ class TrajectoryBatch(_Batch):
         n, L = len(self), meta.L_T
         _check_shape("TrajectoryBatch", "X", self.X, (n, L, meta.p))
         _check_shape("TrajectoryBatch", "U", self.U, (n, L, meta.q))
+        if set(self.scalars) != set(meta.scalar_names):
+            raise ValueError(f"TrajectoryBatch.scalars: batch has {sorted(self.scalars)}, meta.scalar_names has {sorted(meta.scalar_names)}")
         if set(self.extras) != set(meta.extra_names):
             raise ValueError(f"TrajectoryBatch.extras: batch has {sorted(self.extras)}, meta.extra_names has {sorted(meta.extra_names)}")
         for k, v in self.extras.items():
@@ -273,13 +285,17 @@ class TrajectoryBatch(_Batch):
     def _rebuild(self, kwargs, index_fn, batches=None):
         if batches is None:
             extras = {k: index_fn(v) for k, v in self.extras.items()}
+            scalars = {k: index_fn(v) for k, v in self.scalars.items()}
         else:
             keys = set(self.extras)
             for b in batches:
                 if set(b.extras) != keys:
                     raise ValueError(f"TrajectoryBatch.extras: {sorted(b.extras)} vs {sorted(keys)} across batches")
             extras = {k: np.concatenate([b.extras[k] for b in batches]) for k in self.extras}
-        return TrajectoryBatch(iteration=self.iteration, extras=extras, **kwargs)
+            if any(set(b.scalars) != set(self.scalars) for b in batches):
+                raise ValueError("TrajectoryBatch.scalars: different scalar names across batches")
+            scalars = {k: np.concatenate([b.scalars[k] for b in batches]) for k in self.scalars}
+        return TrajectoryBatch(iteration=self.iteration, extras=extras, scalars=scalars, **kwargs)
 
     @classmethod
     def from_rows(cls, meta: ShardMeta, rows: Sequence[Mapping[str, Any]]) -> "TrajectoryBatch":
@@ -287,15 +303,16 @@ class TrajectoryBatch(_Batch):
 
         Required keys: task_id, tau, X, U, T, status, outcome, start, iterations, solve_time_s,
         wall_time_s, cost, guide_distance. Optional (all rows or none): Z_X, Z_T, lam_X, lam_T,
-        extras ({name: [L_T, k]}), iteration (must equal meta.iteration).
+        extras ({name: [L_T, k]}), scalars ({name: float}, as meta.scalar_names), iteration.
         """
         rows = list(rows)
-        allowed = set(_ROW_REQUIRED) | set(_ROW_OPTIONAL) | {"extras", "iteration"}
+        allowed = set(_ROW_REQUIRED) | set(_ROW_OPTIONAL) | {"extras", "scalars", "iteration"}
         expect = {"tau": (meta.m,), "X": (meta.L_T, meta.p), "U": (meta.L_T, meta.q),
                   "Z_X": (meta.L_T, meta.p), "lam_X": (meta.L_T, meta.p)}
         present = {k for k in _ROW_OPTIONAL if rows and k in rows[0]}
         columns: dict[str, list] = {k: [] for k in (*_ROW_REQUIRED, *present)}
         extras: dict[str, list] = {k: [] for k in meta.extra_names}
+        scalars: dict[str, list] = {k: [] for k in meta.scalar_names}
         for i, row in enumerate(rows):
             unknown = set(row) - allowed
             if unknown:
@@ -328,6 +345,11 @@ class TrajectoryBatch(_Batch):
                 if v.shape != shape:
                     raise ValueError(f"row {i}: extras[{k!r}] has shape {v.shape}, expected {shape}")
                 extras[k].append(v)
+            row_scalars = dict(row.get("scalars") or {})
+            if set(row_scalars) != set(meta.scalar_names):
+                raise ValueError(f"row {i}: scalars {sorted(row_scalars)} do not match meta.scalar_names {meta.scalar_names}")
+            for k, v in row_scalars.items():
+                scalars[k].append(float(v))
 
         def stack(k: str, values: list, tail: tuple[int, ...]) -> np.ndarray:
             return np.stack(values) if values else np.zeros((0, *tail))
@@ -340,7 +362,8 @@ class TrajectoryBatch(_Batch):
                 dtype, _ = cls._SPEC[k]
                 kw[k] = np.asarray(values, dtype=dtype) if values else np.zeros(0, dtype=dtype)
         ex = {k: stack(k, v, (meta.L_T, len(meta.extra_names[k]))) for k, v in extras.items()}
-        return cls(iteration=meta.iteration, extras=ex, **kw).validate(meta)
+        sc = {k: np.asarray(v, dtype=np.float64) for k, v in scalars.items()}
+        return cls(iteration=meta.iteration, extras=ex, scalars=sc, **kw).validate(meta)
 
     def to_rows(self) -> list[dict[str, Any]]:
         """Inverse of from_rows (numpy scalars converted to Python ones)."""
@@ -352,5 +375,6 @@ class TrajectoryBatch(_Batch):
                     continue
                 row[k] = v[i] if v.ndim > 1 else v[i].item()
             row["extras"] = {k: v[i] for k, v in self.extras.items()}
+            row["scalars"] = {k: float(v[i]) for k, v in self.scalars.items()}
             out.append(row)
         return out

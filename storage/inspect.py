@@ -62,7 +62,8 @@ def _aggregate(paths: list[Path]) -> dict[str, Any]:
     for path in sorted(paths):
         try:
             info = read_shard_info(path)
-            meta, kind, table = read_shard_columns(path, _SCALARS + [f"tau_{n}" for n in info["meta"].param_names])
+            meta, kind, table = read_shard_columns(path, _SCALARS + [f"tau_{n}" for n in info["meta"].param_names]
+                                                   + [f"scalar_{n}" for n in info["meta"].scalar_names])
         except ShardError as exc:
             errors.append({"path": str(path), "reason": exc.reason})
             continue
@@ -98,6 +99,14 @@ def _summarize_table(kind, meta, table: pa.Table, schema: pa.Schema, paths, row_
         d["T"] = _stats(col("T"))
         d["cost"] = _stats(col("cost"))
         d["guide_distance"] = _stats(col("guide_distance"))  # None when unguided (all NaN)
+        # the problem's per-trajectory scalars (e.g. the cost split): median and median share of the cost
+        cost = col("cost")
+        d["scalars"] = {}
+        for name in meta.scalar_names:
+            v = col(f"scalar_{name}")
+            share = v / cost if v is not None and cost is not None else None
+            d["scalars"][name] = {**(_stats(v) if v is not None and _stats(v) else {"median": None, "mean": None}),
+                                  "median_share_of_cost": _f(np.nanmedian(share)) if share is not None and np.isfinite(share).any() else None}
     return d
 
 
@@ -253,6 +262,10 @@ def _shard_lines(d: dict[str, Any], indent: str, with_schema: bool, label: str |
                   f"{i}cost: {_pct(d['cost'], ('min', 'median', 'mean', 'max'))}"]
         if d["guide_distance"] is not None:
             lines.append(f"{i}guide distance: {_pct(d['guide_distance'], ('min', 'median', 'mean', 'max'))}")
+        for name, v in (d.get("scalars") or {}).items():
+            share = v.get("median_share_of_cost")
+            lines.append(f"{i}{name}: {_pct(v, ('median', 'mean'))}"
+                         + (f"  (median {100 * share:.1f}% of the cost)" if share is not None else ""))
     tau = "; ".join(f"{n} [{_fmt(v['min'])}, {_fmt(v['max'])}] {v['unit']}" for n, v in d["tau"].items())
     lines.append(f"{i}tau: {tau or '-'}")
     if with_schema:

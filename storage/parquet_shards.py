@@ -87,6 +87,8 @@ def trajectory_table(meta: ShardMeta, batch: TrajectoryBatch) -> pa.Table:
     cols.update(_guide_columns(batch))
     for name in meta.extra_names:
         cols[f"extra_{name}"] = _tensor(batch.extras[name])
+    for name in meta.scalar_names:
+        cols[f"scalar_{name}"] = pa.array(batch.scalars[name], pa.float64())
     return pa.table(cols).replace_schema_metadata(_schema_metadata(meta, "trajectories"))
 
 
@@ -226,6 +228,7 @@ def read_trajectory_shard(path: str | os.PathLike) -> tuple[ShardMeta, Trajector
             **{k: np.asarray(_column(path, table, k).to_pylist(), dtype=str) for k in _STRINGS},
             **_guides(path, meta, table),
             extras={k: _tensor_np(path, table, f"extra_{k}", (L, len(v))) for k, v in meta.extra_names.items()},
+            scalars={k: _np(path, table, f"scalar_{k}") for k in meta.scalar_names},
         )
         return meta, batch.validate(meta)
     except (ValueError, pa.ArrowException) as exc:

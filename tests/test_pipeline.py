@@ -219,3 +219,28 @@ def test_walking_shards_through_the_cli(tmp_path):
     val = json.loads(_gtl("validate", out, "--json").stdout)
     checks = set(val["shards"][0]["trajectories"][0]["violations"])
     assert {"landing_position", "periodicity", "cop", "friction", "torque_limit"} <= checks
+
+
+def test_walking_cost_split_is_stored_as_shard_columns_and_inspected(tmp_path):
+    """The per-trajectory cost terms are plain Parquet columns (scalar_cost_*) that add up to the cost,
+    and `gtl inspect` prints their share of it."""
+    import yaml
+
+    cfg = yaml.safe_load(open("configs/talos_walk.yaml"))
+    cfg["problem"].update(knots=8, L_T=50, interior_wrench=True)
+    cfg["execution"] = {"executor": "serial"}
+    path = tmp_path / "walk.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "walk"
+    _gtl("solve", "--config", path, "--tasks", 2, "--out", out, "--json")
+    shard = out / "iter_000/trajectories/shard_00000.parquet"
+    meta, batch = read_trajectory_shard(shard)
+    assert meta.scalar_names and all(n.startswith("cost_") for n in meta.scalar_names)
+    ok = batch.outcome != "failed"
+    np.testing.assert_allclose(batch.scalars["cost_total"][ok], batch.cost[ok], rtol=1e-9)
+    parts = sum(batch.scalars[n] for n in meta.scalar_names if n != "cost_total")
+    np.testing.assert_allclose(parts[ok], batch.cost[ok], rtol=1e-9)
+    cols = duckdb.sql(f"select scalar_cost_effort, cost from '{shard}'").fetchall()
+    assert len(cols) == 2
+    text = _gtl("inspect", shard).stdout
+    assert "cost_effort" in text and "% of the cost" in text

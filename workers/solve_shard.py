@@ -77,7 +77,8 @@ def solve_task(solver: ProblemSolver, tau, Z_X=None, Z_T=None, lam_X=None, lam_T
 def result_row(task_id: int, tau, res: SolveResult, Z_X=None, Z_T=None, lam_X=None, lam_T=None) -> dict:
     row = dict(task_id=int(task_id), tau=np.asarray(tau, float), X=res.X, U=res.U, T=res.T, status=res.status,
                outcome=res.outcome, start=res.start, iterations=res.iterations, solve_time_s=res.solve_time_s,
-               wall_time_s=res.wall_time_s, cost=res.cost, guide_distance=res.guide_distance, extras=res.extras)
+               wall_time_s=res.wall_time_s, cost=res.cost, guide_distance=res.guide_distance, extras=res.extras,
+               scalars=res.scalars)
     if Z_X is not None:
         row.update(Z_X=Z_X, Z_T=Z_T)
     if lam_X is not None:

@@ -133,6 +133,7 @@ class Transcription:
     U_samples: ca.SX  # [L_T, q]
     bounds: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
     extras: dict[str, ca.SX] = field(default_factory=dict)  # name -> [L_T, k]
+    scalars: dict[str, ca.SX] = field(default_factory=dict)  # name -> scalar per trajectory (e.g. cost terms)
 
 
 @dataclass
@@ -151,6 +152,7 @@ class SolveResult:
     guide_distance: float  # D (NaN when unguided)
     start: str = "cold"
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    scalars: dict[str, float] = field(default_factory=dict)
     w: np.ndarray | None = None
     lam_g: np.ndarray | None = None
     lam_x: np.ndarray | None = None
@@ -172,6 +174,7 @@ class Problem(ABC):
     T_scale: float
     cost_scale: float
     extra_names: dict[str, list[str]] = {}  # extras of the transcription -> column names (stored in shards)
+    scalar_names: list[str] = []  # per-trajectory scalars of the transcription (shard columns scalar_<name>)
 
     @abstractmethod
     def transcribe(self) -> Transcription: ...
@@ -220,7 +223,8 @@ class Problem(ABC):
         """What a shard records of the problem (the fields of storage.ShardMeta but the iteration)."""
         return {"problem": self.name, "param_names": self.task_space.names, "param_units": self.task_space.units,
                 "state_names": list(self.state_names), "control_names": list(self.control_names), "L_T": self.L_T,
-                "extra_names": dict(self.extra_names), "position_names": self.position_names}
+                "extra_names": dict(self.extra_names), "scalar_names": list(self.scalar_names),
+                "position_names": self.position_names}
 
     def build(self) -> "ProblemSolver":
         """The NLP, built once (CasADi is imported here, not when a config is parsed)."""

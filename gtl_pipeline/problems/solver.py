@@ -54,9 +54,13 @@ class ProblemSolver:
         self._warm = None  # built lazily: only dual warm starts need it
         extra_names = list(tr.extras)
         self._extra_names = extra_names
+        self._scalar_names = list(problem.scalar_names)
+        if set(tr.scalars) != set(self._scalar_names):
+            raise ValueError(f"{problem.name}: transcription scalars {sorted(tr.scalars)} != scalar_names {self._scalar_names}")
         self._outputs = ca.Function(
             "outputs", [tr.w, self.P],
-            [tr.X_samples, tr.T, tr.U_samples, tr.J, D, *[tr.extras[k] for k in extra_names]],
+            [tr.X_samples, tr.T, tr.U_samples, tr.J, D, *[tr.extras[k] for k in extra_names],
+             *[tr.scalars[k] for k in self._scalar_names]],
         )
         self.build_time_s = time.perf_counter() - t0
 
@@ -126,12 +130,14 @@ class ProblemSolver:
         w = np.asarray(sol["x"]).ravel()
         outs = self._outputs(w, pvec)
         X, T, U, J, D = (np.asarray(o) for o in outs[:5])
-        extras = {k: np.asarray(v) for k, v in zip(self._extra_names, outs[5:])}
+        n_ex = len(self._extra_names)
+        extras = {k: np.asarray(v) for k, v in zip(self._extra_names, outs[5:5 + n_ex])}
+        scalars = {k: float(np.asarray(v).item()) for k, v in zip(self._scalar_names, outs[5 + n_ex:])}
         guided = Z_X is not None
         return SolveResult(
             X=X, T=T.item(), U=U, status=status, outcome=outcome_of(status), iterations=iters,
             solve_time_s=cpu, wall_time_s=wall, cost=J.item(), guide_distance=D.item() if guided else math.nan,
-            start=start, extras=extras, w=w, lam_g=np.asarray(sol["lam_g"]).ravel(),
+            start=start, extras=extras, scalars=scalars, w=w, lam_g=np.asarray(sol["lam_g"]).ravel(),
             lam_x=np.asarray(sol["lam_x"]).ravel(),
         )
 
@@ -141,4 +147,5 @@ class ProblemSolver:
         extras = {k: np.full(v.shape, np.nan) for k, v in self.tr.extras.items()}
         return SolveResult(X=nan, T=math.nan, U=np.full((pb.L_T, pb.q), np.nan), status=status, outcome="failed",
                            iterations=-1, solve_time_s=cpu, wall_time_s=wall, cost=math.nan,
-                           guide_distance=math.nan, start=start, extras=extras)
+                           guide_distance=math.nan, start=start, extras=extras,
+                           scalars={k: math.nan for k in self._scalar_names})

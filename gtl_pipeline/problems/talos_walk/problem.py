@@ -241,6 +241,8 @@ class TalosWalkProblem(Problem):
         }
         if opts["store_cost_terms"]:
             self.extra_names["cost_terms"] = list(COST_TERMS)
+        # the cost split of every trajectory as plain shard columns (scalar_cost_<term>; `gtl inspect` shows it)
+        self.scalar_names = [f"cost_{t}" for t in COST_TERMS]
         self._sym = None
 
     def __getstate__(self):
@@ -583,6 +585,7 @@ class TalosWalkProblem(Problem):
             extras["cost_terms"] = ca.vertcat(*C_rows)
         X_samples, U_samples = ca.vertcat(*X_rows), ca.vertcat(*U_rows)
         self.cost_terms_fn = ca.Function("cost_terms", [w, tau], [ca.vertcat(C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J)])
+        scalars = {n: ca.SX(v) for n, v in zip(self.scalar_names, (C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J))}
 
         knee_min = float(o["knee_min"])
         names = self.task_space.names
@@ -607,7 +610,7 @@ class TalosWalkProblem(Problem):
             return lbw, ubw, lbg_c, ubg_c
 
         return Transcription(w=w, g=g, J=J, tau=tau, X_samples=X_samples, T=T, U_samples=U_samples,
-                             bounds=bounds, extras=extras)
+                             bounds=bounds, extras=extras, scalars=scalars)
 
     # ------------------------------------------------------------------ guesses
     def initial_guess(self, tau) -> np.ndarray:
