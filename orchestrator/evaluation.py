@@ -45,12 +45,26 @@ def _solved(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None
     return batch.select(np.argsort(batch.task_id))
 
 
-def _control_model(ctx: Context, k_max: int):
-    """Regression on original optima of the (k_max+1) * N tasks that GTL-0 saw up to iteration k_max."""
+def _training_steps(ctx: Context, method, k: int) -> int:
+    """Gradient steps W^k has received in all: its own and those of the networks it started from."""
+    total, j = 0, k
+    while j is not None:
+        info = json.loads(ctx.rd.training_path(j).read_text()) if ctx.rd.training_path(j).exists() else {}
+        total += int(info.get("steps_run") or 0)
+        j = method.init_from(j)
+    return total
+
+
+def _control_model(ctx: Context, k_max: int, steps: int = 0):
+    """Regression on original optima of the (k_max+1) * N tasks that GTL-0 saw up to iteration k_max,
+    trained for `steps` gradient steps (the cumulative budget of W^{k_max}: equal data AND equal training;
+    0 = the config's budget)."""
+    import dataclasses
+
     from gtl_pipeline.training import save_checkpoint, train
 
     rd, cfg, problem = ctx.rd, ctx.cfg, ctx.problem
-    path = rd.control_checkpoint_path(k_max)
+    path = rd.control_checkpoint_path(k_max, steps)
     parts = [rd.shards_of(0, "trajectories").read_trajectories()]
     for k in range(1, k_max + 1):
         tasks = TaskSet(*sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k))
@@ -60,8 +74,9 @@ def _control_model(ctx: Context, k_max: int):
         return path, n_seen
     tau, X, T, _ = fit_targets(parts)
     set_torch_threads(cfg)
-    res = train(tau, X, T, cfg.training, cfg.network, **training_norm(ctx))
-    save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen,
+    training = dataclasses.replace(cfg.training, steps=steps) if steps else cfg.training
+    res = train(tau, X, T, training, cfg.network, **training_norm(ctx))
+    save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen, "steps": steps,
                                     "param_names": problem.task_space.names, "state_names": problem.state_names})
     return path, n_seen
 
@@ -120,7 +135,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
     originals = _solved(ctx, f"{prefix}originals", test, it)
     models = [(method.label(k), rd.checkpoint(k), k) for k in iterations]
     if control and iterations[-1] > 0 and method.guided(iterations[-1]):
-        path, n_seen = _control_model(ctx, iterations[-1])
+        path, n_seen = _control_model(ctx, iterations[-1], _training_steps(ctx, method, iterations[-1]))
         models.append((f"regression_control_{n_seen}tasks", path, None))
     ch = bundle.error_indices(problem)
     ok_orig = originals.outcome != "failed"

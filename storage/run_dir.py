@@ -126,9 +126,11 @@ class RunDir:
             raise RunDirError(f"evaluation file kind {kind!r}: expected one of {sorted(names)}")
         return self.evaluation_dir() / f"{prefix}{names[kind]}"
 
-    def control_checkpoint_path(self, k_max: int) -> Path:
-        """The equal-data Regression control of iterations 0..k_max (trained by the evaluation)."""
-        return self.evaluation_dir() / f"control_regression_upto_{int(k_max):03d}.pt"
+    def control_checkpoint_path(self, k_max: int, steps: int = 0) -> Path:
+        """The equal-data Regression control of iterations 0..k_max (trained by the evaluation for
+        `steps` gradient steps; 0 = the config's budget)."""
+        suffix = f"_steps{int(steps)}" if steps else ""
+        return self.evaluation_dir() / f"control_regression_upto_{int(k_max):03d}{suffix}.pt"
 
     def shard_path(self, k: int, kind: str, index: int, ext: str = "parquet") -> Path:
         """e.g. shard_path(0, 'trajectories', 3, 'mcap') -> iter_000/trajectories/shard_00003.mcap"""
