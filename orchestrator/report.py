@@ -54,7 +54,8 @@ def _table(runs: list[tuple[dict, dict]]) -> list[dict]:
                 e = err[key]
                 s = summarize_errors(e[np.isfinite(e)], REPORT_THRESHOLDS)
                 tk = f"{model}__T_vs_{ref}"
-                s["T_mean_abs"] = float(np.nanmean(err[tk])) if tk in err else float("nan")
+                eT = err[tk] if tk in err else np.array([np.nan])
+                s["T_mean_abs"] = float(np.mean(eT[np.isfinite(eT)])) if np.isfinite(eT).any() else float("nan")
                 per_run.append(s)
             if not per_run or all(p["n"] == 0 for p in per_run):
                 continue  # e.g. baselines have no guided solves
