@@ -34,7 +34,7 @@ SPLITS = {"test": lambda ev: (ev.seed, EV, ""),
           "validation": lambda ev: (ev.validation_seed, VALIDATION_ITERATION, "validation_")}
 
 
-def _solved(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0):
+def solve_set(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0):
     """Task shards + solutions under evaluation/<name>/ (idempotent), sorted by task id; `it` is
     the iteration number the shards are recorded under (EV for test tasks)."""
     folder = ctx.rd.evaluation_shards(name, "tasks", it)
@@ -68,7 +68,7 @@ def _control_model(ctx: Context, k_max: int, steps: int = 0):
     parts = [rd.shards_of(0, "trajectories").read_trajectories()]
     for k in range(1, k_max + 1):
         tasks = TaskSet(*sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k))
-        parts.append(_solved(ctx, f"control_originals_iter_{k:03d}", tasks, EV))
+        parts.append(solve_set(ctx, f"control_originals_iter_{k:03d}", tasks, EV))
     n_seen = sum(len(p) for p in parts)  # tasks seen, as GTL-0 counts them (failed solves included)
     if path.exists():
         return path, n_seen
@@ -132,7 +132,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
     space = central(problem.task_space, ev.central_fraction)
     test = TaskSet(*sample_tasks(space, ev.n_tasks, seed, it))
     tau = test.tau
-    originals = _solved(ctx, f"{prefix}originals", test, it)
+    originals = solve_set(ctx, f"{prefix}originals", test, it)
     models = [(method.label(k), rd.checkpoint(k), k) for k in iterations]
     if control and iterations[-1] > 0 and method.guided(iterations[-1]):
         path, n_seen = _control_model(ctx, iterations[-1], _training_steps(ctx, method, iterations[-1]))
@@ -146,7 +146,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
         # The folder is keyed by the checkpoint's checksum: a retrained network gets fresh guided
         # solves instead of silently reusing those of its predecessor.
         key = sha256_file(path)[:10]
-        guided = _solved(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
+        guided = solve_set(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
         ok_g = guided.outcome != "failed"
         e_orig = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
         e_guided = np.where(ok_g, norm_inf_error(Z_X, guided.X, ch), np.nan)

@@ -108,7 +108,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     from gtl_pipeline.plotting.report_figures import (plot_error_distributions, plot_sweep, plot_training_curves,
                                                       plot_trajectory_examples)
     from gtl_pipeline.training import load_checkpoint
-    from orchestrator.evaluation import EV, _solved
+    from orchestrator.evaluation import EV, solve_set
 
     run_dirs = [Path(r) for r in run_dirs]
     ctx = open_run(run_dirs[0], show_progress=show_progress)
@@ -155,12 +155,12 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     # Fig. 4: continuity along a sweep
     parameter = bundle.sweep_parameter or problem.task_space.names[0]
     values, sweep = _sweep(ctx, parameter, n_sweep)
-    sw_orig = _solved(ctx, f"sweep_{parameter}_originals", sweep, SWEEP_ITERATION)
+    sw_orig = solve_set(ctx, f"sweep_{parameter}_originals", sweep, SWEEP_ITERATION)
     Z_X, Z_T = nets[last_name].predict(sweep.tau)
     from storage.atomic import sha256_file
 
     key = sha256_file(rd.checkpoint(last))[:10]
-    sw_guided = _solved(ctx, f"sweep_{parameter}_guided_{last_name}_{key}", sweep, SWEEP_ITERATION,
+    sw_guided = solve_set(ctx, f"sweep_{parameter}_guided_{last_name}_{key}", sweep, SWEEP_ITERATION,
                         Z_X=Z_X, Z_T=Z_T, rho=method.rho(max(last, 1)) or cfg.gtl.rho)
     ch = channels[0]
     ci = problem.state_names.index(ch)
@@ -220,7 +220,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
             for m, v in result.get("prediction_feasibility", {}).items()], "",
           "## Figures", "",
           "![trajectories](fig_trajectories.png)", "",
-          f"![continuity](fig_continuity.png)", "",
+          "![continuity](fig_continuity.png)", "",
           f"Jumps (adjacent differences > {thr} {unit} and > 5x the median one) along {parameter} ({n_sweep} values): "
           + ", ".join(f"{k}: {v}" for k, v in jumps.items()), "",
           "![errors](fig_errors.png)", "", "![training](fig_training.png)", ""]
