@@ -147,3 +147,16 @@ def test_feasibility_levels_are_reported_per_prediction():
     assert [r["passed"] for r in out["reports"]] == [True, False, False]
     assert [r["levels"]["dynamic"] for r in out["reports"]] == [True, True, False]
     assert out["levels"] == {"executable": pytest.approx(1 / 3), "dynamic": pytest.approx(2 / 3)}
+
+
+def test_walking_predictions_get_both_feasibility_levels(walk):
+    cache, ref = walk
+    smooth = get_bundle("talos_walk").make_problem({"name": "talos_walk", "variant": "smooth"})
+    names = smooth.task_space.names
+    tau = np.array([[ref.tau[n] for n in names]] * 2)
+    X = np.stack([ref.X, ref.X])
+    X[1, :, 4] -= 0.3  # leaning far forward: CoP outside the sole, a dynamic failure
+    out = validate_batch(WALK, names, tau, X, [ref.T, ref.T], tolerances={"periodicity": None},
+                         problem_config={"name": "talos_walk", "variant": "smooth"})
+    assert set(out["levels"]) == {"executable", "dynamic"}
+    assert [r["levels"]["dynamic"] for r in out["reports"]] == [True, False]

@@ -495,6 +495,12 @@ class WalkingValidator(Validator):
 
     tolerances_cls = WalkingTolerances
     config_tolerances = CONFIG_TOLERANCES
+    # Dynamically feasible (issue 9's first level): the implied stance wrench inside the friction cone
+    # with the CoP in the sole, torques and velocities within limits, the swing foot above the ground,
+    # and the landing within 2 cm / 0.05 rad of the target; not the mm-level consistency checks.
+    levels = {"dynamic": (("normal_force", "friction", "cop", "torque_limit", "joint_velocity_limit",
+                           "joint_position_limit", "swing_foot_penetration", "landing_position",
+                           "landing_orientation"), {"landing_position": 0.02, "landing_orientation": 0.05})}
 
     def __init__(self, model_cache: ModelCache | None = None):
         self._cache = model_cache
