@@ -201,13 +201,11 @@ def main():
     ap.add_argument("--set", nargs="*", default=[], help="problem option overrides key=value (YAML values)")
     ap.add_argument("--summary-only", action="store_true")
     a = ap.parse_args()
-    section = yaml.safe_load(open(a.config))["problem"]
-    for kv in a.set:
-        k, v = kv.split("=", 1)
-        section[k] = yaml.safe_load(v)
-    from gtl_pipeline.problems.registry import make_problem
+    from gtl_pipeline.config import load_config
 
-    ts = make_problem(section).task_space
+    cfg = load_config(a.config, {f"problem.{k}": yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)})
+    section = cfg.problem
+    ts = cfg.make_problem().task_space
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "results.jsonl")
     if not a.summary_only:

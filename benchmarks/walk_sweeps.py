@@ -68,13 +68,11 @@ def main():
     ap.add_argument("--only", choices=["sens", "jumps"], default=None)
     ap.add_argument("--summary-only", action="store_true")
     a = ap.parse_args()
-    section = yaml.safe_load(open(a.config))["problem"]
-    for kv in a.set:
-        k, v = kv.split("=", 1)
-        section[k] = yaml.safe_load(v)
-    from gtl_pipeline.problems.registry import make_problem
+    from gtl_pipeline.config import load_config
 
-    ts = make_problem(section).task_space
+    cfg = load_config(a.config, {f"problem.{k}": yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)})
+    section = cfg.problem
+    ts = cfg.make_problem().task_space
     names, lo, hi = ts.names, ts.low, ts.high
     centre = 0.5 * (lo + hi)
     sweeps = {"jumps": [_pick(names, "step_length"), _pick(names, "duration", "T_min"),

@@ -1,7 +1,6 @@
 """The method interface (see the package docstring) and the iteration loop every method shares."""
 from __future__ import annotations
 
-import time
 from abc import ABC, abstractmethod
 
 from gtl_pipeline.checks import ConfigError
@@ -53,7 +52,3 @@ class Method(ABC):
 
 class RunComplete(ConfigError):
     """The method said stop: no further iteration is run (not an error of the run)."""
-
-
-def now() -> float:
-    return time.perf_counter()
