@@ -115,7 +115,8 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     rd, cfg, problem, bundle = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle
     out = Path(out_dir) if out_dir else rd.root / "report"
     out.mkdir(parents=True, exist_ok=True)
-    runs = [_load_results(open_run(r, show_progress=False).rd) for r in run_dirs]
+    ctxs = [ctx] + [open_run(r, show_progress=False) for r in run_dirs[1:]]
+    runs = [_load_results(c.rd) for c in ctxs]
     result, errors = runs[0]
     method = get_method(cfg)
     unit = bundle.metric.unit
@@ -203,7 +204,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     # report.md
     manifest = rd.load()
     wall = sum(float(v.get("wall_s", 0.0)) for v in manifest["iterations"].values())
-    seeds = [(c.cfg.gtl.seed, c.cfg.training.seed) for c in (open_run(r, show_progress=False) for r in run_dirs)]
+    seeds = [(c.cfg.gtl.seed, c.cfg.training.seed) for c in ctxs]
     md = [f"# {problem.name}: {method.name} ({rd.root.name})", "",
           f"- runs: {len(run_dirs)} ({', '.join(str(r) for r in run_dirs)}); seeds (gtl, training): {seeds}",
           f"- N = {cfg.gtl.n_tasks} tasks per iteration, iterations {sorted(models.values())}, rho = {cfg.gtl.rho}, "
