@@ -45,7 +45,8 @@ def _config(base: dict, root: Path, name: str, **sections) -> Path:
     return path
 
 
-def _run(root: Path, name: str, cfg_path: Path, iterations: int, split: str = "test", control: bool = True) -> dict:
+def _run(root: Path, name: str, cfg_path: Path, iterations: int, split: str = "test", control: bool = True,
+         originals_from: Path | None = None) -> dict:
     from orchestrator.evaluation import evaluate_run
     from orchestrator.iteration import run
     from storage import RunDir
@@ -55,7 +56,7 @@ def _run(root: Path, name: str, cfg_path: Path, iterations: int, split: str = "t
     t0 = time.perf_counter()
     if len(done) < iterations:
         run(run_dir, cfg_path if not done else None, iterations - len(done), show_progress=False)
-    res = evaluate_run(run_dir, control=control, show_progress=False, split=split)
+    res = evaluate_run(run_dir, control=control, show_progress=False, split=split, originals_from=originals_from)
     print(f"  {name}: {len(done)} -> {iterations} iterations, {time.perf_counter() - t0:.0f} s", flush=True)
     return res
 
@@ -75,7 +76,9 @@ def table2(a, base):
             cfg = _config(base, root, name, gtl={"method": method, "n_tasks": a.n, "rho": a.rho, "seed": seed,
                                                  "max_iterations": a.iterations, **extra},
                           training={"seed": seed})
-            _run(root, name, cfg, a.iterations)
+            first = root / f"gtl0_N{a.n}_rho{a.rho:g}_seed{seed}"  # same problem and test split: reuse its optima
+            _run(root, name, cfg, a.iterations, control=method in a.control_for,
+                 originals_from=first if method != "gtl0" and (first / "evaluation").is_dir() else None)
             names.append(root / name)
         md = write_report(names, root / f"report_{method}_N{a.n}", n_sweep=a.sweep, show_progress=False)
         print(f"{method}: {md}")
@@ -128,6 +131,9 @@ def main():
     ap.add_argument("--rhos", type=float, nargs="+", default=[0.3, 1, 3, 10, 30])
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--sweep", type=int, default=101)
+    ap.add_argument("--control-for", nargs="+", default=["gtl0", "gtl"], choices=["gtl0", "gtl"],
+                    help="table2: methods whose runs train and evaluate the equal-data Regression control "
+                         "(with the same N, seed and iterations the control is the same for both)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a config value in every run (YAML value), e.g. --set training.steps=10000")
     a = ap.parse_args()

@@ -60,12 +60,24 @@ network:
   n_up: 5
   kernel_size: 5
 training:
-  epochs: 300
+  # A budget in gradient steps with a cosine schedule; the returned weights are those of the evaluation
+  # with the best validation mean of the metric (norm-inf on the 12 joint positions, rad). The schedule
+  # is the one chosen on the swing-up's validation split (configs/swingup.yaml); the walking training
+  # curves (gtl report) show where it converges. The old 300-epoch early-stopped fit was still
+  # improving at epoch 298.
+  steps: 6000
   batch_size: 32
   lr: 0.001
-  patience: 40
+  warmup_steps: 300
+  lr_schedule: cosine
+  min_lr: 1.0e-5
+  eval_every: 250
+  patience: 0
+  loss: problem           # the guided penalty's norm (problem.channel_scales / T_scale)
+  select: metric
+  select_statistic: mean
   seed: 0
-  num_threads: 0
+  num_threads: 2          # training runs between solve stages, when both cores are free (2300 vs 1160 trajectories/s)
 execution:
   executor: process
   workers: 0

@@ -287,8 +287,10 @@ def _train(run_dir, k):
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--split", type=click.Choice(["test", "validation"]), default="test", show_default=True,
               help="Held-out test tasks (report) or validation tasks (choose settings).")
+@click.option("--originals-from", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Copy the held-out original optima from this run (same problem and split) instead of solving them.")
 @_fail_cleanly
-def evaluate(run_dir, no_control, as_json, split):
+def evaluate(run_dir, no_control, as_json, split, originals_from):
     """Held-out errors of every iteration's network (vs original optimum and vs guided solution).
 
     `--split validation` evaluates on the validation tasks (evaluation.validation_seed): use it for
@@ -296,7 +298,8 @@ def evaluate(run_dir, no_control, as_json, split):
     from orchestrator.evaluation import evaluate_run, format_evaluation
 
     with _lock_existing_run(run_dir):  # a second command on the same run refuses
-        result = evaluate_run(run_dir, control=not no_control, show_progress=not as_json, split=split)
+        result = evaluate_run(run_dir, control=not no_control, show_progress=not as_json, split=split,
+                              originals_from=originals_from)
     if as_json:
         _echo_json(result)
     else:

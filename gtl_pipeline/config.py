@@ -62,6 +62,9 @@ class GTLConfig:
     # channels, in the metric's unit) falls below this, or when the primal residual stops decreasing.
     admm_tol: float = 1e-3
     warm_start_from_targets: bool = True
+    # Full GTL: start each re-solve from the task's previous primal-dual iterate (kept beside the
+    # shards, storage/iterates.py), falling back to the Z warm start; false: from Z, like GTL-0.
+    warm_start_from_iterates: bool = True
     # How many of the latest iterations' solutions W^k is trained on: 1 = only iteration k (the
     # paper's GTL-0, warm-started from W^{k-1}); 0 = all iterations so far (nothing solved is wasted).
     train_window: int = 1
@@ -80,7 +83,7 @@ class GTLConfig:
         check_int("max_iterations", self.max_iterations, 1, 10_000)
         check_float("admm_tol", self.admm_tol, 0.0)
         check_int("train_window", self.train_window, 0)
-        for name in ("warm_start_from_targets", "warm_start_network"):
+        for name in ("warm_start_from_targets", "warm_start_from_iterates", "warm_start_network"):
             check(isinstance(getattr(self, name), bool), name, f"must be true or false, got {getattr(self, name)!r}")
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors
 from orchestrator.methods import get_method
 from orchestrator.sampling import EVALUATION_ITERATION, VALIDATION_ITERATION, central, sample_tasks
-from orchestrator.stages import (Context, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage,
+from orchestrator.stages import (Context, StageError, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage,
                                  training_norm, write_tasks)
 from orchestrator.validate import validate_predictions
 from storage.atomic import atomic_write_bytes, sha256_file
@@ -114,9 +114,29 @@ def _baseline_rows(ctx: Context, tau, originals, ok_orig, ch, rows, errors, feas
     return names
 
 
-def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, split: str = "test") -> dict:
+def adopt_originals(ctx: Context, source_run, name: str, tasks: TaskSet, it: int) -> int:
+    """Copy the original optima of evaluation set `name` from another run instead of re-solving
+    them; refused unless that run has the same problem config and the very same tasks."""
+    src = open_run(source_run, show_progress=False)
+    if src.cfg.problem != ctx.cfg.problem:
+        raise StageError(f"--originals-from {src.rd.root}: its problem config differs from this run's")
+    src_tasks = src.rd.evaluation_shards(name, "tasks", it)
+    found = [b for _, b in src_tasks.read_tasks()]
+    ids = np.concatenate([b.task_id for b in found]) if found else np.zeros(0, int)
+    tau = np.concatenate([b.tau for b in found]) if found else np.zeros((0, tasks.tau.shape[1]))
+    if not (np.array_equal(ids, tasks.task_ids) and np.array_equal(tau, tasks.tau)):
+        raise StageError(f"--originals-from {src.rd.root}: its {name!r} tasks are not this run's "
+                         "(evaluation seed, n_tasks or central_fraction differ)")
+    n = ctx.rd.evaluation_shards(name, "tasks", it).adopt(src_tasks)
+    return n + ctx.rd.evaluation_shards(name, "trajectories", it).adopt(src.rd.evaluation_shards(name, "trajectories", it))
+
+
+def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, split: str = "test",
+                 originals_from=None) -> dict:
     """Errors of every iteration's network on held-out tasks: `split` 'test' (evaluation.seed, for
-    reporting only) or 'validation' (evaluation.validation_seed, for every choice of settings)."""
+    reporting only) or 'validation' (evaluation.validation_seed, for every choice of settings).
+    `originals_from`: another run (same problem, same split) whose original optima are copied
+    instead of re-solved."""
     from gtl_pipeline.training import load_checkpoint
 
     ctx = open_run(run_dir, show_progress=show_progress)
@@ -132,6 +152,8 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
     space = central(problem.task_space, ev.central_fraction)
     test = TaskSet(*sample_tasks(space, ev.n_tasks, seed, it))
     tau = test.tau
+    if originals_from is not None:
+        adopt_originals(ctx, originals_from, f"{prefix}originals", test, it)
     originals = solve_set(ctx, f"{prefix}originals", test, it)
     models = [(method.label(k), rd.checkpoint(k), k) for k in iterations]
     if control and iterations[-1] > 0 and method.guided(iterations[-1]):

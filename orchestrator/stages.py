@@ -38,12 +38,16 @@ class NotEnoughSolvesError(StageError):
 
 @dataclass
 class TaskSet:
-    """The tasks one iteration solves: ids, tau and (full GTL) the multipliers they carry."""
+    """The tasks one iteration solves: ids, tau and (full GTL) the multipliers they carry, the
+    previous primal-dual iterate to start from (`warm`: dict of warm_w/warm_lam_g/warm_lam_x, see
+    storage.TaskBatch) and whether their solves keep iterates for the next iteration."""
 
     task_ids: np.ndarray
     tau: np.ndarray
     lam_X: np.ndarray | None = None
     lam_T: np.ndarray | None = None
+    warm: dict | None = None
+    keep_iterates: bool = False
 
     def __len__(self) -> int:
         return len(self.task_ids)
@@ -60,8 +64,9 @@ class Context:
     show_progress: bool = True
     cache: dict = field(default_factory=dict)
 
-    def meta(self, iteration: int, rho: float = 0.0) -> ShardMeta:
-        return ShardMeta(**self.problem.describe(), iteration=iteration, rho=rho, gamma=self.cfg.gtl.gamma)
+    def meta(self, iteration: int, rho: float = 0.0, keep_iterates: bool = False) -> ShardMeta:
+        return ShardMeta(**self.problem.describe(), iteration=iteration, rho=rho, gamma=self.cfg.gtl.gamma,
+                         keep_iterates=keep_iterates)
 
 
 def check_run_config(cfg: RunConfig) -> None:
@@ -142,13 +147,14 @@ def write_tasks(ctx: Context, folder: ShardFolder, tasks: TaskSet, iteration: in
     """Split tasks into shards of `folder` (skipping shards already written identically).
 
     `iteration` is the iteration that will solve them (targets for k+1 live in iteration k's folder)."""
-    meta = ctx.meta(iteration, rho=rho)
+    meta = ctx.meta(iteration, rho=rho, keep_iterates=tasks.keep_iterates)
     paths = []
     for i, sl in enumerate(shard_slices(len(tasks), ctx.cfg.gtl.shard_size)):
         path = folder.path(i)
         pick = (lambda a: None if a is None else a[sl])  # noqa: E731
+        warm = {k: v[sl] for k, v in (tasks.warm or {}).items()}
         batch = TaskBatch(task_id=tasks.task_ids[sl], iteration=iteration, tau=tasks.tau[sl],
-                          Z_X=pick(Z_X), Z_T=pick(Z_T), lam_X=pick(tasks.lam_X), lam_T=pick(tasks.lam_T))
+                          Z_X=pick(Z_X), Z_T=pick(Z_T), lam_X=pick(tasks.lam_X), lam_T=pick(tasks.lam_T), **warm)
         if folder.prepare(i):
             write_task_shard(path, meta, batch)
             folder.record(path, len(batch))

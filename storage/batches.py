@@ -15,7 +15,7 @@ import numpy as np
 
 FORMAT_VERSION = 1
 OUTCOMES = ("solved", "acceptable", "failed")
-STARTS = ("cold", "warm", "cold_fallback")
+STARTS = ("cold", "warm", "cold_fallback", "warm_iterate")  # warm_iterate: from a stored primal-dual iterate
 
 
 @dataclass
@@ -39,6 +39,7 @@ class ShardMeta:
     gamma: float = 1.0
     format_version: int = FORMAT_VERSION
     position_names: list[str] | None = None
+    keep_iterates: bool = False  # task shards: the worker writes its solves' iterates (storage/iterates.py)
 
     def __post_init__(self) -> None:
         self.param_names = [str(s) for s in self.param_names]
@@ -51,6 +52,7 @@ class ShardMeta:
             raise ValueError(f"ShardMeta.scalar_names: names must be non-empty and unique, got {self.scalar_names}")
         self.L_T, self.iteration, self.format_version = int(self.L_T), int(self.iteration), int(self.format_version)
         self.rho, self.gamma = float(self.rho), float(self.gamma)
+        self.keep_iterates = bool(self.keep_iterates)
         if len(self.param_units) != len(self.param_names):
             raise ValueError(f"ShardMeta.param_units: {len(self.param_units)} units for {len(self.param_names)} parameters")
         for name in ("param_names", "state_names", "control_names"):
@@ -185,7 +187,10 @@ class _Batch:
 
 @dataclass(eq=False)
 class TaskBatch(_Batch):
-    """A worker's input: the tasks tau and, for guided iterations, the targets Z and multipliers."""
+    """A worker's input: the tasks tau and, for guided iterations, the targets Z and multipliers.
+
+    `warm_w`, `warm_lam_g`, `warm_lam_x` (optional, all or none, [n, n_w] / [n, n_g] / [n, n_w]): a
+    previous primal-dual iterate per task to start the solve from (full GTL); a row with NaN has none."""
 
     task_id: np.ndarray
     iteration: int
@@ -194,14 +199,24 @@ class TaskBatch(_Batch):
     Z_T: np.ndarray | None = None
     lam_X: np.ndarray | None = None
     lam_T: np.ndarray | None = None
+    warm_w: np.ndarray | None = None
+    warm_lam_g: np.ndarray | None = None
+    warm_lam_x: np.ndarray | None = None
 
     _SPEC: ClassVar = {
         "task_id": (np.int64, 1), "tau": (np.float64, 2),
         "Z_X": (np.float64, 3), "Z_T": (np.float64, 1), "lam_X": (np.float64, 3), "lam_T": (np.float64, 1),
+        "warm_w": (np.float64, 2), "warm_lam_g": (np.float64, 2), "warm_lam_x": (np.float64, 2),
     }
+    WARM: ClassVar[tuple[str, ...]] = ("warm_w", "warm_lam_g", "warm_lam_x")
 
     def __post_init__(self) -> None:
         self._coerce()
+        given = [getattr(self, k) is not None for k in self.WARM]
+        if any(given) and not all(given):
+            raise ValueError(f"TaskBatch.{'/'.join(self.WARM)}: give all or none")
+        if all(given) and self.warm_lam_x.shape != self.warm_w.shape:
+            raise ValueError(f"TaskBatch.warm_lam_x: shape {self.warm_lam_x.shape} != warm_w's {self.warm_w.shape}")
 
     def validate(self, meta: ShardMeta) -> "TaskBatch":
         """Raise ValueError naming the field whose shape disagrees with meta."""

@@ -97,6 +97,9 @@ def task_table(meta: ShardMeta, batch: TaskBatch) -> pa.Table:
     batch.validate(meta)
     cols = _common_columns(meta, batch)
     cols.update(_guide_columns(batch))
+    for name in TaskBatch.WARM:
+        if getattr(batch, name) is not None:
+            cols[name] = _tensor(getattr(batch, name))
     return pa.table(cols).replace_schema_metadata(_schema_metadata(meta, "tasks"))
 
 
@@ -240,8 +243,15 @@ def read_task_shard(path: str | os.PathLike) -> tuple[ShardMeta, TaskBatch]:
     meta, table = _read(path, "tasks")
     try:
         _check_iteration(path, meta, table)
+        warm = {}
+        for name in TaskBatch.WARM:
+            if name in table.column_names:
+                width = table.schema.field(name).type.shape if hasattr(table.schema.field(name).type, "shape") else None
+                if not width or len(width) != 1:
+                    raise ShardError(path, f"column {name!r} is {table.schema.field(name).type}, expected a 1-D tensor per row")
+                warm[name] = _tensor_np(path, table, name, (int(width[0]),))
         batch = TaskBatch(task_id=_np(path, table, "task_id"), iteration=meta.iteration,
-                          tau=_tensor_np(path, table, "tau", (meta.m,)), **_guides(path, meta, table))
+                          tau=_tensor_np(path, table, "tau", (meta.m,)), **_guides(path, meta, table), **warm)
         return meta, batch.validate(meta)
     except (ValueError, pa.ArrowException) as exc:
         raise _fail(path, exc) from exc

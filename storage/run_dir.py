@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
-from .atomic import atomic_write_bytes, sha256_file
+from .atomic import atomic_path, atomic_write_bytes, sha256_file
 from .errors import CorruptShardError, RunDirError, RunLockedError
 
 MANIFEST = "manifest.json"
@@ -476,6 +476,36 @@ class ShardFolder:
 
     def record_mcap(self, parquet: str | os.PathLike, rows: int) -> None:
         self.run_dir.record_shard(self.iteration, "mcap", self.mcap_path_of(parquet), rows)
+
+    def adopt(self, src: "ShardFolder") -> int:
+        """Copy another run's finished shards of a folder (each verified, with its MCAP side file when
+        that is finished too) into this one and record them; shards already finished here are kept.
+        Why: several runs with the same problem and test split need the same original optima, which
+        cost as much to solve as everything else (the caller checks that they are the same tasks).
+        Returns how many shards were copied."""
+        import shutil
+
+        copied = []
+        for path in src.verified():
+            entry = src.run_dir.shard_entry(path)
+            dst = self.folder / path.name
+            if self.run_dir.shard_is_complete(self.iteration, self.kind, dst):
+                continue
+            self.run_dir.prepare_shard(self.iteration, self.kind, dst)
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(path, tmp)
+            items = [(self.iteration, self.kind, dst, entry["rows"], entry.get("extra"))]
+            mcap = self.mcap_path_of(path)
+            if src.run_dir.shard_is_complete(src.iteration, "mcap", mcap):
+                self.run_dir.prepare_shard(self.iteration, "mcap", self.mcap_path_of(dst))
+                with atomic_path(self.mcap_path_of(dst)) as tmp:
+                    shutil.copyfile(mcap, tmp)
+                items.append((self.iteration, "mcap", self.mcap_path_of(dst), entry["rows"], None))
+            recorded = self.run_dir.record_shards(items)
+            if recorded[0]["sha256"] != entry["sha256"]:  # the copy must be what the source vouched for
+                raise CorruptShardError(dst, f"copied from {path} but its checksum differs from the source's")
+            copied.append(dst)
+        return len(copied)
 
     def recorded(self) -> list[Path]:
         """Finished shards of this folder according to the manifest, in index order."""

@@ -78,6 +78,14 @@ def test_full_gtl_end_to_end(tmp_path):
     np.testing.assert_allclose(y1.lam_X[o1], 1.0 * (y0.X[o0] - Z_X), atol=1e-9)
     np.testing.assert_allclose(y1.lam_T[o1], 1.0 * (y0.T[o0] - Z_T), atol=1e-9)
     assert np.abs(y1.lam_X).max() > 1e-4  # the multipliers are not trivially zero
+    # iteration 1 re-solves each task from its iteration-0 primal-dual iterate (kept beside the shard)
+    from storage.iterates import iterate_path, read_iterates
+
+    assert set(y1.start) <= {"warm_iterate", "warm", "cold_fallback"} and (y1.start == "warm_iterate").mean() >= 0.5
+    kept = [read_iterates(iterate_path(p)) for p in rd.shards_of(0, "trajectories").recorded()]
+    assert all(k is not None for k in kept) and sum(len(k["task_id"]) for k in kept) == 6
+    last_it = summaries[-1]["iteration"]
+    assert not any(iterate_path(p).exists() for p in rd.shards_of(last_it, "trajectories").recorded())
     # every iteration after 0 records the ADMM residuals; the run stopped by its rule or the budget
     assert all("primal_residual_mean" in s for s in summaries[1:])
     assert summaries[-1]["stop"] and len(summaries) <= 3
@@ -103,3 +111,81 @@ def test_full_gtl_refuses_alpha_zero(tmp_path):
     with pytest.raises(ConfigError, match="^gtl.alpha"):
         _run_gtl(tmp_path, alpha=0.0)
     assert not (tmp_path / "run").exists()
+
+
+def test_iterate_warm_start_saves_solver_iterations(tmp_path):
+    """Re-solving full GTL's fixed tasks from their previous primal-dual point takes fewer Ipopt
+    iterations than starting from the prediction Z (the same guided problems: same W^0, Lambda^0)."""
+    from storage import RunDir
+
+    its = {}
+    for flag in (True, False):
+        (tmp_path / str(flag)).mkdir()
+        _run_gtl(tmp_path / str(flag), admm_tol=0.0, max_iterations=2, warm_start_from_iterates=flag)
+        y1 = RunDir(tmp_path / str(flag) / "run").shards_of(1, "trajectories").read_trajectories()
+        its[flag] = y1
+    o = [np.argsort(its[f].task_id) for f in (True, False)]
+    np.testing.assert_allclose(its[True].Z_X[o[0]], its[False].Z_X[o[1]])  # the same guided problems
+    np.testing.assert_allclose(its[True].X[o[0]], its[False].X[o[1]], atol=1e-4)  # the same optima
+    assert set(its[False].start) <= {"warm", "cold_fallback"}
+    assert np.mean(its[True].iterations) < np.mean(its[False].iterations)
+
+
+def test_iterates_round_trip_and_a_bad_file_is_no_hint(tmp_path):
+    from storage import ShardMeta, TaskBatch, read_task_shard, write_task_shard
+    from storage.iterates import read_iterates, write_iterates
+
+    rng = np.random.default_rng(1)
+    w, g = rng.normal(size=(3, 7)), rng.normal(size=(3, 5))
+    path = write_iterates(tmp_path / "a.iterate.npz", [4, 5, 6], w, g, -w)
+    back = read_iterates(path)
+    np.testing.assert_array_equal(back["w"], w)
+    np.testing.assert_array_equal(back["lam_g"], g)
+    path.write_bytes(path.read_bytes()[:50])  # truncated
+    assert read_iterates(path) is None
+    assert read_iterates(tmp_path / "missing.iterate.npz") is None
+    with pytest.raises(ValueError, match="lam_x"):
+        write_iterates(tmp_path / "b.iterate.npz", [1], w[:1], g[:1], w[:1, :3])
+    # task shards carry the iterate as warm-start columns (all three or none)
+    meta = ShardMeta(problem="p", param_names=["a"], param_units=["m"], state_names=["x", "v"], control_names=["u"],
+                     L_T=4, iteration=1, rho=1.0, keep_iterates=True)
+    Z = rng.normal(size=(3, 4, 2))
+    batch = TaskBatch(task_id=[4, 5, 6], iteration=1, tau=rng.normal(size=(3, 1)), Z_X=Z, Z_T=np.ones(3),
+                      warm_w=w, warm_lam_g=g, warm_lam_x=-w)
+    m2, b2 = read_task_shard(write_task_shard(tmp_path / "t.parquet", meta, batch))
+    assert m2.keep_iterates
+    np.testing.assert_array_equal(b2.warm_lam_g, g)
+    np.testing.assert_array_equal(b2.warm_lam_x, -w)
+    with pytest.raises(ValueError, match="all or none"):
+        TaskBatch(task_id=[4, 5, 6], iteration=1, tau=rng.normal(size=(3, 1)), warm_w=w)
+
+
+def test_evaluation_adopts_the_originals_of_a_run_with_the_same_tasks(tmp_path):
+    """A second run with the same problem and test split copies the held-out optima (verified, the
+    same checksums) instead of re-solving them; a different split is refused before anything is copied."""
+    from orchestrator.evaluation import evaluate_run
+    from orchestrator.stages import StageError
+    from storage import RunDir
+
+    for name in ("a", "b", "c"):
+        (tmp_path / name).mkdir()
+    _run_gtl(tmp_path / "a", admm_tol=0.0, max_iterations=1)
+    _run_gtl(tmp_path / "b", admm_tol=0.0, max_iterations=1, seed=3)  # other training tasks, same test split
+    evaluate_run(tmp_path / "a" / "run", control=False, show_progress=False)
+    evaluate_run(tmp_path / "b" / "run", control=False, show_progress=False, originals_from=tmp_path / "a" / "run")
+    ra, rb = RunDir(tmp_path / "a" / "run"), RunDir(tmp_path / "b" / "run")
+    from orchestrator.sampling import EVALUATION_ITERATION as EV
+
+    fa, fb = (r.evaluation_shards("originals", "trajectories", EV) for r in (ra, rb))
+    assert [p.name for p in fa.recorded()] == [p.name for p in fb.recorded()] and fb.recorded()
+    assert [ra.shard_entry(p)["sha256"] for p in fa.recorded()] == [rb.shard_entry(p)["sha256"] for p in fb.recorded()]
+    # a run whose test split differs is refused
+    cfg = yaml.safe_load((tmp_path / "b" / "gtl.yaml").read_text())
+    cfg["evaluation"]["seed"] = 77
+    (tmp_path / "c" / "gtl.yaml").write_text(yaml.safe_dump(cfg))
+    from orchestrator.iteration import run
+
+    run(tmp_path / "c" / "run", tmp_path / "c" / "gtl.yaml", iterations=1, show_progress=False)
+    with pytest.raises(StageError, match="tasks are not this run's"):
+        evaluate_run(tmp_path / "c" / "run", control=False, show_progress=False, originals_from=tmp_path / "a" / "run")
+    assert not RunDir(tmp_path / "c" / "run").evaluation_shards("originals", "trajectories", EV).recorded()

@@ -7,7 +7,11 @@ existing output instead of recomputing; a corrupt output is moved aside (never s
 
 Guided tasks (a task shard with targets Z) are warm-started from Z: a cold start from the default
 guess would ignore the network and defeat GTL. A guided solve that fails is retried once from the
-cold guess and recorded as start='cold_fallback'.
+cold guess and recorded as start='cold_fallback'. A task that carries a previous primal-dual
+iterate (full GTL re-solving its fixed tasks) starts from it instead (start='warm_iterate'), with
+Ipopt's warm-start options; should that fail, the Z warm start and then the cold guess follow. A
+task shard with `keep_iterates` makes the worker write its solves' iterates beside its output
+(storage/iterates.py) for the next iteration.
 """
 from __future__ import annotations
 
@@ -21,9 +25,10 @@ import numpy as np
 
 from gtl_pipeline.problems.base import Problem, SolveResult
 from gtl_pipeline.problems.registry import make_problem
-from gtl_pipeline.problems.solver import ProblemSolver
+from gtl_pipeline.problems.solver import Iterate, ProblemSolver
 from storage import (ShardError, ShardFolder, ShardMeta, TrajectoryBatch, read_task_shard, read_trajectory_shard,
                      write_mcap_shard, write_trajectory_shard)
+from storage.iterates import iterate_path, write_iterates
 
 _SOLVERS: dict[str, tuple[Problem, ProblemSolver]] = {}
 
@@ -57,21 +62,52 @@ class ShardReport:
         return asdict(self)
 
 
+def _add_cost(res: SolveResult, failed: SolveResult | None) -> SolveResult:
+    if failed is not None:  # the failed attempt was paid for too
+        res.solve_time_s += failed.solve_time_s
+        res.wall_time_s += failed.wall_time_s
+    return res
+
+
 def solve_task(solver: ProblemSolver, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
-               warm_from_targets: bool = True) -> SolveResult:
-    """One task, with the GTL warm-start policy and the recorded cold fallback."""
+               warm_from_targets: bool = True, iterate: Iterate | None = None) -> SolveResult:
+    """One task, with the GTL warm-start policy and the recorded fallbacks.
+
+    `iterate`: a previous primal-dual point (w, lam_g, lam_x) of this task's NLP to start from."""
     problem = solver.problem
     guided = Z_X is not None and rho > 0
     kw = dict(Z_X=Z_X, Z_T=Z_T, lam_X=lam_X, lam_T=lam_T, rho=rho, gamma=gamma) if guided else {}
+    first = None
+    if iterate is not None:
+        first = solver.solve(tau, warm=iterate, warm_duals=True, start="warm_iterate", **kw)
+        if first.success:
+            return first
     if guided and warm_from_targets:
-        res = solver.solve(tau, x0=problem.guess_from_trajectory(tau, Z_X, Z_T), start="warm", **kw)
+        res = _add_cost(solver.solve(tau, x0=problem.guess_from_trajectory(tau, Z_X, Z_T), start="warm", **kw), first)
         if res.success:
             return res
-        fallback = solver.solve(tau, start="cold_fallback", **kw)
-        fallback.solve_time_s += res.solve_time_s  # the failed attempt was paid for too
-        fallback.wall_time_s += res.wall_time_s
-        return fallback
-    return solver.solve(tau, **kw)
+        return _add_cost(solver.solve(tau, start="cold_fallback", **kw), res)
+    return _add_cost(solver.solve(tau, start="cold_fallback" if first is not None else None, **kw), first)
+
+
+def _iterate_of(tasks, i: int, solver: ProblemSolver) -> Iterate | None:
+    """Row i's stored iterate as a warm start, or None (no columns, a NaN row or a size mismatch)."""
+    if tasks.warm_w is None:
+        return None
+    w, lam_g, lam_x = tasks.warm_w[i], tasks.warm_lam_g[i], tasks.warm_lam_x[i]
+    if w.shape != (solver.n_w,) or lam_g.shape != (solver.n_g,) or not (
+            np.isfinite(w).all() and np.isfinite(lam_g).all() and np.isfinite(lam_x).all()):
+        return None
+    return Iterate(w, lam_g, lam_x)
+
+
+def _write_iterates(out: Path, task_ids, results: list[SolveResult], solver: ProblemSolver) -> None:
+    n = len(results)
+    W, G, L = (np.full((n, d), np.nan) for d in (solver.n_w, solver.n_g, solver.n_w))
+    for j, r in enumerate(results):
+        if r.success and r.w is not None:
+            W[j], G[j], L[j] = r.w, r.lam_g, r.lam_x
+    write_iterates(iterate_path(out), task_ids, W, G, L)
 
 
 def result_row(task_id: int, tau, res: SolveResult, Z_X=None, Z_T=None, lam_X=None, lam_T=None) -> dict:
@@ -122,17 +158,21 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     if tmeta.param_names != problem.task_space.names:
         raise ShardError(task_shard, f"task parameters {tmeta.param_names} do not match problem "
                                      f"{problem.name}'s {problem.task_space.names}")
-    rows = []
+    rows, results = [], []
     for i, task_id in enumerate(tasks.task_id):
         pick = lambda a: None if a is None else a[i]  # noqa: E731
         Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
-        res = solve_task(solver, tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets)
+        res = solve_task(solver, tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
+                         iterate=_iterate_of(tasks, i, solver))
         rows.append(result_row(task_id, tasks.tau[i], res, Z_X, Z_T, lam_X, lam_T))
+        results.append(res)
         if progress is not None:
             progress(res.outcome)
     meta = ShardMeta(**problem.describe(), iteration=tmeta.iteration, rho=tmeta.rho, gamma=tmeta.gamma)
     batch = TrajectoryBatch.from_rows(meta, rows)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if tmeta.keep_iterates:  # before the shard: a recorded shard then has its iterates (a hint, not verified)
+        _write_iterates(out, tasks.task_id, results, solver)
     write_trajectory_shard(out, meta, batch)
     if write_mcap:
         write_mcap_shard(ShardFolder.mcap_path_of(out), meta, batch)

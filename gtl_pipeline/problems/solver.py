@@ -16,11 +16,20 @@ from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
 from gtl_pipeline.problems.base import Problem, SolveResult, outcome_of
+
+
+class Iterate(NamedTuple):
+    """A primal-dual point of the NLP (what `solve(warm=...)` starts from; a SolveResult has them too)."""
+
+    w: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
 
 
 class ProblemSolver:
@@ -97,7 +106,7 @@ class ProblemSolver:
         return np.concatenate([np.asarray(x, float).ravel() for x in parts])
 
     def solve(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
-              x0: np.ndarray | None = None, warm: SolveResult | None = None, warm_duals: bool = False,
+              x0: np.ndarray | None = None, warm: SolveResult | Iterate | None = None, warm_duals: bool = False,
               start: str | None = None) -> SolveResult:
         """Solve one task. x0 overrides the cold guess; `warm` + `warm_duals` reuses primal and dual values."""
         tau = np.asarray(tau, float).ravel()

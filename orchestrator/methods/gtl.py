@@ -10,7 +10,9 @@ penalty's units: Lambda = (Lambda_X, gamma Lambda_T)):
                   Lambda^k = Lambda^{k-1} + alpha ((X^k, gamma T^k) - Z^k)             (published with Z^k)
 
 Iteration k's shards store the multipliers its solves used (lam_X, lam_T = Lambda^{k-1}), so the
-trainer's fit targets X + Lambda_X come from the shards alone. A task whose solve failed keeps its
+trainer's fit targets X + Lambda_X come from the shards alone. Every solve but the last iteration's
+keeps its primal-dual iterate beside its shard, and the next iteration's solve of the same task
+starts from it (`gtl.warm_start_from_iterates`; start='warm_iterate'), not from Z. A task whose solve failed keeps its
 multipliers. The run stops when the mean multiplier change (norm-inf over the error channels) is at
 most `gtl.admm_tol`, when the primal residual mean ||X^k - Z^k|| stops decreasing, or after
 `gtl.max_iterations`. Held-out evaluation solves the guided problem with Lambda = 0.
@@ -50,10 +52,35 @@ class GTL(Method):
 
     def tasks(self, ctx, k: int) -> TaskSet:
         base = self._fixed(ctx)
+        keep = self.gtl.warm_start_from_iterates and k + 1 < self.gtl.max_iterations
         if k == 0:
-            return base
+            return TaskSet(base.task_ids, base.tau, keep_iterates=keep)
         state = self._state(ctx, k - 1)
-        return TaskSet(base.task_ids, base.tau, state["lam_X"], state["lam_T"])
+        warm = self._iterates(ctx, k - 1, base.task_ids) if self.gtl.warm_start_from_iterates else None
+        return TaskSet(base.task_ids, base.tau, state["lam_X"], state["lam_T"], warm=warm, keep_iterates=keep)
+
+    @staticmethod
+    def _iterates(ctx, k: int, task_ids) -> dict | None:
+        """Iteration k's stored iterates in the order of `task_ids` (NaN rows where none), or None."""
+        from storage.iterates import iterate_path, read_iterates
+
+        found = [it for it in (read_iterates(iterate_path(p)) for p in ctx.rd.shards_of(k, "trajectories").recorded())
+                 if it is not None]
+        if not found:
+            return None
+        sizes = {(it["w"].shape[1], it["lam_g"].shape[1]) for it in found}
+        if len(sizes) != 1:
+            return None
+        (n_w, n_g), = sizes
+        where = {int(t): (j, r) for j, it in enumerate(found) for r, t in enumerate(it["task_id"])}
+        out = {"warm_w": np.full((len(task_ids), n_w), np.nan), "warm_lam_g": np.full((len(task_ids), n_g), np.nan),
+               "warm_lam_x": np.full((len(task_ids), n_w), np.nan)}
+        for i, t in enumerate(task_ids):
+            if int(t) in where:
+                j, r = where[int(t)]
+                for key, name in (("warm_w", "w"), ("warm_lam_g", "lam_g"), ("warm_lam_x", "lam_x")):
+                    out[key][i] = found[j][name][r]
+        return out
 
     def training_iterations(self, k: int) -> list[int]:
         return [k]
