@@ -14,6 +14,9 @@
 - rho-sweep: GTL-0 at each rho, evaluated on the VALIDATION split (settings are chosen there, never on
   the test tasks); prints rho * D / (J/J0), the guided/original cost ratio and the errors.
 - learning-curve: Regression and GTL-0 (2 iterations) at several N, test split.
+- regression-curve: Regression at nested N from the optima a table2 GTL-0 run already holds
+  (iteration 0 + its control's originals): no new solves, the same epochs at every N (steps
+  proportional to N), several training seeds, scored against the test originals.
 
 A run folder that already holds finished iterations resumes where it stopped; interrupt freely.
 """
@@ -118,9 +121,58 @@ def learning_curve(a, base):
               f"{g[ctrl]['median']:.4g} / {g[ctrl]['mean']:.4g}" if ctrl else "", flush=True)
 
 
+def regression_curve(a, base):
+    import numpy as np
+
+    from gtl_pipeline.metrics import norm_inf_error, summarize_errors
+    from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
+    from orchestrator.evaluation import EV
+    from orchestrator.stages import fit_targets, open_run, set_torch_threads, training_norm
+
+    run_dir = Path(a.root) / f"gtl0_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
+    ctx = open_run(run_dir, show_progress=False)
+    rd, cfg = ctx.rd, ctx.cfg
+    parts = [rd.shards_of(0, "trajectories").read_trajectories()]
+    for k in range(1, a.iterations):
+        folder = rd.evaluation_shards(f"control_originals_iter_{k:03d}", "trajectories", EV)
+        if folder.recorded():
+            parts.append(folder.read_trajectories())
+    tau, X, T, _ = fit_targets(parts)  # in iteration order: the first N are nested
+    orig = rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
+    orig = orig.select(np.argsort(orig.task_id))
+    ok = orig.outcome != "failed"
+    ch = ctx.bundle.error_indices(ctx.problem)
+    out_dir = Path(a.root) / "regression_curve"
+    out_dir.mkdir(exist_ok=True)
+    rows = []
+    print(f"{run_dir.name}: {len(tau)} original optima; test tasks {int(ok.sum())}")
+    print("N | seed | steps | mean | median | p95 | > 0.01 | > 0.015", flush=True)
+    for n in a.ns:
+        if n > len(tau):
+            print(f"{n}: only {len(tau)} optima, skipped")
+            continue
+        steps = int(round(cfg.training.steps * n / a.n))
+        for seed in a.seeds:
+            path = out_dir / f"N{n}_seed{seed}.pt"
+            if not path.exists():
+                import dataclasses
+
+                set_torch_threads(cfg)
+                training = dataclasses.replace(cfg.training, steps=steps, seed=seed)
+                res = train(tau[:n], X[:n], T[:n], training, cfg.network, **training_norm(ctx))
+                save_checkpoint(path, res.net, {"n_tasks": n, "steps": steps, "seed": seed})
+            Z_X, _ = load_checkpoint(path)[0].predict(orig.tau)
+            e = norm_inf_error(Z_X, orig.X, ch)[ok]
+            s = summarize_errors(e, (0.01, 0.015))
+            rows.append({"n": n, "seed": seed, "steps": steps, **s})
+            print(f"{n} | {seed} | {steps} | {s['mean']:.3g} | {s['median']:.3g} | {s['p95']:.3g} | "
+                  f"{100 * s['frac_above_0.01']:.1f}% | {100 * s['frac_above_0.015']:.1f}%", flush=True)
+    (out_dir / "results.json").write_text(json.dumps(rows, indent=1))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("experiment", choices=["table2", "rho-sweep", "learning-curve"])
+    ap.add_argument("experiment", choices=["table2", "rho-sweep", "learning-curve", "regression-curve"])
     ap.add_argument("--config", default="configs/swingup.yaml")
     ap.add_argument("--root", required=True, help="folder of the runs (outside the repository)")
     ap.add_argument("--n", type=int, default=1000)
@@ -142,7 +194,8 @@ def main():
         section, _, field = key.partition(".")
         OVERRIDES.setdefault(section, {})[field] = yaml.safe_load(value)
     base = yaml.safe_load(open(a.config))
-    {"table2": table2, "rho-sweep": rho_sweep, "learning-curve": learning_curve}[a.experiment](a, base)
+    {"table2": table2, "rho-sweep": rho_sweep, "learning-curve": learning_curve,
+     "regression-curve": regression_curve}[a.experiment](a, base)
 
 
 if __name__ == "__main__":
