@@ -17,6 +17,8 @@
 - regression-curve: Regression at nested N from the optima a table2 GTL-0 run already holds
   (iteration 0 + its control's originals): no new solves, the same epochs at every N (steps
   proportional to N), several training seeds, scored against the test originals.
+- training-seeds: the networks of finished runs retrained with other training seeds on the same
+  solves (no new solves), scored against the test originals: the spread that the training seed alone makes.
 
 A run folder that already holds finished iterations resumes where it stopped; interrupt freely.
 """
@@ -127,7 +129,7 @@ def regression_curve(a, base):
     from gtl_pipeline.metrics import norm_inf_error, summarize_errors
     from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
     from orchestrator.evaluation import EV
-    from orchestrator.stages import fit_targets, open_run, set_torch_threads, training_norm
+    from orchestrator.stages import fit_targets, open_run, training_norm
 
     run_dir = Path(a.root) / f"gtl0_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
     ctx = open_run(run_dir, show_progress=False)
@@ -157,7 +159,9 @@ def regression_curve(a, base):
             if not path.exists():
                 import dataclasses
 
-                set_torch_threads(cfg)
+                import torch
+
+                torch.set_num_threads(a.threads)
                 training = dataclasses.replace(cfg.training, steps=steps, seed=seed)
                 res = train(tau[:n], X[:n], T[:n], training, cfg.network, **training_norm(ctx))
                 save_checkpoint(path, res.net, {"n_tasks": n, "steps": steps, "seed": seed})
@@ -168,11 +172,92 @@ def regression_curve(a, base):
             print(f"{n} | {seed} | {steps} | {s['mean']:.3g} | {s['median']:.3g} | {s['p95']:.3g} | "
                   f"{100 * s['frac_above_0.01']:.1f}% | {100 * s['frac_above_0.015']:.1f}%", flush=True)
     (out_dir / "results.json").write_text(json.dumps(rows, indent=1))
+    ns = sorted({r["n"] for r in rows})
+    if len(ns) >= 2:  # the trend: mean error ~ c N^b over the measured N (a fit, not a promise beyond them)
+        mean_at = [np.mean([r["mean"] for r in rows if r["n"] == n]) for n in ns]
+        b, logc = np.polyfit(np.log(ns), np.log(mean_at), 1)
+        print(f"trend over N = {ns}: mean error ~ N^{b:.2f}", flush=True)
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for key, marker in (("mean", "o"), ("median", "s")):
+            ax.plot([r["n"] for r in rows], [r[key] for r in rows], marker, alpha=0.6, label=f"{key} (each seed)")
+        ax.plot(ns, np.exp(logc) * np.asarray(ns, float) ** b, "k--", lw=1, label=f"mean ~ N^{b:.2f}")
+        ax.axhline(0.01, color="grey", lw=0.8, ls=":", label="0.01 rad")
+        ax.set(xscale="log", yscale="log", xlabel="original optima N", ylabel="test error vs original [rad]",
+               title="Regression: error against data")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out_dir / "regression_curve.png", dpi=120)
+
+
+def training_seeds(a, base):
+    """The spread over training seeds on one run's data, without new solves: every trained W^k of the
+    run retrained with each other training seed (chained from that seed's W^{k-1}, as the run chains
+    them), scored against the test originals (each seed's own guided solves would cost a solve set)."""
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from gtl_pipeline.metrics import norm_inf_error, summarize_errors
+    from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
+    from orchestrator.evaluation import EV
+    from orchestrator.methods import get_method
+    from orchestrator.stages import fit_targets, load_trajectories, open_run, training_norm
+
+    torch.set_num_threads(a.threads)
+    out = {}
+    print("run | model | training seed | mean | median | p95 | > 0.01 | > 0.015 (vs original)", flush=True)
+    for method_name in a.methods:
+        run_dir = Path(a.root) / f"{method_name}_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
+        ctx = open_run(run_dir, show_progress=False)
+        method = get_method(ctx.cfg)
+        orig = ctx.rd.evaluation_shards("originals", "trajectories", EV)
+        if not orig.recorded():  # full GTL adopted GTL-0's originals only when evaluated with --originals-from
+            print(f"{run_dir.name}: no test originals (evaluate it first)")
+            continue
+        orig = orig.read_trajectories()
+        orig = orig.select(np.argsort(orig.task_id))
+        ok = orig.outcome != "failed"
+        ch = ctx.bundle.error_indices(ctx.problem)
+        out_dir = Path(a.root) / "training_seeds" / run_dir.name
+        out_dir.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for k in ctx.rd.completed_iterations():
+            tau, X, T, _ = fit_targets([load_trajectories(ctx, j) for j in method.training_iterations(k)],
+                                       ctx.cfg.gtl.gamma)
+            for seed in [ctx.cfg.training.seed, *[s for s in a.train_seeds if s != ctx.cfg.training.seed]]:
+                if seed == ctx.cfg.training.seed:
+                    path = ctx.rd.checkpoint(k)  # the run's own network
+                else:
+                    path = out_dir / f"W{k}_seed{seed}.pt"
+                    if not path.exists():
+                        init = method.init_from(k)
+                        state = None if init is None else load_checkpoint(out_dir / f"W{init}_seed{seed}.pt")[0].state_dict()
+                        res = train(tau, X, T, dataclasses.replace(ctx.cfg.training, seed=seed), ctx.cfg.network,
+                                    init_state=state, **training_norm(ctx))
+                        save_checkpoint(path, res.net, {"iteration": k, "seed": seed, "n_tasks": len(tau)})
+                Z_X, _ = load_checkpoint(path)[0].predict(orig.tau)
+                s = summarize_errors(norm_inf_error(Z_X, orig.X, ch)[ok], (0.01, 0.015))
+                rows.append({"iteration": k, "seed": seed, **s})
+                print(f"{run_dir.name} | W^{k} | {seed} | {s['mean']:.3g} | {s['median']:.3g} | {s['p95']:.3g} | "
+                      f"{100 * s['frac_above_0.01']:.1f}% | {100 * s['frac_above_0.015']:.1f}%", flush=True)
+        for k in sorted({r["iteration"] for r in rows}):
+            for key in ("mean", "median", "frac_above_0.01"):
+                v = [r[key] for r in rows if r["iteration"] == k]
+                print(f"{run_dir.name} W^{k} {key}: {np.mean(v):.4g} ± {np.std(v):.2g} over {len(v)} seeds")
+        out[run_dir.name] = rows
+    (Path(a.root) / "training_seeds" / "results.json").write_text(json.dumps(out, indent=1))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("experiment", choices=["table2", "rho-sweep", "learning-curve", "regression-curve"])
+    ap.add_argument("experiment", choices=["table2", "rho-sweep", "learning-curve", "regression-curve",
+                                           "training-seeds"])
     ap.add_argument("--config", default="configs/swingup.yaml")
     ap.add_argument("--root", required=True, help="folder of the runs (outside the repository)")
     ap.add_argument("--n", type=int, default=1000)
@@ -183,6 +268,10 @@ def main():
     ap.add_argument("--rhos", type=float, nargs="+", default=[0.3, 1, 3, 10, 30])
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--sweep", type=int, default=101)
+    ap.add_argument("--threads", type=int, default=2, help="regression-curve, training-seeds: torch threads")
+    ap.add_argument("--methods", nargs="+", default=["gtl0", "gtl"], choices=["gtl0", "gtl"],
+                    help="training-seeds: the runs (of --n, --rho, first --seeds) to retrain")
+    ap.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2], help="training-seeds: training seeds")
     ap.add_argument("--control-for", nargs="+", default=["gtl0", "gtl"], choices=["gtl0", "gtl"],
                     help="table2: methods whose runs train and evaluate the equal-data Regression control "
                          "(with the same N, seed and iterations the control is the same for both)")
@@ -195,7 +284,7 @@ def main():
         OVERRIDES.setdefault(section, {})[field] = yaml.safe_load(value)
     base = yaml.safe_load(open(a.config))
     {"table2": table2, "rho-sweep": rho_sweep, "learning-curve": learning_curve,
-     "regression-curve": regression_curve}[a.experiment](a, base)
+     "regression-curve": regression_curve, "training-seeds": training_seeds}[a.experiment](a, base)
 
 
 if __name__ == "__main__":
