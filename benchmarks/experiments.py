@@ -123,11 +123,35 @@ def learning_curve(a, base):
               f"{g[ctrl]['median']:.4g} / {g[ctrl]['mean']:.4g}" if ctrl else "", flush=True)
 
 
+def _test_originals(ctx):
+    """The run's test original optima (sorted by task id), which of them solved, the metric's channels."""
+    import numpy as np
+
+    from orchestrator.evaluation import EV
+
+    orig = ctx.rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
+    orig = orig.select(np.argsort(orig.task_id))
+    return orig, orig.outcome != "failed", ctx.bundle.error_indices(ctx.problem)
+
+
+def _score(net_path, orig, ok, ch) -> dict:
+    """Norm-inf error summary of a checkpoint's predictions against the test originals."""
+    from gtl_pipeline.metrics import norm_inf_error, summarize_errors
+    from gtl_pipeline.training import load_checkpoint
+
+    Z_X, _ = load_checkpoint(net_path)[0].predict(orig.tau)
+    return summarize_errors(norm_inf_error(Z_X, orig.X, ch)[ok], (0.01, 0.015))
+
+
+def _scores_line(s: dict) -> str:
+    return (f"{s['mean']:.3g} | {s['median']:.3g} | {s['p95']:.3g} | "
+            f"{100 * s['frac_above_0.01']:.1f}% | {100 * s['frac_above_0.015']:.1f}%")
+
+
 def regression_curve(a, base):
     import numpy as np
 
-    from gtl_pipeline.metrics import norm_inf_error, summarize_errors
-    from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
+    from gtl_pipeline.training import save_checkpoint, train
     from orchestrator.evaluation import EV
     from orchestrator.stages import fit_targets, open_run, training_norm
 
@@ -140,10 +164,7 @@ def regression_curve(a, base):
         if folder.recorded():
             parts.append(folder.read_trajectories())
     tau, X, T, _ = fit_targets(parts)  # in iteration order: the first N are nested
-    orig = rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
-    orig = orig.select(np.argsort(orig.task_id))
-    ok = orig.outcome != "failed"
-    ch = ctx.bundle.error_indices(ctx.problem)
+    orig, ok, ch = _test_originals(ctx)
     out_dir = Path(a.root) / "regression_curve"
     out_dir.mkdir(exist_ok=True)
     rows = []
@@ -165,12 +186,9 @@ def regression_curve(a, base):
                 training = dataclasses.replace(cfg.training, steps=steps, seed=seed)
                 res = train(tau[:n], X[:n], T[:n], training, cfg.network, **training_norm(ctx))
                 save_checkpoint(path, res.net, {"n_tasks": n, "steps": steps, "seed": seed})
-            Z_X, _ = load_checkpoint(path)[0].predict(orig.tau)
-            e = norm_inf_error(Z_X, orig.X, ch)[ok]
-            s = summarize_errors(e, (0.01, 0.015))
+            s = _score(path, orig, ok, ch)
             rows.append({"n": n, "seed": seed, "steps": steps, **s})
-            print(f"{n} | {seed} | {steps} | {s['mean']:.3g} | {s['median']:.3g} | {s['p95']:.3g} | "
-                  f"{100 * s['frac_above_0.01']:.1f}% | {100 * s['frac_above_0.015']:.1f}%", flush=True)
+            print(f"{n} | {seed} | {steps} | {_scores_line(s)}", flush=True)
     (out_dir / "results.json").write_text(json.dumps(rows, indent=1))
     ns = sorted({r["n"] for r in rows})
     if len(ns) >= 2:  # the trend: mean error ~ c N^b over the measured N (a fit, not a promise beyond them)
@@ -203,7 +221,6 @@ def training_seeds(a, base):
     import numpy as np
     import torch
 
-    from gtl_pipeline.metrics import norm_inf_error, summarize_errors
     from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
     from orchestrator.evaluation import EV
     from orchestrator.methods import get_method
@@ -216,14 +233,10 @@ def training_seeds(a, base):
         run_dir = Path(a.root) / f"{method_name}_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
         ctx = open_run(run_dir, show_progress=False)
         method = get_method(ctx.cfg)
-        orig = ctx.rd.evaluation_shards("originals", "trajectories", EV)
-        if not orig.recorded():  # full GTL adopted GTL-0's originals only when evaluated with --originals-from
+        if not ctx.rd.evaluation_shards("originals", "trajectories", EV).recorded():
             print(f"{run_dir.name}: no test originals (evaluate it first)")
             continue
-        orig = orig.read_trajectories()
-        orig = orig.select(np.argsort(orig.task_id))
-        ok = orig.outcome != "failed"
-        ch = ctx.bundle.error_indices(ctx.problem)
+        orig, ok, ch = _test_originals(ctx)
         out_dir = Path(a.root) / "training_seeds" / run_dir.name
         out_dir.mkdir(parents=True, exist_ok=True)
         rows = []
@@ -241,11 +254,9 @@ def training_seeds(a, base):
                         res = train(tau, X, T, dataclasses.replace(ctx.cfg.training, seed=seed), ctx.cfg.network,
                                     init_state=state, **training_norm(ctx))
                         save_checkpoint(path, res.net, {"iteration": k, "seed": seed, "n_tasks": len(tau)})
-                Z_X, _ = load_checkpoint(path)[0].predict(orig.tau)
-                s = summarize_errors(norm_inf_error(Z_X, orig.X, ch)[ok], (0.01, 0.015))
+                s = _score(path, orig, ok, ch)
                 rows.append({"iteration": k, "seed": seed, **s})
-                print(f"{run_dir.name} | W^{k} | {seed} | {s['mean']:.3g} | {s['median']:.3g} | {s['p95']:.3g} | "
-                      f"{100 * s['frac_above_0.01']:.1f}% | {100 * s['frac_above_0.015']:.1f}%", flush=True)
+                print(f"{run_dir.name} | W^{k} | {seed} | {_scores_line(s)}", flush=True)
         for k in sorted({r["iteration"] for r in rows}):
             for key in ("mean", "median", "frac_above_0.01"):
                 v = [r[key] for r in rows if r["iteration"] == k]
