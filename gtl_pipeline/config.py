@@ -90,6 +90,7 @@ class GTLConfig:
 # Names of TrajectoryNet's activations (network.ACTIVATIONS maps them to torch modules).
 ACTIVATION_NAMES = ("elu", "tanh", "relu", "gelu", "silu", "softsign")
 UPSAMPLE_MODES = ("linear", "nearest")
+NETWORK_HEADS = ("deconv", "spline")
 LR_SCHEDULES = ("none", "plateau", "cosine")
 TRAIN_LOSSES = ("problem", "standardised")
 SELECT_BY = ("metric", "loss")
@@ -102,6 +103,15 @@ class NetworkConfig:
 
     n_hidden_layers [N_h], hidden_size [L_h], n_up [N_up], kernel_size [N_k] (odd, so that
     'same' padding is symmetric), activation, upsample_mode ('linear' or 'nearest').
+
+    `head`: how the L_T samples are produced. 'deconv' (default): the paper's upsampling +
+    convolution decoder, p free output channels. 'spline': per generalised position, the N + 3
+    coefficients of a uniform cubic B-spline on `spline_intervals` (N) intervals over normalised
+    time; positions and velocities are fixed linear maps of them (v = dq/dt / T exactly). It needs
+    the state layout [positions..., velocities...] (p even); set `spline_intervals` to the problem's
+    number of collocation intervals (walking: `problem.knots`) so the head spans the problem's own
+    interpolant (gtl_pipeline/network.py explains). n_up, kernel_size, upsample_mode, padding_mode
+    and crop only shape the 'deconv' head.
     """
 
     n_hidden_layers: int = 1
@@ -112,6 +122,8 @@ class NetworkConfig:
     upsample_mode: str = "linear"
     padding_mode: str = "replicate"  # Conv1d padding at the sequence ends: 'zeros' or 'replicate'
     crop: str = "center"  # which L_T of the L0 * 2^N_up decoded samples are kept: 'center' or 'start'
+    head: str = "deconv"  # 'deconv' (the paper's decoder) | 'spline' (cubic B-spline coefficients, v = dq/dt)
+    spline_intervals: int = 20  # head 'spline': uniform intervals N of the B-spline (N + 3 coefficients)
 
     def __post_init__(self) -> None:
         check_int("n_hidden_layers", self.n_hidden_layers, 1, 16)
@@ -123,6 +135,8 @@ class NetworkConfig:
         check_choice("crop", self.crop, ("center", "start"))
         check_choice("padding_mode", self.padding_mode, ("zeros", "replicate"))
         check_choice("upsample_mode", self.upsample_mode, UPSAMPLE_MODES)
+        check_choice("head", self.head, NETWORK_HEADS)
+        check_int("spline_intervals", self.spline_intervals, 1, 100_000)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (int(v) if isinstance(v, np.integer) else v) for k, v in dataclasses.asdict(self).items()}

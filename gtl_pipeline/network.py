@@ -27,6 +27,43 @@ Design choices
 * Normalisation lives in registered buffers (``tau_mean/std`` [m], ``x_mean/std`` [p] per state
   channel over all samples and time steps, ``t_mean/std`` [1], plus a ``norm_fitted`` flag), so a
   ``state_dict`` carries everything needed to predict in physical units.
+
+Heads (``NetworkConfig.head``)
+------------------------------
+``'deconv'`` (default) is the paper's decoder above: p free output channels, so the predicted
+velocities are not the derivative of the predicted positions.
+
+``'spline'``: a trajectory by construction.  The state layout is ``[positions..., velocities...]``
+(``p = 2 n`` with ``n`` generalised positions; ``problem.position_names`` are the first half of
+``state_names`` and the second half are their time derivatives, in the same order).  The head only
+accepts an even p and *assumes* that layout: it cannot check it.  From the last hidden features a
+linear layer predicts, per position channel c, the ``N + 3`` coefficients ``a_c`` of a uniform
+cubic B-spline with ``N = spline_intervals`` intervals over normalised time ``s = t / T`` in
+[0, 1] (knots ``j / N``), and the duration head predicts T as before.  The L_T samples (at
+``s_i = i / (L_T - 1)``, the problem's sample grid) come from fixed linear maps (non-trainable
+buffers ``spline_basis`` = B [L_T, N+3] and ``spline_basis_ds`` = B' = dB/ds, rebuilt from
+(L_T, N) at construction, not stored in the state_dict)::
+
+    q_c(s_i) = x_mean_c + x_std_c (B a_c)_i              (positions, physical units)
+    v_c(s_i) = x_std_c (B' a_c)_i / T                    (velocities = dq_c/dt, physical units)
+
+The coefficients are predicted in standardised position units (the B-spline basis sums to 1, so
+``x_mean_c + x_std_c a_c`` are the physical coefficients, :meth:`TrajectoryNet.spline_coefficients`);
+positions are un-standardised *before* differentiating and the velocity is divided by the predicted
+duration in physical units, so ``v = dq/dt`` holds exactly in physical units.  The velocity
+channels' own buffers ``x_mean/x_std`` are only used to express that velocity in the normalised
+units the loss sees (``forward_normalised``); they never change it.  In the division T is floored at
+1% of the training data's mean duration (``|t_mean|``; 0.01 before the normalisation is fitted):
+far below any duration of the data, so the identity holds for every sensible prediction.
+
+Why a cubic B-spline on the problem's knot grid: the walking problem's linear-acceleration
+collocation on N intervals makes the accelerations piecewise linear and continuous, the velocities
+piecewise quadratic and q a C2 piecewise cubic on the uniform knot grid (uniform in s, since the
+knots are uniform in time for a given T).  That space has dimension N + 3 and is exactly the span
+of the uniform cubic B-splines with N intervals, so the spline head with ``spline_intervals`` = the
+problem's ``knots`` outputs the problem's own interpolant (and only such trajectories).  The
+trapezoidal scheme (q piecewise quadratic, C1) is not inside that span; there the head is a smooth
+approximation.
 """
 
 from __future__ import annotations
@@ -40,9 +77,9 @@ import torch
 from torch import nn
 
 from gtl_pipeline.checks import check_int as _check_int
-from gtl_pipeline.config import ACTIVATION_NAMES, UPSAMPLE_MODES, NetworkConfig
+from gtl_pipeline.config import ACTIVATION_NAMES, NETWORK_HEADS, UPSAMPLE_MODES, NetworkConfig
 
-__all__ = ["ACTIVATIONS", "UPSAMPLE_MODES", "NetworkConfig", "TrajectoryNet"]
+__all__ = ["ACTIVATIONS", "NETWORK_HEADS", "UPSAMPLE_MODES", "NetworkConfig", "TrajectoryNet", "bspline_basis"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "elu": nn.ELU,
@@ -56,6 +93,37 @@ assert tuple(ACTIVATIONS) == ACTIVATION_NAMES, "config.ACTIVATION_NAMES must lis
 
 # Standard deviations below this are treated as 1 (a constant channel is only shifted).
 _STD_FLOOR = 1e-8
+# Spline head: T is floored at this fraction of |t_mean| where the velocity divides by it.
+_T_FLOOR_FRACTION = 0.01
+
+
+def bspline_basis(s: Any, n_intervals: int, derivative: int = 0) -> np.ndarray:
+    """Uniform cubic B-spline basis on [0, 1] with ``n_intervals`` (N) equal intervals.
+
+    Returns the [len(s), N + 3] matrix of the basis functions (``derivative`` 0), or of their first
+    or second derivatives with respect to s (1, 2), at the points ``s`` (clipped to [0, 1]).  Basis
+    function j (0 <= j <= N + 2) is the cardinal cubic B-spline on the knots (j - 3) / N ... (j + 1) / N,
+    so on interval k (``k / N <= s < (k + 1) / N``, the last one closed) the non-zero functions are
+    j = k .. k + 3.  The functions sum to 1 at every s (partition of unity)."""
+    _check_int("n_intervals", n_intervals, 1, 100_000)
+    if derivative not in (0, 1, 2):
+        raise ValueError(f"derivative must be 0, 1 or 2, got {derivative!r}")
+    n = int(n_intervals)
+    s = np.clip(np.asarray(s, dtype=np.float64).reshape(-1), 0.0, 1.0)
+    x = s * n
+    k = np.minimum(np.floor(x).astype(np.int64), n - 1)
+    u = x - k
+    if derivative == 0:
+        w = [(1 - u) ** 3 / 6, (3 * u**3 - 6 * u**2 + 4) / 6, (-3 * u**3 + 3 * u**2 + 3 * u + 1) / 6, u**3 / 6]
+    elif derivative == 1:
+        w = [-((1 - u) ** 2) / 2, (3 * u**2 - 4 * u) / 2, (-3 * u**2 + 2 * u + 1) / 2, u**2 / 2]
+    else:
+        w = [1 - u, 3 * u - 2, 1 - 3 * u, u]
+    B = np.zeros((s.size, n + 3))
+    rows = np.arange(s.size)
+    for j, wj in enumerate(w):
+        B[rows, k + j] = wj * float(n) ** derivative
+    return B
 
 
 def decoder_channels(p: int, n_up: int) -> list[int]:
@@ -75,7 +143,7 @@ def _as_tensor(a: Any) -> torch.Tensor:
 
 
 class TrajectoryNet(nn.Module):
-    """tau [B, m] (physical units) -> (X_hat [B, L_T, p], T_hat [B]) (physical units)."""
+    """tau [B, m] (physical units) -> (X_hat [B, L_T, p], T_hat [B]) (physical units), either head."""
 
     def __init__(self, m: int, p: int, L_T: int, config: NetworkConfig | None = None) -> None:
         super().__init__()
@@ -86,8 +154,49 @@ class TrajectoryNet(nn.Module):
         if not isinstance(config, NetworkConfig):
             raise TypeError(f"config must be a NetworkConfig, got {type(config).__name__}")
         self.m, self.p, self.L_T, self.config = int(m), int(p), int(L_T), config
+        self.head = config.head
         act = ACTIVATIONS[config.activation]
+        if self.head == "spline" and self.p % 2:
+            raise ValueError(
+                f"network.head 'spline' needs the state [positions..., velocities...] (an even p), got p={self.p}"
+            )
 
+        layers: list[nn.Module] = []
+        width = self.m
+        for _ in range(config.n_hidden_layers):
+            layers += [nn.Linear(width, config.hidden_size), act()]
+            width = config.hidden_size
+        self.hidden = nn.Sequential(*layers)
+        if self.head == "spline":
+            self._init_spline_head(width)
+        else:
+            self._init_deconv_head(width, act)
+
+        self.register_buffer("tau_mean", torch.zeros(self.m))
+        self.register_buffer("tau_std", torch.ones(self.m))
+        self.register_buffer("x_mean", torch.zeros(self.p))
+        self.register_buffer("x_std", torch.ones(self.p))
+        self.register_buffer("t_mean", torch.zeros(1))
+        self.register_buffer("t_std", torch.ones(1))
+        self.register_buffer("norm_fitted", torch.zeros((), dtype=torch.bool))
+
+    def _init_spline_head(self, width: int) -> None:
+        """Linear map hidden features -> (p/2) x (N + 3) B-spline coefficients; fixed bases B, B'."""
+        self.n_positions = self.p // 2
+        self.n_coefficients = self.config.spline_intervals + 3
+        self.n_channels, self.L0, self.L_up, self.crop_start = self.n_positions, self.n_coefficients, self.L_T, 0
+        self.coef_head = nn.Linear(width, self.n_positions * self.n_coefficients)
+        self.t_head = nn.Linear(width, 1)
+        s = np.linspace(0.0, 1.0, self.L_T)  # the problems' sample grid: L_T uniform samples, ends included
+        dtype = torch.get_default_dtype()
+        # Fixed functions of (L_T, N): rebuilt here, so not part of the state_dict (checkpoints unchanged).
+        self.register_buffer("spline_basis", torch.as_tensor(
+            bspline_basis(s, self.config.spline_intervals), dtype=dtype), persistent=False)
+        self.register_buffer("spline_basis_ds", torch.as_tensor(
+            bspline_basis(s, self.config.spline_intervals, derivative=1), dtype=dtype), persistent=False)
+
+    def _init_deconv_head(self, width: int, act: type[nn.Module]) -> None:
+        config = self.config
         chans = decoder_channels(self.p, config.n_up)
         self.n_channels = chans[0]  # N_ch
         self.L0 = math.ceil(self.L_T / 2**config.n_up)
@@ -96,15 +205,8 @@ class TrajectoryNet(nn.Module):
         # the trajectory. Measured on the swing-up (1000 tasks): the error at t = 0 was most of the
         # norm-inf error with zero padding and a start crop (median 0.24 rad at t = 0).
         self.crop_start = (self.L_up - self.L_T) // 2 if config.crop == "center" else 0
-
-        layers: list[nn.Module] = []
-        width = self.m
-        for _ in range(config.n_hidden_layers):
-            layers += [nn.Linear(width, config.hidden_size), act()]
-            width = config.hidden_size
-        self.hidden = nn.Sequential(*layers)
         self.project = nn.Sequential(nn.Linear(width, self.n_channels * self.L0), act())
-        self.t_head = nn.Linear(width, 1)
+        self.t_head = nn.Linear(width, 1)  # created here, between project and decoder: the order of the seeded init
 
         blocks: list[nn.Module] = []
         for i in range(config.n_up):
@@ -122,14 +224,6 @@ class TrajectoryNet(nn.Module):
                 step.append(act())
             blocks.append(nn.Sequential(*step))
         self.decoder = nn.Sequential(*blocks)
-
-        self.register_buffer("tau_mean", torch.zeros(self.m))
-        self.register_buffer("tau_std", torch.ones(self.m))
-        self.register_buffer("x_mean", torch.zeros(self.p))
-        self.register_buffer("x_std", torch.ones(self.p))
-        self.register_buffer("t_mean", torch.zeros(1))
-        self.register_buffer("t_std", torch.ones(1))
-        self.register_buffer("norm_fitted", torch.zeros((), dtype=torch.bool))
 
     # ------------------------------------------------------------------ normalisation
     @torch.no_grad()
@@ -179,12 +273,41 @@ class TrajectoryNet(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def features(self, tau_n: torch.Tensor) -> torch.Tensor:
-        """Decoder input [B, N_ch, L0] for normalised tasks."""
+        """Decoder input [B, N_ch, L0] for normalised tasks (head 'deconv');
+        head 'spline': the standardised B-spline coefficients [B, p/2, N + 3]."""
         h = self.hidden(tau_n)
+        if self.head == "spline":
+            return self.coef_head(h).view(-1, self.n_positions, self.n_coefficients)
         return self.project(h).view(-1, self.n_channels, self.L0)
+
+    def duration_for_derivative(self, T: torch.Tensor) -> torch.Tensor:
+        """The physical duration the spline head divides by: T, floored at 1% of |t_mean| (0.01
+        before the normalisation is fitted); see the module docstring."""
+        floor = torch.where(self.norm_fitted, _T_FLOOR_FRACTION * self.t_mean.abs(),
+                            torch.full_like(self.t_mean, _T_FLOOR_FRACTION)).clamp_min(1e-12)
+        return torch.maximum(T, floor)
+
+    def _spline_outputs(self, tau_n: torch.Tensor):
+        """Head 'spline': (q [B, L_T, n] physical, q standardised, v [B, L_T, n] physical, T physical, T normalised)."""
+        h = self.hidden(tau_n)
+        a = self.coef_head(h).view(-1, self.n_positions, self.n_coefficients)  # standardised position units
+        Tn = self.t_head(h).squeeze(-1)
+        n = self.n_positions
+        qn = torch.einsum("lk,bck->blc", self.spline_basis, a)
+        dqn_ds = torch.einsum("lk,bck->blc", self.spline_basis_ds, a)
+        std, mean = self.x_std[:n], self.x_mean[:n]
+        T = Tn * self.t_std + self.t_mean
+        q = qn * std + mean  # un-standardised before differentiating: dq/ds = std * dqn/ds
+        v = dqn_ds * std / self.duration_for_derivative(T)[:, None, None]  # dq/dt = (dq/ds) / T
+        return q, qn, v, T, Tn
 
     def forward_normalised(self, tau_n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised tau [B, m] -> normalised (X [B, L_T, p], T [B]); what the loss sees."""
+        if self.head == "spline":
+            _, qn, v, _, Tn = self._spline_outputs(tau_n)
+            n = self.n_positions
+            vn = (v - self.x_mean[n:]) / self.x_std[n:]  # the physical dq/dt, expressed in normalised units
+            return torch.cat([qn, vn], dim=2), Tn
         h = self.hidden(tau_n)
         z = self.project(h).view(-1, self.n_channels, self.L0)
         x = self.decoder(z)[:, :, self.crop_start: self.crop_start + self.L_T]  # [B, p, L_up] -> [B, p, L_T]
@@ -192,8 +315,35 @@ class TrajectoryNet(nn.Module):
 
     def forward(self, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Physical tau [B, m] -> physical (X_hat [B, L_T, p], T_hat [B])."""
+        if self.head == "spline":  # physical outputs directly (no normalise/denormalise round trip)
+            q, _, v, T, _ = self._spline_outputs(self.normalise_tau(tau))
+            return torch.cat([q, v], dim=2), T
         Xn, Tn = self.forward_normalised(self.normalise_tau(tau))
         return self.denormalise_outputs(Xn, Tn)
+
+    @torch.no_grad()
+    def spline_coefficients(self, tau: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Head 'spline': tau [n, m] (physical) -> (coefficients [n, p/2, N + 3] in physical position
+        units, T [n]) float64 numpy, such that ``q_c(s) = bspline_basis(s, N) @ coef[:, c]`` and
+        ``v_c(s) = bspline_basis(s, N, 1) @ coef[:, c] / T`` (T floored as in the module docstring)."""
+        if self.head != "spline":
+            raise ValueError(f"spline_coefficients needs network.head 'spline', this network's head is {self.head!r}")
+        tau_np = np.asarray(tau, dtype=np.float64)
+        tau_np = tau_np[None, :] if tau_np.ndim == 1 else tau_np
+        param = self.tau_mean
+        was_training = self.training
+        self.eval()
+        try:
+            tau_t = torch.from_numpy(tau_np).to(device=param.device, dtype=param.dtype)
+            h = self.hidden(self.normalise_tau(tau_t))
+            a = self.coef_head(h).view(-1, self.n_positions, self.n_coefficients)
+            n = self.n_positions
+            coef = a * self.x_std[:n, None] + self.x_mean[:n, None]
+            T = self.t_head(h).squeeze(-1) * self.t_std + self.t_mean
+        finally:
+            if was_training:
+                self.train()
+        return coef.cpu().numpy().astype(np.float64), T.cpu().numpy().astype(np.float64)
 
     def predict(self, tau: np.ndarray, batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
         """numpy tau [n, m] (or [m]) -> (X [n, L_T, p], T [n]) float64 numpy, eval mode, no grad."""
@@ -232,6 +382,9 @@ class TrajectoryNet(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def extra_repr(self) -> str:
+        if self.head == "spline":
+            return (f"m={self.m}, p={self.p}, L_T={self.L_T}, head=spline, "
+                    f"intervals={self.config.spline_intervals}, coefficients={self.n_positions}x{self.n_coefficients}")
         return (
             f"m={self.m}, p={self.p}, L_T={self.L_T}, N_ch={self.n_channels}, L0={self.L0}, "
             f"L_up={self.L_up}"

@@ -371,3 +371,29 @@ def test_guided_penalty_and_training_loss_agree():
     t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))[None]  # noqa: E731
     loss = weighted_loss(t(Z_X), t([Z_T])[0], t(X), t([T])[0], wX, wT, gamma).item()
     assert loss == pytest.approx(D, rel=1e-12)
+
+
+def test_spline_checkpoint_round_trip_and_old_checkpoints_load_as_deconv(tmp_path):
+    """Both heads keep the checkpoint format (state_dict + config, weights_only); a checkpoint
+    written before `network.head` existed loads as the paper's 'deconv' head."""
+    spline = NetworkConfig(hidden_size=8, head="spline", spline_intervals=4)
+    torch.manual_seed(0)
+    net = TrajectoryNet(2, 4, 16, spline)
+    tau, X, T = smooth_map(20, 0, L_T=16)
+    net.fit_normalisation(tau, X, T)
+    path = save_checkpoint(tmp_path / "s.pt", net, {"iteration": 0})
+    raw = torch.load(path, weights_only=True)
+    assert raw["net_config"]["head"] == "spline" and "spline_basis" not in raw["state_dict"]
+    back, meta = load_checkpoint(path)
+    assert back.head == "spline" and NetworkConfig.from_dict(meta["net_config"]) == spline
+    np.testing.assert_array_equal(back.predict(tau)[0], net.predict(tau)[0])
+    # an old checkpoint: its net_config has no `head` / `spline_intervals`
+    old = TrajectoryNet(2, 4, 16, NetworkConfig(hidden_size=8, n_up=2))
+    path = save_checkpoint(tmp_path / "old.pt", old)
+    raw = torch.load(path, weights_only=True)
+    for key in ("head", "spline_intervals"):
+        del raw["net_config"][key]
+    torch.save(raw, path)
+    back, _ = load_checkpoint(path)
+    assert back.head == "deconv" and back.config == NetworkConfig(hidden_size=8, n_up=2)
+    np.testing.assert_array_equal(back.predict(tau)[0], old.predict(tau)[0])
