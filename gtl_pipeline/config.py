@@ -174,6 +174,13 @@ class TrainConfig:
     below `best - min_delta`. `num_threads`: torch CPU threads during training (restored
     afterwards); 0 leaves the setting alone.
     `device`: 'auto' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N'.
+    `velocity_weight`: multiplier on the velocity channels' weights (the second half of the state,
+    [positions..., velocities...]) in the loss; 1.0 = the problem's weights unchanged. The guided
+    penalty must use the same weights to stay the loss' norm: `effective_channel_weights`.
+    `acceleration_weight`: 0.0 = off; > 0 adds that multiple of the weighted squared error of the
+    velocity channels' time derivative (finite differences of consecutive samples over the sample
+    spacing T / (L_T - 1)), an acceleration error of s_v / T_ref costing 1 (s_v: the problem's
+    velocity scale, T_ref: the median duration of the training targets); training.py documents it.
     """
 
     epochs: int = 500
@@ -197,6 +204,8 @@ class TrainConfig:
     select: str = "metric"
     select_statistic: str = "median"
     num_threads: int = 1
+    velocity_weight: float = 1.0
+    acceleration_weight: float = 0.0
 
     def __post_init__(self) -> None:
         check_int("epochs", self.epochs, 0, 10_000_000)
@@ -222,9 +231,22 @@ class TrainConfig:
         check_choice("select", self.select, SELECT_BY)
         check_choice("select_statistic", self.select_statistic, SELECT_STATISTICS)
         check_int("num_threads", self.num_threads, 0, 1024)
+        check_float("velocity_weight", self.velocity_weight, 0.0, 1e6)
+        check_float("acceleration_weight", self.acceleration_weight, 0.0, 1e6)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def effective_channel_weights(self, w: Any, w_T: float) -> tuple[np.ndarray, float]:
+        """The loss' channel weights from the problem's (w [p], w_T) = problem.channel_weights():
+        the velocity half of w (state [positions..., velocities...]) times `velocity_weight`, w_T
+        unchanged. numpy only (no torch), so the solver side can use it for the guided penalty."""
+        w = np.array(w, dtype=float).reshape(-1)
+        if self.velocity_weight != 1.0:
+            check(w.size % 2 == 0, "velocity_weight",
+                  f"needs the state [positions..., velocities...] (an even number of channels), got {w.size}")
+            w[w.size // 2:] *= float(self.velocity_weight)
+        return w, float(w_T)
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,27 @@ the weights are ``1 / (sqrt(p) std_c)`` and ``1 / std_T`` from the normalisation
 ``'standardised'``, the paper's per-channel standardised MSE (:func:`r_gamma_loss`), which is also
 what ``loss: 'standardised'`` selects.
 
+Velocity and acceleration weights (``velocity_weight``, ``acceleration_weight``)
+-------------------------------------------------------------------------------
+Both need the state layout ``[positions..., velocities...]`` (p even; the second half are the time
+derivatives of the first). ``velocity_weight`` multiplies the velocity channels' weights ``w_c``
+(either loss; 1.0 = unchanged): the loss' weights are :func:`effective_channel_weights`, and the
+guided penalty must use the very same ones to stay the loss' norm. ``acceleration_weight`` (0 = off)
+adds, per task, ::
+
+    acceleration_weight * (1/(L_T-1)) sum_t sum_{c in velocities} (w_a,c (A_hat - A)_itc)^2,
+    A_t = (V_{t+1} - V_t) / (T / (L_T - 1))
+
+where each trajectory is differenced with its own duration (the prediction with T_hat, floored as
+the spline head floors it, the target with T) and ``w_a,c = T_ref / s_c`` (:func:`acceleration_weights`):
+an acceleration error of ``s_c / T_ref`` costs 1, as a velocity error of ``s_c`` does. ``s_c`` is
+the problem's (unweighted) velocity scale (``1 / w_c``; with the 'standardised' loss
+``sqrt(p) std_c``) and ``T_ref`` the median duration of the training split's targets (a typical
+time over which the velocity changes by its own scale; the problem's ``T_scale`` is a tolerance on
+T, not a duration). ``velocity_weight`` does not enter ``w_a``: the two knobs are independent.
+The guided penalty D has no acceleration term, so with ``acceleration_weight > 0`` the loss and D
+are no longer one norm (full GTL's ADMM then fits in another norm than the one its solves pull in).
+
 Budget, schedule, evaluation
 ----------------------------
 ``steps`` gradient steps of ``batch_size`` trajectories each (``steps: 0``: ``epochs *
@@ -24,7 +45,8 @@ ceil(n_train / batch_size)``). Batches are index slices of a stream of seeded pe
 training split (tensors on the device, no per-sample Python). Every ``eval_every`` steps (default:
 one epoch's worth) the loss and the norm-inf error on the error channels (physical units) are
 computed on the validation split and on a fixed subset (at most ``TRAIN_EVAL_MAX``) of the training
-split; ``history`` holds one entry per evaluation, ``history[0]`` (``step == 0``) the initial
+split (or on the ``validation`` set given to :func:`train`, when one is; then every given task is
+fitted); ``history`` holds one entry per evaluation, ``history[0]`` (``step == 0``) the initial
 network (fresh or warm-started). The learning rate follows a linear warmup then the schedule
 ('cosine' to ``min_lr``, 'plateau' on the selection quantity, or 'none').
 
@@ -75,6 +97,9 @@ __all__ = [
     "TRAIN_EVAL_MAX",
     "TrainConfig",
     "TrainResult",
+    "acceleration_weights",
+    "effective_channel_weights",
+    "finite_difference_acceleration",
     "learning_rate",
     "load_checkpoint",
     "plan_steps",
@@ -205,13 +230,56 @@ def r_gamma_loss(
 def weighted_loss(
     X_hat: torch.Tensor, T_hat: torch.Tensor, X: torch.Tensor, T: torch.Tensor,
     w: torch.Tensor | Sequence[float], w_T: float, gamma: float,
+    acceleration_weight: float = 0.0, w_acc: torch.Tensor | Sequence[float] | None = None,
 ) -> torch.Tensor:
     """The 'problem' loss in physical units: batch mean of
     ``(1/L_T) sum_t sum_c (w_c (X_hat - X))^2 + gamma^2 (w_T (T_hat - T))^2``, i.e. the guided
-    penalty D (problems/solver.py) of X against the prediction, with lam = 0."""
+    penalty D (problems/solver.py) of X against the prediction, with lam = 0 (``w``: the effective
+    weights, :func:`effective_channel_weights`). With ``acceleration_weight > 0``, plus
+    ``acceleration_weight * (1/(L_T-1)) sum_t sum_c (w_acc_c (A_hat - A))^2`` over the velocity
+    channels (:func:`finite_difference_acceleration`, each with its own T; ``w_acc`` [p/2]:
+    :func:`acceleration_weights`)."""
     w = torch.as_tensor(w, dtype=X.dtype, device=X.device)
     per_task = ((w * (X_hat - X)) ** 2).sum(dim=2).mean(dim=1) + gamma**2 * (w_T * (T_hat - T)) ** 2
+    if acceleration_weight > 0:
+        if w_acc is None:
+            raise ValueError("acceleration_weight > 0 needs w_acc (acceleration_weights)")
+        wa = torch.as_tensor(w_acc, dtype=X.dtype, device=X.device)
+        dA = finite_difference_acceleration(X_hat, T_hat) - finite_difference_acceleration(X, T)
+        per_task = per_task + acceleration_weight * ((wa * dA) ** 2).sum(dim=2).mean(dim=1)
     return per_task.mean()
+
+
+def effective_channel_weights(
+    problem_weights: tuple[Sequence[float], float], training_config: TrainConfig | None = None
+) -> tuple[np.ndarray, float]:
+    """The loss' channel weights ``(w [p], w_T)`` from the problem's ``problem.channel_weights()``:
+    the velocity half of w times ``training.velocity_weight`` (``TrainConfig.effective_channel_weights``,
+    numpy only). The guided penalty stays the loss' norm when it uses scales ``1 / w``."""
+    config = TrainConfig() if training_config is None else training_config
+    return config.effective_channel_weights(problem_weights[0], problem_weights[1])
+
+
+def acceleration_weights(problem_weights: tuple[Sequence[float], float] | Sequence[float], T_ref: float) -> np.ndarray:
+    """Weights [p/2] of the acceleration term: ``T_ref * w_c`` over the velocity channels of the
+    problem's (unweighted) ``w``: an acceleration error of ``s_c / T_ref`` costs 1."""
+    w = problem_weights[0] if isinstance(problem_weights, tuple) else problem_weights
+    w = np.asarray(w, dtype=np.float64).reshape(-1)
+    if w.size % 2:
+        raise ValueError(f"acceleration weights need the state [positions..., velocities...] (even p), got p={w.size}")
+    if not (math.isfinite(T_ref) and T_ref > 0):
+        raise ValueError(f"T_ref must be a positive duration, got {T_ref!r}")
+    return float(T_ref) * w[w.size // 2:]
+
+
+def finite_difference_acceleration(X: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """[B, L_T - 1, p/2]: ``(V_{t+1} - V_t) / (T / (L_T - 1))`` of the velocity half of X [B, L_T, p]."""
+    L = X.shape[1]
+    if L < 2 or X.shape[2] % 2:
+        raise ValueError(f"need L_T >= 2 and an even p for accelerations, got X of shape {tuple(X.shape)}")
+    V = X[:, :, X.shape[2] // 2:]
+    dt = (T / (L - 1)).clamp_min(1e-12)
+    return (V[:, 1:] - V[:, :-1]) / dt[:, None, None]
 
 
 def _check_data(tau: Any, X: Any, T: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -249,6 +317,7 @@ def train(
     progress: Callable[[dict[str, Any]], None] | None = None,
     error_channels: Sequence[int] | None = None,
     channel_weights: tuple[Sequence[float], float] | None = None,
+    validation: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> TrainResult:
     """Fit a TrajectoryNet on tau [n, m] -> (X [n, L_T, p], T [n]).
 
@@ -258,13 +327,34 @@ def train(
     ``steps_total``).  ``error_channels``: state indices of the error metric (the bundle's
     ``error_indices``); the metric is recorded and, with ``select == 'metric'``, selects the model.
     ``channel_weights``: ``(w [p], w_T)`` of the 'problem' loss (``problem.channel_weights()``);
-    without them, or with ``loss: 'standardised'``, the standardised loss is used.
+    without them, or with ``loss: 'standardised'``, the standardised loss is used; the velocity
+    and acceleration weights of the config apply to either (module docstring).
+    ``validation``: ``(tau_v, X_v, T_v)`` of separate validation tasks: every task of (tau, X, T)
+    is then fitted (``val_fraction`` is not used) and the validation loss and metric, hence model
+    selection, are computed on the given set (e.g. original optima of held-out validation tasks,
+    whereas full GTL fits X + Lambda).
     """
     config = TrainConfig() if config is None else config
     net_config = NetworkConfig() if net_config is None else net_config
     tau, X, T = _check_data(tau, X, T)
     n, m = tau.shape
     L_T, p = X.shape[1:]
+    n_given_val = 0
+    if validation is not None:
+        if len(validation) != 3:
+            raise ValueError("validation must be (tau_v, X_v, T_v)")
+        tau_v, X_v, T_v = _check_data(*validation)
+        if tau_v.shape[1] != m or X_v.shape[1:] != (L_T, p) or len(tau_v) < 1:
+            raise ValueError(f"validation must hold >= 1 task of shapes [n, {m}], [n, {L_T}, {p}], [n], "
+                             f"got {tau_v.shape}, {X_v.shape}, {T_v.shape}")
+        n_given_val = len(tau_v)
+        tau, X, T = np.concatenate([tau, tau_v]), np.concatenate([X, X_v]), np.concatenate([T, T_v])
+    use_velocity = config.velocity_weight != 1.0 or config.acceleration_weight > 0
+    if use_velocity and p % 2:
+        raise ValueError(f"training.velocity_weight / acceleration_weight need the state [positions..., "
+                         f"velocities...] (an even p), got p={p}")
+    if config.acceleration_weight > 0 and L_T < 2:
+        raise ValueError(f"training.acceleration_weight needs L_T >= 2 samples, got L_T={L_T}")
     ch = None
     if error_channels is not None:
         ch = [int(c) for c in error_channels]
@@ -285,7 +375,10 @@ def train(
         torch.set_num_threads(config.num_threads)
     try:
         device = resolve_device(config.device)
-        train_idx, val_idx = split_indices(n, config.val_fraction, config.seed)
+        if n_given_val:
+            train_idx, val_idx = np.arange(n), np.arange(n, n + n_given_val)
+        else:
+            train_idx, val_idx = split_indices(n, config.val_fraction, config.seed)
         n_tr, n_va = len(train_idx), len(val_idx)
         total_steps, eval_every = plan_steps(config, n_tr)
         bs = min(config.batch_size, n_tr)
@@ -325,18 +418,42 @@ def train(
         gamma = float(config.gamma)
         # Loss on normalised outputs with effective weights: w_c (X_hat - X) = w_c std_c (Xn_hat - Xn).
         x_std, t_std = net.x_std.to(torch.float32), net.t_std.to(torch.float32)
+        # Physical-unit weights of the loss (velocity half scaled by velocity_weight), then the
+        # acceleration weights T_ref / s_c of the velocity channels (module docstring).
+        # In normalised units: w_c (X_hat - X) = w_c std_c (Xn_hat - Xn).
         if loss_name == "problem":
-            w_eff = torch.as_tensor(w_np, dtype=torch.float32, device=device) * x_std
+            w_eff = torch.as_tensor(config.effective_channel_weights(w_np, wT_np)[0], dtype=torch.float32,
+                                    device=device) * x_std
+            s_vel = 1.0 / w_np[p // 2:] if p % 2 == 0 else None
             wT_eff = float(wT_np) * t_std
-        else:
-            w_eff = torch.full((p,), 1.0 / math.sqrt(p), dtype=torch.float32, device=device)
+        else:  # physical weights 1 / (sqrt(p) std_c): 1 / sqrt(p) in normalised units
+            w_eff = torch.as_tensor(config.effective_channel_weights(np.full(p, 1.0 / math.sqrt(p)), 1.0)[0],
+                                    dtype=torch.float32, device=device)
+            s_vel = (math.sqrt(p) * net.x_std.detach().cpu().numpy().astype(np.float64)[p // 2:]
+                     if p % 2 == 0 else None)
             wT_eff = torch.ones_like(t_std)
         w_eff2, wT_eff2 = w_eff**2, (wT_eff**2 * gamma**2)
         ch_t = None if ch is None else torch.as_tensor(ch, device=device)
         ch_std = None if ch is None else x_std[ch_t]
+        acc_w = float(config.acceleration_weight)
+        T_ref = float(np.median(T[train_idx])) if acc_w > 0 else None
+        if acc_w > 0:
+            if not T_ref > 0:
+                raise ValueError(f"training.acceleration_weight needs positive durations, median T = {T_ref}")
+            hv = p // 2
+            # A_phys = x_std_v * (diff of normalised V) / dt: fold x_std_v into the weights.
+            wa_eff2 = (torch.as_tensor(T_ref / s_vel, dtype=torch.float32, device=device) * x_std[hv:]) ** 2
+            t_mean32 = net.t_mean.to(torch.float32)
+            inv_span = float(L_T - 1)
 
         def loss_fn(Xh, Th, Xt, Tt) -> torch.Tensor:
             per_task = (((Xh - Xt) ** 2) * w_eff2).sum(dim=2).mean(dim=1) + wT_eff2 * (Th - Tt) ** 2
+            if acc_w > 0:
+                T_hat = net.duration_for_derivative(Th * t_std + t_mean32)  # physical, floored
+                T_tgt = (Tt * t_std + t_mean32).clamp_min(1e-12)
+                a_hat = (Xh[:, 1:, hv:] - Xh[:, :-1, hv:]) * (inv_span / T_hat)[:, None, None]
+                a_tgt = (Xt[:, 1:, hv:] - Xt[:, :-1, hv:]) * (inv_span / T_tgt)[:, None, None]
+                per_task = per_task + acc_w * (((a_hat - a_tgt) ** 2) * wa_eff2).sum(dim=2).mean(dim=1)
             return per_task.mean()
 
         @torch.no_grad()
@@ -483,7 +600,8 @@ def train(
         stop_reason=stop_reason,
         warm_start=warm,
         device=str(device),
-        config={**config.to_dict(), "loss_used": loss_name},
+        config={**config.to_dict(), "loss_used": loss_name, "acceleration_T_ref": T_ref,
+                "validation": "given" if n_given_val else "split"},
         best_step=int(best_entry["step"]),
         steps_run=int(step),
         selected_by=selected_by,

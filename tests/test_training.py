@@ -397,3 +397,93 @@ def test_spline_checkpoint_round_trip_and_old_checkpoints_load_as_deconv(tmp_pat
     back, _ = load_checkpoint(path)
     assert back.head == "deconv" and back.config == NetworkConfig(hidden_size=8, n_up=2)
     np.testing.assert_array_equal(back.predict(tau)[0], old.predict(tau)[0])
+
+
+# ------------------------------------------------------------------ velocity / acceleration weights
+def test_effective_channel_weights():
+    from gtl_pipeline.training import acceleration_weights, effective_channel_weights
+
+    w, w_T = np.array([1.0, 2.0, 0.5, 0.25]), 10.0
+    same, same_T = effective_channel_weights((w, w_T), TrainConfig())
+    np.testing.assert_array_equal(same, w)
+    assert same_T == w_T
+    eff, eff_T = effective_channel_weights((w, w_T), TrainConfig(velocity_weight=3.0))
+    np.testing.assert_allclose(eff, [1.0, 2.0, 1.5, 0.75])  # the velocity half, times 3
+    assert eff_T == 10.0 and w[2] == 0.5  # the problem's weights are not modified
+    np.testing.assert_allclose(TrainConfig(velocity_weight=3.0).effective_channel_weights(w, w_T)[0], eff)
+    with pytest.raises(ValueError, match="velocity_weight"):
+        effective_channel_weights(([1.0, 2.0, 3.0], 1.0), TrainConfig(velocity_weight=2.0))
+    np.testing.assert_allclose(acceleration_weights((w, w_T), 0.8), [0.4, 0.2])
+    with pytest.raises(ValueError, match="velocity_weight"):
+        TrainConfig(velocity_weight=-1.0)
+    with pytest.raises(ValueError, match="acceleration_weight"):
+        TrainConfig(acceleration_weight=float("inf"))
+
+
+def _initial_val_loss(tau, X, T, w, **cfg):
+    """Validation loss of the initial network (no gradient step: the same seeded net every time)."""
+    cfg = TrainConfig(**{"epochs": 0, "val_fraction": 0.25, "select": "loss", **cfg})
+    r = train(tau, X, T, cfg, NET, channel_weights=w)
+    assert r.steps_run == 0
+    return r
+
+
+@pytest.mark.parametrize("loss", ["problem", "standardised"])
+def test_velocity_weight_scales_the_velocity_channels_of_the_loss(loss):
+    tau, X, T = smooth_map(40, 0)
+    w = ([2.0, 1.0, 0.5, 0.25], 5.0)
+    L = {vw: _initial_val_loss(tau, X, T, w, loss=loss, velocity_weight=vw).best_val_loss for vw in (0.0, 1.0, 2.0)}
+    # L(vw) = L_positions_and_T + vw^2 L_velocities
+    assert L[2.0] - L[0.0] == pytest.approx(4 * (L[1.0] - L[0.0]), rel=1e-4)
+    assert L[1.0] > L[0.0]
+    if loss == "problem":  # the stated loss: weighted_loss with the effective weights
+        r = _initial_val_loss(tau, X, T, w, velocity_weight=2.0)
+        _, val_idx = split_indices(len(tau), 0.25, 0)
+        with torch.no_grad():
+            Xh, Th = r.net(torch.tensor(tau[val_idx], dtype=torch.float32))
+            w_eff, wT_eff = TrainConfig(velocity_weight=2.0).effective_channel_weights(*w)
+            expected = weighted_loss(Xh, Th, torch.tensor(X[val_idx], dtype=torch.float32),
+                                     torch.tensor(T[val_idx], dtype=torch.float32), w_eff, wT_eff, 1.0).item()
+        assert r.best_val_loss == pytest.approx(expected, rel=1e-4)
+    with pytest.raises(ValueError, match="even p"):
+        train(tau, X[:, :, :3], T, TrainConfig(epochs=0, velocity_weight=2.0), NET)
+
+
+def test_acceleration_weight_adds_the_weighted_acceleration_error():
+    from gtl_pipeline.training import acceleration_weights, finite_difference_acceleration
+
+    tau, X, T = smooth_map(40, 0)
+    w = ([2.0, 1.0, 0.5, 0.25], 5.0)
+    runs = {a: _initial_val_loss(tau, X, T, w, acceleration_weight=a) for a in (0.0, 1.0, 3.0)}
+    L = {a: r.best_val_loss for a, r in runs.items()}
+    assert L[1.0] > L[0.0] and L[3.0] - L[0.0] == pytest.approx(3 * (L[1.0] - L[0.0]), rel=1e-4)
+    tr_idx, val_idx = split_indices(len(tau), 0.25, 0)
+    T_ref = runs[1.0].config["acceleration_T_ref"]
+    assert T_ref == pytest.approx(np.median(T[tr_idx])) and runs[0.0].config["acceleration_T_ref"] is None
+    # the stated term: (1/(L_T-1)) sum_t sum_c ((T_ref / s_c) (A_hat - A))^2, A = dV / (T / (L_T - 1))
+    f = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    with torch.no_grad():
+        Xh, Th = runs[1.0].net(f(tau[val_idx]))
+        wa = acceleration_weights(w, T_ref)
+        expected = weighted_loss(Xh, Th, f(X[val_idx]), f(T[val_idx]), w[0], w[1], 1.0,
+                                 acceleration_weight=1.0, w_acc=wa).item()
+        A = finite_difference_acceleration(f(X[val_idx]), f(T[val_idx]))
+    assert L[1.0] == pytest.approx(expected, rel=1e-4)
+    V = X[val_idx][:, :, 2:]
+    np.testing.assert_allclose(A.numpy(), np.diff(V, axis=1) * 31 / T[val_idx][:, None, None], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="even p"):
+        train(tau, X[:, :, :3], T, TrainConfig(epochs=0, acceleration_weight=1.0), NET)
+
+
+def test_given_validation_set_fits_every_task_and_selects_on_it():
+    tau, X, T = smooth_map(40, 0)
+    tau_v, X_v, T_v = smooth_map(12, 5)
+    cfg = TrainConfig(steps=30, batch_size=8, lr=0.03, lr_schedule="none", eval_every=5, patience=0)
+    r = train(tau, X, T, cfg, NET, error_channels=[1], validation=(tau_v, X_v, T_v))
+    assert r.n_train == 40 and r.n_val == 12 and r.config["validation"] == "given"
+    Xp, _ = r.net.predict(tau_v)
+    assert np.median(norm_inf_error(Xp, X_v, [1])) == pytest.approx(r.best_val_metric, rel=1e-4)
+    # the normalisation is fitted on the training tasks only
+    np.testing.assert_allclose(r.net.tau_mean.numpy(), tau.mean(0), rtol=1e-5)
+    with pytest.raises(ValueError, match="validation"):
+        train(tau, X, T, cfg, NET, validation=(tau_v, X_v[:, :, :2], T_v))
