@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from gtl_pipeline.metrics import (
+    MODE_ESTIMATOR,
     format_table,
     histogram_mode,
+    kde_mode,
     norm_inf_error,
     paired_bootstrap_ci,
     summarize_errors,
@@ -60,14 +62,36 @@ def test_summarize_errors_exact():
     assert summarize_errors([0.01, 0.02])["frac_above_0.01"] == 0.5
 
 
-def test_summarize_errors_mode_is_log_histogram_peak():
-    rng = np.random.default_rng(0)
-    # 300 errors tightly around 3e-3, 100 spread over [1e-5, 1]: mode ~ 3e-3 while the mean is ~ 0.02
-    e = np.concatenate([3e-3 * 10 ** rng.normal(0, 0.02, 300), 10 ** rng.uniform(-5, 0, 100)])
+@pytest.mark.parametrize("sigma,seed", [(0.25, 0), (0.5, 0), (0.5, 1), (0.5, 2)])
+def test_mode_is_the_kde_peak_of_the_error_itself(sigma, seed):
+    """Log-normal errors: the mode exp(mu - sigma^2) is found within 15% (n = 5000), whereas the
+    old log10-histogram peak sits at the median exp(mu)."""
+    mu = math.log(0.01)
+    e = np.random.default_rng(seed).lognormal(mu, sigma, 5000)
+    true_mode = math.exp(mu - sigma**2)
     s = summarize_errors(e)
-    bin_width = (np.log10(e.max()) - np.log10(e.min())) / 50
-    assert abs(np.log10(s["mode"]) - np.log10(3e-3)) < bin_width
-    assert s["mean"] > 5 * s["mode"]
+    assert s["mode"] == pytest.approx(true_mode, rel=0.15)
+    assert s["mode"] == kde_mode(e)
+    assert s["mode_estimator"] == MODE_ESTIMATOR and "KDE" in MODE_ESTIMATOR and "Silverman" in MODE_ESTIMATOR
+    if sigma == 0.5 and seed == 0:  # the histogram of log10(e) converges to the median instead (1.28 x the mode)
+        big = np.random.default_rng(seed).lognormal(mu, sigma, 200_000)
+        assert histogram_mode(big) == pytest.approx(math.exp(mu), rel=0.05)
+
+
+def test_kde_mode_edge_cases():
+    assert kde_mode(np.full(4, 0.2)) == pytest.approx(0.2)
+    assert kde_mode([0.3]) == 0.3
+    assert math.isnan(kde_mode([np.nan, np.inf]))
+    assert math.isnan(summarize_errors([])["mode"]) and summarize_errors([])["mode_estimator"] == MODE_ESTIMATOR
+    # a tight cluster and a broad tail: the peak of the cluster
+    rng = np.random.default_rng(0)
+    e = np.concatenate([3e-3 + 1e-4 * rng.normal(size=300), rng.uniform(0, 0.5, 100)])
+    assert kde_mode(e) == pytest.approx(3e-3, rel=0.05)
+    # ties (IQR = 0) fall back to the standard deviation for the bandwidth
+    assert kde_mode(np.array([0.1] * 20 + [0.5])) == pytest.approx(0.1, abs=0.02)
+
+
+def test_histogram_mode_is_kept_for_comparison():
     # exact: 3 bins over [1e-3, 1e-1] in log space, counts (1, 3, 1) -> centre of the middle bin
     e2 = np.array([1e-3, 10**-2.1, 1e-2, 10**-1.9, 1e-1])
     assert histogram_mode(e2, bins=3) == pytest.approx(1e-2)
