@@ -46,8 +46,9 @@ def build_dataclass(cls, data: dict | None, section: str):
 class GTLConfig:
     """The outer loop: which method, how many tasks per iteration, how hard the guidance pulls.
 
-    `method` names an entry of the orchestrator's method registry ('regression', 'gtl0'); the
+    `method` names an entry of the orchestrator's method registry ('regression', 'gtl0', 'gtl'); the
     orchestrator checks the name before anything is written (config parsing stays import-free).
+    `alpha`: full GTL's multiplier step, in [0, 1] (refused above 1 with the reason).
     """
 
     method: str = "gtl0"
@@ -59,7 +60,8 @@ class GTLConfig:
     seed: int = 0
     max_iterations: int = 100  # the method stops the run after this many iterations (or earlier, by its own rule)
     # Full GTL (method 'gtl'): stop when the mean change of the multipliers (norm-inf over the error
-    # channels, in the metric's unit) falls below this, or when the primal residual stops decreasing.
+    # channels, in the metric's unit) falls below this, or (the paper's rule) when the mean squared
+    # norm-inf primal residual stops decreasing.
     admm_tol: float = 1e-3
     warm_start_from_targets: bool = True
     # Full GTL: start each re-solve from the task's previous primal-dual iterate (kept beside the
@@ -78,7 +80,11 @@ class GTLConfig:
         check_int("shard_size", self.shard_size, 1)
         check_float("rho", self.rho, 0.0, 1e6)
         check_float("gamma", self.gamma, 0.0, 1e6, low_open=True)
-        check_float("alpha", self.alpha, 0.0, 10.0)
+        check_float("alpha", self.alpha, 0.0, 1e6)
+        check(self.alpha <= 1.0, "alpha",
+              f"must be at most 1, got {self.alpha!r}: the paper's multiplier step Lambda += alpha (X - Z) has "
+              "alpha in [0, 1] (1: ADMM's scaled dual step for the penalty rho, 0: GTL-0); a larger step "
+              "over-relaxes the multipliers past what the penalty rho enforces")
         check_int("seed", self.seed, 0, 2**63 - 1)
         check_int("max_iterations", self.max_iterations, 1, 10_000)
         check_float("admm_tol", self.admm_tol, 0.0)

@@ -71,13 +71,41 @@ def test_full_gtl_end_to_end(tmp_path):
     y1 = rd.shards_of(1, "trajectories").read_trajectories()
     # a fixed task set: the same tasks every iteration
     np.testing.assert_array_equal(np.sort(y0.task_id), np.sort(y1.task_id))
-    # iteration 1 carries Lambda^0 = alpha (Y^0 - W^0(tau)) and the targets Z^0 = W^0(tau)
+    # iteration 1 carries the paper's Lambda^0 = 0 and the targets Z^0 = W^0(tau)
     o0, o1 = np.argsort(y0.task_id), np.argsort(y1.task_id)
     Z_X, Z_T = load_checkpoint(rd.checkpoint(0))[0].predict(y0.tau[o0])
     np.testing.assert_allclose(y1.Z_X[o1], Z_X, atol=1e-9)
-    np.testing.assert_allclose(y1.lam_X[o1], 1.0 * (y0.X[o0] - Z_X), atol=1e-9)
-    np.testing.assert_allclose(y1.lam_T[o1], 1.0 * (y0.T[o0] - Z_T), atol=1e-9)
-    assert np.abs(y1.lam_X).max() > 1e-4  # the multipliers are not trivially zero
+    assert y1.lam_X is not None and not np.any(y1.lam_X) and not np.any(y1.lam_T)
+    # the first update follows iteration 1: Lambda^1 = alpha ((X^1, gamma T^1) - Z^1), what iteration 2 carries
+    from orchestrator.methods.gtl import GTL
+    from orchestrator.stages import open_run
+
+    ctx = open_run(tmp_path / "run", show_progress=False)
+    method = GTL(ctx.cfg)
+    s1 = method._state(ctx, 1)
+    Z1_X, Z1_T = load_checkpoint(rd.checkpoint(1))[0].predict(y1.tau[o1])
+    ok = y1.outcome[o1] != "failed"
+    np.testing.assert_allclose(s1["lam_X"][ok], 1.0 * (y1.X[o1][ok] - Z1_X[ok]), atol=1e-9)
+    np.testing.assert_allclose(s1["lam_T"][ok], 1.0 * (y1.T[o1][ok] - Z1_T[ok]), atol=1e-9)
+    assert np.abs(s1["lam_X"]).max() > 1e-4  # the multipliers are not trivially zero
+    # residuals: primal (and its square, the paper's stopping quantity), dual rho ||Z^1 - Z^0||
+    ch = ctx.bundle.error_indices(ctx.problem)
+    r1 = np.abs(y1.X[o1] - Z1_X)[:, :, ch].max(axis=(1, 2))[ok]
+    assert s1["primal_residual_mean"] == pytest.approx(r1.mean()) and s1["primal_residual_sq_mean"] == pytest.approx(
+        (r1**2).mean())
+    assert s1["dual_residual_mean"] == pytest.approx(2.0 * np.abs(Z1_X - Z_X)[:, :, ch].max(axis=(1, 2)).mean())
+    assert method._state(ctx, 0)["dual_residual_mean"] is None and method._state(ctx, 0)["multiplier_change_mean"] == 0
+    if len(summaries) > 2:
+        y2 = rd.shards_of(2, "trajectories").read_trajectories()
+        np.testing.assert_allclose(y2.lam_X[np.argsort(y2.task_id)], s1["lam_X"], atol=1e-9)
+    # the separate validation set for model selection: original optima of the validation tasks,
+    # solved where `gtl evaluate --split validation` finds them
+    from orchestrator.sampling import VALIDATION_ITERATION
+
+    tau_v, X_v, T_v = method.validation_set(ctx)
+    assert tau_v.shape == (2, 3) and X_v.shape[0] == T_v.shape[0] == 2
+    assert rd.evaluation_shards("validation_originals", "trajectories", VALIDATION_ITERATION).recorded()
+    assert not set(map(tuple, tau_v)) & set(map(tuple, y0.tau))
     # iteration 1 re-solves each task from its iteration-0 primal-dual iterate (kept beside the shard)
     from storage.iterates import iterate_path, read_iterates
 
@@ -86,9 +114,10 @@ def test_full_gtl_end_to_end(tmp_path):
     assert all(k is not None for k in kept) and sum(len(k["task_id"]) for k in kept) == 6
     last_it = summaries[-1]["iteration"]
     assert not any(iterate_path(p).exists() for p in rd.shards_of(last_it, "trajectories").recorded())
-    # every iteration after 0 records the ADMM residuals; the run stopped by its rule or the budget
-    assert all("primal_residual_mean" in s for s in summaries[1:])
+    # every iteration records the ADMM residuals; the run stopped by its rule or the budget
+    assert all({"primal_residual_mean", "primal_residual_sq_mean", "dual_residual_mean"} <= set(s) for s in summaries)
     assert summaries[-1]["stop"] and len(summaries) <= 3
+    assert summaries[-1]["stop_rule"] in ("primal_residual_sq_not_decreasing", "max_iterations")
     # held-out evaluation: guided solves with Lambda = 0, and an equal-data Regression control
     from orchestrator.evaluation import evaluate_run
 
@@ -103,6 +132,18 @@ def test_full_gtl_end_to_end(tmp_path):
 def test_full_gtl_stops_when_the_multipliers_settle(tmp_path):
     summaries = _run_gtl(tmp_path, admm_tol=1e9, max_iterations=10)
     assert len(summaries) == 2 and summaries[-1]["stop"]  # iteration 1's change is below the huge tolerance
+    assert summaries[-1]["stop_rule"] == "multiplier_change_below_admm_tol" and summaries[0]["stop_rule"] is None
+
+
+@pytest.mark.parametrize("alpha", [1.5, 10.0])
+def test_alpha_above_one_is_refused_when_the_config_is_parsed(alpha):
+    from gtl_pipeline.checks import ConfigError
+    from gtl_pipeline.config import GTLConfig, parse_config
+
+    raw = {"problem": {"name": "point_mass", "knots": 6}, "gtl": {"method": "gtl", "alpha": alpha}}
+    with pytest.raises(ConfigError, match=r"^gtl\.alpha: must be at most 1.*paper.*over-relaxes"):
+        parse_config(raw)
+    assert GTLConfig(method="gtl", alpha=1.0).alpha == 1.0  # the paper's ADMM step is allowed
 
 
 def test_full_gtl_refuses_alpha_zero(tmp_path):
