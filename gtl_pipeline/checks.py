@@ -6,6 +6,7 @@ raise it without importing each other.
 from __future__ import annotations
 
 import math
+import reprlib
 from typing import Any
 
 import numpy as np
@@ -13,6 +14,23 @@ import numpy as np
 
 class ConfigError(ValueError):
     """A config value is missing, unknown or out of range; the message starts with the field."""
+
+
+REPR_LIMIT = 80  # characters of a rejected value an error message shows
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxdict, _REPR.maxlist, _REPR.maxtuple, _REPR.maxset = 3, 6, 6, 6, 6
+_REPR.maxstring = _REPR.maxother = _REPR.maxlong = REPR_LIMIT
+
+
+def short_repr(value: Any, limit: int = REPR_LIMIT) -> str:
+    """repr(value) cut to about `limit` characters, at a cost bounded by the limit too: a rejected
+    value may be huge (a YAML alias bomb expands to gigabytes when printed in full)."""
+    try:
+        text = _REPR.repr(value)
+    except Exception:  # noqa: BLE001 - a hostile __repr__: the type is enough
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def check(cond: bool, field_name: str, msg: str) -> None:
@@ -35,9 +53,9 @@ def check_int(field_name: str, value: Any, low: int | None = None, high: int | N
     lo = "-inf" if low is None else low
     hi = "inf" if high is None else high
     if not is_int(value):
-        raise ConfigError(f"{field_name}: must be an integer in [{lo}, {hi}], got {value!r}")
+        raise ConfigError(f"{field_name}: must be an integer in [{lo}, {hi}], got {short_repr(value)}")
     if (low is not None and value < low) or (high is not None and value > high):
-        raise ConfigError(f"{field_name}: must be an integer in [{lo}, {hi}], got {value!r}")
+        raise ConfigError(f"{field_name}: must be an integer in [{lo}, {hi}], got {short_repr(value)}")
     return int(value)
 
 
@@ -50,14 +68,14 @@ def check_float(field_name: str, value: Any, low: float = -math.inf, high: float
         v = float(value)
         ok = (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
     if not ok:
-        raise ConfigError(f"{field_name}: must be a finite number in {lb}{low}, {high}{rb}, got {value!r}")
+        raise ConfigError(f"{field_name}: must be a finite number in {lb}{low}, {high}{rb}, got {short_repr(value)}")
     return float(value)
 
 
 def check_choice(field_name: str, value: Any, choices) -> Any:
     choices = list(choices)
     if not isinstance(value, str) or value not in choices:
-        raise ConfigError(f"{field_name}: must be one of {', '.join(map(repr, choices))}, got {value!r}")
+        raise ConfigError(f"{field_name}: must be one of {', '.join(map(repr, choices))}, got {short_repr(value)}")
     return value
 
 
@@ -66,5 +84,5 @@ def check_mapping(field_name: str, value: Any, allow_none: bool = True) -> dict:
     if value is None and allow_none:
         return {}
     if not isinstance(value, dict):
-        raise ConfigError(f"{field_name}: expected a mapping, got {type(value).__name__} {value!r}")
+        raise ConfigError(f"{field_name}: expected a mapping, got {type(value).__name__} {short_repr(value)}")
     return dict(value)

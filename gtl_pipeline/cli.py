@@ -16,6 +16,9 @@ import numpy as np
 from gtl_pipeline.config import ConfigError
 
 
+MAX_LINE = 600  # characters of an error line (a message naming many shards is cut, not wrapped)
+
+
 class UserError(click.ClickException):
     exit_code = 2
 
@@ -39,7 +42,8 @@ def _one_line(exc: BaseException) -> str:
     for line in (line.strip() for line in str(exc).splitlines()):
         if line:
             text += ("" if not text else " " if text.endswith(":") else "; ") + line
-    return text or type(exc).__name__
+    text = text or type(exc).__name__
+    return text if len(text) <= MAX_LINE else text[:MAX_LINE - 3] + "..."
 
 
 def _fail_cleanly(fn):
@@ -83,7 +87,11 @@ config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=Fa
 
 
 def execution_opts(fn):
-    """--executor / --scheduler / --workers: where this invocation runs (the run's config is unchanged)."""
+    """--executor / --scheduler / --workers / --shard-timeout: where this invocation runs (the run's
+    config is unchanged)."""
+    fn = click.option("--shard-timeout", "shard_timeout", type=click.FloatRange(0, 1e9), default=None,
+                      metavar="SECONDS", help="execution.shard_timeout_s for this invocation (0 = none): a "
+                                              "stored limit that is too small is changed here.")(fn)
     fn = click.option("--workers", type=click.IntRange(0, None), default=None,
                       help="Workers for this invocation (overrides execution.workers; 0 = one per core).")(fn)
     fn = click.option("--scheduler", default=None, metavar="ADDRESS",
@@ -94,9 +102,11 @@ def execution_opts(fn):
     return fn
 
 
-def _execution_overrides(config_path, run_dir, executor, scheduler, workers) -> dict | None:
+def _execution_overrides(config_path, run_dir, executor, scheduler, workers, shard_timeout=None) -> dict | None:
     """The execution overrides of the flags, checked (one line naming the field) before anything is written."""
     over: dict = {}
+    if shard_timeout is not None:
+        over["shard_timeout_s"] = float(shard_timeout) or None
     if scheduler is not None:
         if executor not in (None, "dask"):
             raise UserError(f"--scheduler: a Dask scheduler address, only with --executor dask (got {executor!r})")
@@ -115,6 +125,9 @@ def _execution_overrides(config_path, run_dir, executor, scheduler, workers) -> 
 
     rd = RunDir(run_dir)
     cfg = load_config(config_path) if config_path or not rd.exists() else parse_config(rd.config())
+    # an option given here is the user's, whatever the stored config says
+    over["stored_options"] = {k: v for k, v in cfg.execution.stored_options.items()
+                              if k not in over.get("options", {})}
     check_execution(with_execution(cfg, over).execution)
     return over
 
@@ -126,12 +139,12 @@ def _execution_overrides(config_path, run_dir, executor, scheduler, workers) -> 
 @click.option("--no-progress", is_flag=True)
 @execution_opts
 @_fail_cleanly
-def run(config_path, run_dir, iterations, no_progress, executor, scheduler, workers):
+def run(config_path, run_dir, iterations, no_progress, executor, scheduler, workers, shard_timeout):
     """Run ITERATIONS more iterations of a run's method (gtl.method; GTL-0's iteration 0 is Regression)."""
     from orchestrator.iteration import run as run_iterations
     from orchestrator.methods.base import RunComplete
 
-    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers)
+    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers, shard_timeout)
     try:
         for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress,
                                       execution=execution):
@@ -163,12 +176,12 @@ def _train_line(t: dict) -> str:
 @click.option("--no-progress", is_flag=True)
 @execution_opts
 @_fail_cleanly
-def iteration(config_path, run_dir, no_progress, executor, scheduler, workers):
+def iteration(config_path, run_dir, no_progress, executor, scheduler, workers, shard_timeout):
     """Run the next iteration of a run directory (what `make iteration` calls)."""
     from orchestrator.iteration import run_iteration
     from orchestrator.methods.base import RunComplete
 
-    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers)
+    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers, shard_timeout)
     try:
         _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress, execution=execution))
     except RunComplete as exc:
@@ -241,7 +254,12 @@ def solve_shard_cmd(shard, out, config_path, record):
                 break
         else:
             raise UserError(f"{shard}: no config.yaml above it; pass --config")
+    rd = _verify_worker_inputs(shard, Path(config_path))
     cfg = load_config(config_path)
+    if record and rd is not None and json.dumps(cfg.problem, sort_keys=True) != json.dumps(
+            rd.config().get("problem"), sort_keys=True):
+        raise UserError(f"--config {config_path}: its problem section differs from the run's ({rd.root}); "
+                        "an output recorded in the run must solve the run's own problem")
     out = Path(out) if out else shard.parent.parent / "trajectories" / shard.name
     report = solve_shard(shard, out, cfg.problem, warm_from_targets=cfg.gtl.warm_start_from_targets)
     if record:
@@ -249,6 +267,20 @@ def solve_shard_cmd(shard, out, config_path, record):
 
         record_worker_output(report.to_dict())
     _echo_json(report.to_dict())
+
+
+def _verify_worker_inputs(shard: Path, config_path: Path) -> None:
+    """A task shard inside a run is solved only as the manifest recorded it, with the run's own
+    config.yaml: a flipped input or an edited config would make the job solve another problem."""
+    from storage.run_dir import find_run
+
+    rd = find_run(shard)
+    if rd is None:
+        return None
+    rd.verify(shard, required=True)
+    if config_path.resolve() == (rd.root / "config.yaml").resolve():
+        rd.verify_config_yaml()
+    return rd
 
 
 @main.command()
@@ -366,7 +398,11 @@ def predict(checkpoint, tau_items, out, allow_extrapolation, as_json):
         given[name] = v
 
     from gtl_pipeline.training import load_checkpoint
+    from storage.checkpoints import verify_checkpoint
+    from storage.run_dir import verify_in_run
 
+    verify_in_run(checkpoint)  # against the manifest of the run it lies in
+    verify_checkpoint(checkpoint)  # against the digest it carries (a lone file too); names a non-checkpoint
     net, meta = load_checkpoint(checkpoint)
     names = meta.get("param_names") or []
     missing = [n for n in names if n not in given]
@@ -421,6 +457,9 @@ def _trajectory_figure(shard, task_id):
     from gtl_pipeline.problems.registry import get_bundle
     from storage import read_trajectory_shard
 
+    from storage.run_dir import verify_in_run
+
+    verify_in_run(shard)
     meta, batch = read_trajectory_shard(shard)
     ok = np.flatnonzero(batch.outcome != "failed")
     if task_id is None:
@@ -449,8 +488,12 @@ def validate(path, as_json):
     """Re-check stored trajectories numerically, with the problem's own validator (independent of the NLP)."""
     from orchestrator.validate import validate_shard
 
-    paths = sorted(Path(path).rglob("shard_*.parquet")) if Path(path).is_dir() else [Path(path)]
-    paths = [p for p in paths if "tasks" not in p.parts and "targets" not in p.parts]
+    found = sorted(Path(path).rglob("shard_*.parquet")) if Path(path).is_dir() else [Path(path)]
+    paths = [p for p in found if "tasks" not in p.parts and "targets" not in p.parts]
+    if not paths:
+        what = f"only task shards ({len(found)})" if found else "no shard_*.parquet files"
+        raise UserError(f"{path}: no trajectory shards to validate ({what}); `gtl validate` checks solved "
+                        "trajectories: give a trajectory shard, a trajectories folder or a run")
     results = [validate_shard(p) for p in paths]
     n = sum(r["n"] for r in results)
     passed = sum(r["n_passed"] for r in results)
@@ -468,6 +511,19 @@ def validate(path, as_json):
 
 
 @main.command()
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@_fail_cleanly
+def repair(run_dir):
+    """Recover a run whose manifest was lost or is corrupt: restore the previous version, or rebuild
+    it from the verified files (the next `gtl iteration` re-verifies and recomputes what is missing)."""
+    from storage import RunDir
+
+    rd = RunDir(run_dir)
+    with rd.exclusive():
+        click.echo(rd.repair())
+
+
+@main.command()
 @click.option("--run-dir", required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--iteration", "k", default=None, type=click.IntRange(0, None),
               help="Which iteration's shards (default: the next one to run).")
@@ -475,8 +531,11 @@ def validate(path, as_json):
 @click.option("--partition", default=None, help="--partition (default: execution.options.partition, if slurm).")
 @click.option("--time", "time_min", default=None, type=click.IntRange(1, None), help="--time per shard job, minutes.")
 @click.option("--mem", default=None, help="--mem per shard job, e.g. 4G.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="The run's config with the execution section to use (its setup lines are printed into the "
+                   "script; a run directory's stored ones never are).")
 @_fail_cleanly
-def submit(run_dir, k, print_script, partition, time_min, mem):
+def submit(run_dir, k, print_script, partition, time_min, mem, config_path):
     """Prepare an iteration's shards for a site's own batch tooling (writes its task shards)."""
     if not print_script:
         raise UserError("gtl submit: only --print-script is implemented (pipe it to sbatch); "
@@ -484,7 +543,7 @@ def submit(run_dir, k, print_script, partition, time_min, mem):
     from orchestrator.submit import array_script, plan_iteration
 
     with _lock_existing_run(run_dir):
-        plan = plan_iteration(run_dir, k)
+        plan = plan_iteration(run_dir, k, config_path)
     flags = {key: v for key, v in (("partition", partition), ("time", time_min), ("mem", mem)) if v is not None}
     click.echo(array_script(plan, flags), nl=False)
 

@@ -7,6 +7,7 @@ A config is a YAML file with sections `problem`, `gtl`, `network`, `training`, `
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,12 +16,20 @@ from typing import Any
 import numpy as np
 import yaml
 
-from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping
+from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping, short_repr
 
 __all__ = ["ConfigError", "check", "GTLConfig", "NetworkConfig", "TrainConfig", "ExecutionConfig",
            "EvaluationConfig", "RunConfig", "parse_config", "load_config", "config_to_yaml"]
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+# Upper limits of the sizes a config may ask for (checked before anything is written): beyond them a
+# run would exhaust memory or never end, and fail late with a traceback instead of one line.
+MAX_TASKS = 10_000_000  # gtl.n_tasks, evaluation.n_tasks: tasks per iteration / per held-out set
+MAX_STEPS = 1_000_000_000  # training.steps: gradient steps of one training
+MAX_BOOT = 1_000_000  # evaluation.n_boot: bootstrap resamples
+MAX_CONFIG_BYTES = 10 * 1024 * 1024  # a config file larger than this is not a config
+MAX_CONFIG_NODES = 1_000_000  # YAML nodes after alias expansion (an alias bomb is refused)
 
 
 def build_dataclass(cls, data: dict | None, section: str):
@@ -37,9 +46,9 @@ def build_dataclass(cls, data: dict | None, section: str):
     try:
         return cls(**data)
     except ConfigError as exc:
-        raise ConfigError(f"{section}.{exc}") from None
+        raise ConfigError(f"{section}.{str(exc)[:1000]}") from None
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{section}: {exc}") from None
+        raise ConfigError(f"{section}: {str(exc)[:1000]}") from None
 
 
 @dataclass(frozen=True)
@@ -270,14 +279,24 @@ class ExecutionConfig:
     # A shard still running after this many seconds is reported as timed out and its worker stopped
     # (the other shards are recorded; a re-run retries it). None or 0: no limit.
     shard_timeout_s: float | None = None
+    # How often a shard that was running when its worker died (killed, out of memory, a lost node) is
+    # resent before it is reported as failed. Shards that had not started are never counted as lost.
+    max_resends: int = 2
+    # Not a config key: option name -> JSON of the value, for the options that came from a run
+    # directory's stored snapshot (parse_config of RunDir.config()). Options that run commands
+    # (a backend's `trusted_only`, e.g. slurm's setup lines) are refused from there: they must come
+    # from the user's own config or command line (orchestrator/executors/base.py).
+    stored_options: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self):
         check(isinstance(self.executor, str) and bool(self.executor), "executor",
-              f"must be a backend name, got {self.executor!r}")
+              f"must be a backend name, got {short_repr(self.executor)}")
         check_int("workers", self.workers, 0, 100_000)
         object.__setattr__(self, "options", check_mapping("options", self.options))
         if self.shard_timeout_s is not None:
-            check_float("shard_timeout_s", self.shard_timeout_s, 0.0)
+            check_float("shard_timeout_s", self.shard_timeout_s, 0.0, 1e9)
+        check_int("max_resends", self.max_resends, 0, 1000)
+        check(isinstance(self.stored_options, dict), "stored_options", "is not a config key")
 
     @property
     def n_workers(self) -> int:
@@ -303,12 +322,12 @@ class EvaluationConfig:
         check(self.validation_seed != self.seed, "validation_seed", "must differ from evaluation.seed (test tasks)")
         check_float("central_fraction", self.central_fraction, 0.0, 1.0, low_open=True)
         check(isinstance(self.thresholds, (list, tuple)) and len(self.thresholds) > 0, "thresholds",
-              f"must be a list of positive numbers, got {self.thresholds!r}")
+              f"must be a list of positive numbers, got {short_repr(self.thresholds)}")
         object.__setattr__(self, "thresholds", tuple(
             check_float(f"thresholds[{i}]", t, 0.0, low_open=True) for i, t in enumerate(self.thresholds)))
-        check_int("n_tasks", self.n_tasks, 1)
+        check_int("n_tasks", self.n_tasks, 1, MAX_TASKS)
         check_int("seed", self.seed, 0, 2**63 - 1)
-        check_int("n_boot", self.n_boot, 100)
+        check_int("n_boot", self.n_boot, 100, MAX_BOOT)
 
 
 @dataclass(frozen=True)
@@ -349,6 +368,11 @@ def parse_config(raw: dict, source: str = "<dict>") -> RunConfig:
     check_mapping("problem", raw["problem"], allow_none=False)
     for name in SECTIONS[1:]:
         check_mapping(name, raw.get(name))
+    check("stored_options" not in (raw.get("execution") or {}), "execution.stored_options",
+          "unknown key (it is set only for a run directory's stored config)")
+    execution = raw.get("execution")
+    if getattr(raw, "from_run_dir", False):  # storage.RunDir.config(): a snapshot someone else may have written
+        execution = _stored_execution(execution)
     # One gamma: the guided penalty (gtl.gamma) and the loss R_gamma (training.gamma) must agree.
     gamma = (raw.get("gtl") or {}).get("gamma", GTLConfig.gamma)
     train_section = dict(raw.get("training") or {})
@@ -360,13 +384,30 @@ def parse_config(raw: dict, source: str = "<dict>") -> RunConfig:
         gtl=build_dataclass(GTLConfig, raw.get("gtl"), "gtl"),
         network=build_dataclass(NetworkConfig, raw.get("network"), "network"),
         training=build_dataclass(TrainConfig, train_section, "training"),
-        execution=build_dataclass(ExecutionConfig, raw.get("execution"), "execution"),
+        execution=build_dataclass(ExecutionConfig, execution, "execution"),
         evaluation=build_dataclass(EvaluationConfig, raw.get("evaluation"), "evaluation"),
         raw=raw,
         source=source,
     )
+    _check_limits(cfg)
     cfg.make_problem()  # validates the problem section (names the field on error)
     return cfg
+
+
+def _check_limits(cfg: RunConfig) -> None:
+    """Limits across sections, and the upper bounds the section classes leave open (checked once
+    the sections are built: a run that cannot succeed is refused before anything is written)."""
+    check_int("gtl.n_tasks", cfg.gtl.n_tasks, 2, MAX_TASKS)  # training needs 2 solves (train + validation)
+    check_int("training.steps", cfg.training.steps, 0, MAX_STEPS)
+    check_int("training.epochs", cfg.training.epochs, 0, 10_000_000)
+
+
+def _stored_execution(section: Any) -> Any:
+    """The execution section of a run directory's snapshot, its options marked as stored there."""
+    if not isinstance(section, dict) or not isinstance(section.get("options"), dict):
+        return section
+    return {**section, "stored_options": {k: json.dumps(v, sort_keys=True, default=str)
+                                          for k, v in section["options"].items()}}
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> RunConfig:
@@ -379,11 +420,14 @@ def load_config(path: str | os.PathLike | None = None, overrides: dict | None = 
         raise ConfigError(f"<file>: config file not found: {path}")
     if not path.is_file():
         raise ConfigError(f"<file>: {path} is not a file")
+    if path.stat().st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"<file>: {path} is {path.stat().st_size} bytes, more than a config can be "
+                          f"({MAX_CONFIG_BYTES} bytes)")
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = safe_load_unique(path.read_text(), str(path))
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"<file>: {path} is not a valid YAML config ({first})") from None
+        raise ConfigError(f"<file>: {path} is not a valid YAML config ({first[:200]})") from None
     raw = raw or {}
     if not isinstance(raw, dict):
         raise ConfigError(f"<root>: expected a mapping at the top of {path}, got {type(raw).__name__}")
@@ -391,6 +435,64 @@ def load_config(path: str | os.PathLike | None = None, overrides: dict | None = 
         section, _, key = dotted.partition(".")
         raw.setdefault(section, {})[key] = value
     return parse_config(raw, str(path))
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a key given twice in one mapping (the last one would win silently)
+    and a document whose aliases expand to more than MAX_CONFIG_NODES nodes (an alias bomb)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            self.flatten_mapping(node)
+            seen: dict = {}
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    hash(key)
+                except TypeError:
+                    continue  # the base class reports an unhashable key
+                if key in seen:
+                    mark = key_node.start_mark
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicated key {short_repr(key)} (line {mark.line + 1}; first given on "
+                                    f"line {seen[key] + 1}): give each key once", mark)
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+def _count_nodes(node, limit: int) -> int:
+    """Nodes of a composed YAML document with aliases expanded (a shared node counts at every use),
+    stopping once past `limit`; memoised per node, so an alias bomb costs its size, not its expansion."""
+    memo: dict[int, int] = {}
+
+    def count(n) -> int:
+        key = id(n)
+        if key in memo:
+            return memo[key]
+        memo[key] = limit + 1  # a recursive alias counts as too large
+        if isinstance(n, yaml.MappingNode):
+            total = 1 + sum(count(k) + count(v) for k, v in n.value)
+        elif isinstance(n, yaml.SequenceNode):
+            total = 1 + sum(count(v) for v in n.value)
+        else:
+            total = 1
+        memo[key] = min(total, limit + 1)
+        return memo[key]
+
+    return count(node) if node is not None else 0
+
+
+def safe_load_unique(text: str, source: str = "<string>") -> Any:
+    """yaml.safe_load, refusing duplicated keys and alias bombs (ConfigError naming the source)."""
+    loader = _UniqueKeyLoader(text)
+    try:
+        node = loader.get_single_node()
+        if _count_nodes(node, MAX_CONFIG_NODES) > MAX_CONFIG_NODES:
+            raise ConfigError(f"<file>: {source} expands to more than {MAX_CONFIG_NODES} YAML nodes "
+                              "(aliases repeated too often): not a config")
+        return loader.construct_document(node) if node is not None else None
+    finally:
+        loader.dispose()
 
 
 def config_to_yaml(cfg: RunConfig) -> str:

@@ -18,6 +18,7 @@ import time
 from collections import Counter, deque
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 from orchestrator.executors import Backend
@@ -92,9 +93,35 @@ def _isatty(stream) -> bool:
         return False
 
 
+MAX_LISTED = 3  # failed shards named in a DispatchError (the rest are counted)
+MAX_REASON = 160  # characters of one shard's failure in it
+
+
+def _stamp_path(output: str) -> Path:
+    """Where a worker marks the moment it starts a shard (an atomic-write-style temporary name, so a
+    stale one is removed by the next command that takes the run lock)."""
+    out = Path(output)
+    return out.parent / f".{out.name}.started.tmp"
+
+
+def _stamped_call(stamp: str, fn: Callable, *args):
+    """Run `fn(*args)` in the worker after marking its start: the shard timeout clock starts here, not
+    when the executor queued the call (a spawned worker's start-up and imports are not the shard's)."""
+    try:
+        Path(stamp).touch()
+    except OSError:
+        pass
+    return fn(*args)
+
+
+def _short(text: str, limit: int = MAX_REASON) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict,
                     on_done: Callable[[ShardJob, dict], None] | None, warm_from_targets: bool = True,
-                    retries: int = 1, show_progress: bool = True, desc: str = "solve",
+                    retries: int | None = None, show_progress: bool = True, desc: str = "solve",
                     shard_timeout_s: float | None = None, progress_interval_s: float = PROGRESS_INTERVAL_S,
                     worker_fn: Callable = solve_shard,
                     on_done_many: Callable[[list[tuple[ShardJob, dict]]], None] | None = None) -> list[dict]:
@@ -104,7 +131,11 @@ def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict
     once (one manifest update for all of them: its cost grows with the manifest, see RunDir.record_shards).
 
     `worker_fn(task_shard, output, problem_config, warm_from_targets) -> ShardReport` is what each
-    worker runs (solve_shard; tests pass a stand-in, importable by the workers)."""
+    worker runs (solve_shard; tests pass a stand-in, importable by the workers).
+
+    `retries`: how often a shard that was running when its worker was lost is resent (default: the
+    backend's `max_resends`, execution.max_resends); shards that had not started are not counted."""
+    retries = backend.max_resends if retries is None else int(retries)
     progress = Progress(sum(j.rows for j in jobs), desc, show_progress and bool(jobs), progress_interval_s)
     timeout = float(shard_timeout_s) if shard_timeout_s else None
     reports: list[dict] = []
@@ -120,9 +151,14 @@ def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict
     finally:
         progress.close()
     if errors:
-        lines = "\n".join(f"  shard {i:05d}: {msg}" for i, msg in sorted(errors.items()))
+        items = sorted(errors.items())
+        lines = "\n".join(f"  shard {i:05d}: {_short(msg)}" for i, msg in items[:MAX_LISTED])
+        more = f"\n  and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else ""
+        hint = ("re-run to retry only the missing ones" if not any("timed out" in m for m in errors.values()) else
+                "re-run to retry only the missing ones; a limit too small for them: --shard-timeout SECONDS, "
+                "or execution.shard_timeout_s in the config given with --config")
         raise DispatchError(f"{len(errors)} of {len(jobs)} shards failed (the {len(reports)} others are recorded; "
-                            f"re-run to retry only the missing ones):\n{lines}")
+                            f"{hint}):\n{lines}{more}")
     return sorted(reports, key=lambda r: r["output"])
 
 
@@ -139,12 +175,22 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
             if submit_many is not None and queue and not replace:  # e.g. one Slurm job array
                 batch = list(queue)
                 queue.clear()
-                futs = submit_many(worker_fn, [((j.task_shard, j.output, *common), {}) for j in batch])
+                if timeout:
+                    futs = submit_many(_stamped_call, [((str(_stamp_path(j.output)), worker_fn, j.task_shard,
+                                                         j.output, *common), {}) for j in batch])
+                else:
+                    futs = submit_many(worker_fn, [((j.task_shard, j.output, *common), {}) for j in batch])
                 in_flight.update({f: [j, None] for f, j in zip(futs, batch)})
             while queue and not replace and (cap is None or len(in_flight) < cap):
                 job = queue.popleft()
                 try:
-                    fut = executor.submit(worker_fn, job.task_shard, job.output, *common)
+                    if timeout:
+                        stamp = _stamp_path(job.output)
+                        stamp.unlink(missing_ok=True)
+                        fut = executor.submit(_stamped_call, str(stamp), worker_fn, job.task_shard, job.output,
+                                              *common)
+                    else:
+                        fut = executor.submit(worker_fn, job.task_shard, job.output, *common)
                 except Exception as exc:  # noqa: BLE001 - a pool broken by a loss refuses new work
                     if not backend.is_worker_loss(exc):
                         raise
@@ -158,12 +204,18 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
             landed = []
             for fut in done:
                 job, _started = in_flight.pop(fut)
+                if timeout:
+                    _stamp_path(job.output).unlink(missing_ok=True)
                 try:
                     rep = fut.result().to_dict()
                 except Exception as exc:  # noqa: BLE001 - one bad shard must not lose the others
                     if backend.is_worker_loss(exc):
+                        # Only shards in flight get here, and the dispatcher keeps no more in flight than
+                        # the backend runs at once (BackendSpec.in_flight): a shard still queued is never
+                        # counted as lost when a worker dies.
                         losses[job.index] += 1
-                        errors[job.index] = f"worker lost {losses[job.index]} times: {type(exc).__name__}: {exc}"
+                        errors[job.index] = (f"worker lost {losses[job.index]} times (resent up to "
+                                             f"{retries}, execution.max_resends): {type(exc).__name__}")
                         if losses[job.index] <= retries:
                             queue.append(job)
                         replace = replace or backend.spec.recreate_on_loss
@@ -180,11 +232,12 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
             if timeout:
                 now = time.perf_counter()
                 for fut, entry in list(in_flight.items()):
-                    if entry[1] is None and fut.running():
-                        entry[1] = now
+                    if entry[1] is None and fut.running() and _stamp_path(entry[0].output).exists():
+                        entry[1] = now  # the worker has started the shard (not merely been sent it)
                     if entry[1] is not None and now - entry[1] > timeout:
                         del in_flight[fut]
                         fut.cancel()
+                        _stamp_path(entry[0].output).unlink(missing_ok=True)
                         errors[entry[0].index] = (f"timed out: still running after {timeout:g} s "
                                                   f"(execution.shard_timeout_s); its worker was stopped")
                         replace = abandon = True  # the stuck worker holds a slot: start afresh when the rest landed

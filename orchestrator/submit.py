@@ -64,7 +64,13 @@ def plan_iteration(run_dir, iteration: int | None = None, config_path=None) -> A
                               f"(`gtl iteration --run-dir {rd.root}` goes on from there)")
     (rd.root / LOG_FOLDER).mkdir(exist_ok=True)  # Slurm does not create the folders of --output
     execution = ctx.cfg.execution
-    return ArrayPlan(rd.root, k, pairs, dict(execution.options) if execution.executor == "slurm" else {})
+    options = dict(execution.options) if execution.executor == "slurm" else {}
+    if options:  # setup lines of a run directory's stored config are not printed into a script to run
+        from orchestrator.executors import get_backend
+        from orchestrator.executors.base import check_trusted
+
+        check_trusted(get_backend("slurm"), options, execution.stored_options, rd.root)
+    return ArrayPlan(rd.root, k, pairs, options)
 
 
 def _sbatch(key: str, value) -> str:

@@ -13,6 +13,7 @@ from typing import Mapping
 from gtl_pipeline.problems.registry import get_bundle
 from gtl_pipeline.validation import validate_batch
 from storage import RunDir, RunDirError, read_trajectory_shard
+from storage.run_dir import verify_in_run
 
 
 def validate_predictions(bundle, problem, tau, X, T, problem_config: Mapping | None = None) -> dict:
@@ -45,6 +46,7 @@ def validate_shard(path: str | os.PathLike, tolerances=None, problem_config: Map
     validator), `n`, `n_passed`, `pass_fraction`, `pass_fraction_converged`, `by_outcome`,
     `failed_checks`, `worst`, `limits`, `tolerances` and `trajectories` (one entry per row).
     """
+    verify_in_run(path)  # against the manifest of the run it lies in (page checksums: on read)
     meta, batch = read_trajectory_shard(path)
     if problem_config is None:
         problem_config = find_run_config(path)

@@ -11,7 +11,9 @@ from .parquet_shards import (
     write_task_shard,
     write_trajectory_shard,
 )
-from .run_dir import RunDir, ShardFolder
+from .run_dir import RunDir, ShardFolder, find_run, verify_in_run
+from .checkpoints import seal_checkpoint, verify_checkpoint
+from .worker_io import validate_task_batch, write_trajectory_outputs
 
 __all__ = [
     "FORMAT_VERSION", "OUTCOMES", "STARTS",
@@ -20,5 +22,6 @@ __all__ = [
     "atomic_path", "atomic_write_bytes", "sha256_file",
     "write_trajectory_shard", "read_trajectory_shard", "write_task_shard", "read_task_shard", "read_shard_info",
     "write_mcap_shard", "read_mcap_joint_states",
-    "RunDir", "ShardFolder", "summarize", "format_summary",
+    "RunDir", "ShardFolder", "summarize", "format_summary", "find_run", "verify_in_run",
+    "seal_checkpoint", "verify_checkpoint", "validate_task_batch", "write_trajectory_outputs",
 ]

@@ -158,6 +158,16 @@ def _run(root: Path) -> dict[str, Any]:
     totals = {"checked": sum(c["checked"] for c in checks),
               "ok": sum(c["ok"] for c in checks),
               **{key: sorted(x for c in checks for x in c[key]) for key in ("mismatched", "missing", "unrecorded")}}
+    digest = manifest.get("config_sha256")  # config.yaml against the digest recorded at creation
+    if digest is not None:
+        cfg_yaml = root / "config.yaml"
+        totals["checked"] += 1
+        if not cfg_yaml.is_file():
+            totals["missing"] = sorted([*totals["missing"], "config.yaml"])
+        elif sha256_file(cfg_yaml) != digest:
+            totals["mismatched"] = sorted([*totals["mismatched"], "config.yaml"])
+        else:
+            totals["ok"] += 1
     done = sorted(int(k) for k, v in manifest["iterations"].items() if v.get("state") == "done")
     nxt = 0
     while nxt in done:
@@ -178,6 +188,9 @@ def summarize(path: str | Path) -> dict[str, Any]:
     Any other folder is a RunDirError (it holds nothing to summarise)."""
     path = Path(path).absolute()  # a relative iter_XXX path must still find its run (path.parent)
     if path.is_file():
+        from .run_dir import verify_in_run
+
+        verify_in_run(path)  # a file of a run: against its manifest first
         if path.suffix == ".mcap":
             return _mcap(path)
         agg = _aggregate([path])

@@ -68,7 +68,8 @@ def _write(path: str | os.PathLike, table: pa.Table, row_group_size: int, overwr
     if int(row_group_size) < 1:
         raise ValueError(f"row_group_size: must be >= 1, got {row_group_size}")
     with atomic_path(path, overwrite=overwrite) as tmp:
-        pq.write_table(table, tmp, row_group_size=int(row_group_size), compression="zstd")
+        # page checksums (CRC32 of every data page) let a reader catch a flipped byte by itself
+        pq.write_table(table, tmp, row_group_size=int(row_group_size), compression="zstd", write_page_checksum=True)
     return Path(path)
 
 
@@ -128,6 +129,11 @@ def _fail(path: Any, exc: BaseException) -> ShardError:
 _READ_ERRORS = (pa.ArrowException, OSError, ValueError, KeyError, TypeError)
 
 
+def _open(path: Any) -> pq.ParquetFile:
+    """A Parquet file whose page checksums are verified as its pages are read."""
+    return pq.ParquetFile(path, page_checksum_verification=True)
+
+
 def _meta_from_schema(path: Any, schema: pa.Schema, kind: str | None) -> tuple[ShardMeta, str]:
     raw = schema.metadata or {}
     if META_KEY not in raw:
@@ -147,7 +153,7 @@ def _meta_from_schema(path: Any, schema: pa.Schema, kind: str | None) -> tuple[S
 def read_shard_info(path: str | os.PathLike) -> dict[str, Any]:
     """Footer-only look at a shard: meta, kind, rows, row groups, Arrow schema (no data read)."""
     try:
-        pf = pq.ParquetFile(path)
+        pf = _open(path)
         meta, kind = _meta_from_schema(path, pf.schema_arrow, None)
         return {"meta": meta, "kind": kind, "rows": pf.metadata.num_rows,
                 "row_groups": pf.metadata.num_row_groups, "schema": pf.schema_arrow}
@@ -158,7 +164,7 @@ def read_shard_info(path: str | os.PathLike) -> dict[str, Any]:
 def read_shard_columns(path: str | os.PathLike, columns: list[str]) -> tuple[ShardMeta, str, pa.Table]:
     """Read only some columns (e.g. scalars for a summary) with the same error handling."""
     try:
-        pf = pq.ParquetFile(path)
+        pf = _open(path)
         meta, kind = _meta_from_schema(path, pf.schema_arrow, None)
         names = set(pf.schema_arrow.names)
         return meta, kind, pf.read(columns=[c for c in columns if c in names])
@@ -168,7 +174,7 @@ def read_shard_columns(path: str | os.PathLike, columns: list[str]) -> tuple[Sha
 
 def _read(path: Any, kind: str) -> tuple[ShardMeta, pa.Table]:
     try:
-        pf = pq.ParquetFile(path)
+        pf = _open(path)
         meta, _ = _meta_from_schema(path, pf.schema_arrow, kind)
         return meta, pf.read()
     except _READ_ERRORS as exc:

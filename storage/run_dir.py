@@ -23,12 +23,45 @@ from .atomic import atomic_path, atomic_write_bytes, sha256_file
 from .errors import CorruptShardError, RunDirError, RunLockedError
 
 MANIFEST = "manifest.json"
+MANIFEST_PREV = "manifest.json.prev"  # the version before the last update (RunDir.repair restores it)
 CONFIG_YAML = "config.yaml"
 LOCK = ".manifest.lock"
 RUN_LOCK = ".run.lock"  # held for a whole command that writes into the run (RunDir.exclusive)
 _TEMP_RE = re.compile(r"^\..+\.tmp$")  # storage.atomic's temporaries: .<name>.<random>.tmp
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2  # 2: the manifest carries its own checksum and config.yaml's
 DONE = "done"
+CHECKSUM_KEY = "checksum"
+# What a run directory holds besides its manifest: a folder with any of these and no manifest is a
+# run whose manifest was lost, never a place to start a new run.
+RUN_FILES = (CONFIG_YAML, MANIFEST_PREV, "iter_*", "evaluation")
+
+
+class StoredConfig(dict):
+    """A run's config snapshot as RunDir.config() returns it: marks it as read from a run directory,
+    which someone else may have written (gtl_pipeline.config takes no shell-bearing options from it)."""
+
+    from_run_dir = True
+
+
+def manifest_checksum(manifest: dict[str, Any]) -> str:
+    """sha256 of the manifest's canonical JSON without its own checksum field."""
+    import hashlib
+
+    body = {k: v for k, v in manifest.items() if k != CHECKSUM_KEY}
+    return hashlib.sha256(json.dumps(body, indent=1, sort_keys=True).encode()).hexdigest()
+
+
+def config_digest(config: dict[str, Any]) -> str:
+    """sha256 of a config dict's canonical JSON (what an output's entry records it was made with)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+
+
+def _inside(rel: str) -> bool:
+    """A manifest key names a file inside the run: relative, no '..', no empty part."""
+    parts = rel.split("/")
+    return bool(rel) and not rel.startswith("/") and "\\" not in rel and all(p not in ("", ".", "..") for p in parts)
 
 
 def _now() -> str:
@@ -155,7 +188,10 @@ class RunDir:
         if not path.is_file():
             raise RunDirError(f"{path}: no checkpoint of iteration {k} (train it first)")
         if verify:
-            self.verify(path, required=False)
+            from .checkpoints import verify_checkpoint
+
+            entry = self.verify(path, required=False)
+            verify_checkpoint(path, self._recovery(entry or {"kind": "checkpoint", "iteration": k}))
         return path
 
     @property
@@ -166,14 +202,52 @@ class RunDir:
         return self.manifest_path.exists()
 
     # ---------------------------------------------------------------- manifest
+    def run_files(self) -> list[str]:
+        """Names of the run files in the folder (config.yaml, iter_*, evaluation, the previous manifest)."""
+        if not self.root.is_dir():
+            return []
+        return sorted({p.name for pattern in RUN_FILES for p in self.root.glob(pattern)})
+
+    def _repair_hint(self) -> str:
+        return f"`gtl repair {self.root}` restores the previous manifest or rebuilds one from the verified files"
+
     def load(self) -> dict[str, Any]:
-        """The manifest as a dict (RunDirError if the run was never created or it is corrupt)."""
+        """The manifest as a dict, its checksum verified (RunDirError if the run was never created, or
+        its manifest was lost or is corrupt: the message says how to recover)."""
         try:
-            return json.loads(self.manifest_path.read_text())
+            text = self.manifest_path.read_text()
         except FileNotFoundError:
+            found = self.run_files()
+            if found:
+                raise RunDirError(f"{self.root}: holds run files ({', '.join(found[:4])}) but no {MANIFEST}: the "
+                                  f"manifest was lost; {self._repair_hint()}") from None
             raise RunDirError(f"{self.root}: no {MANIFEST} (not a run directory, or create() was never called)") from None
-        except (ValueError, OSError) as exc:
-            raise RunDirError(f"{self.manifest_path}: unreadable manifest ({exc})") from exc
+        except (OSError, UnicodeDecodeError) as exc:
+            raise RunDirError(f"{self.manifest_path}: unreadable manifest ({type(exc).__name__}); "
+                              f"{self._repair_hint()}") from None
+        return self._parse(text, self.manifest_path)
+
+    def _parse(self, text: str, path: Path) -> dict[str, Any]:
+        try:
+            manifest = json.loads(text)
+        except ValueError as exc:
+            raise RunDirError(f"{path}: corrupt manifest (not JSON: {str(exc)[:100]}); {self._repair_hint()}") from None
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), dict) \
+                or not isinstance(manifest.get("iterations"), dict) or not isinstance(manifest.get("config"), dict):
+            raise RunDirError(f"{path}: corrupt manifest (not a gtl run manifest); {self._repair_hint()}")
+        version = manifest.get("format_version")
+        if not isinstance(version, int) or version > MANIFEST_VERSION:
+            raise RunDirError(f"{path}: manifest format_version {str(version)[:20]}, this code reads up to "
+                              f"{MANIFEST_VERSION}")
+        if version >= 2 or CHECKSUM_KEY in manifest:
+            if manifest.get(CHECKSUM_KEY) != manifest_checksum(manifest):
+                raise RunDirError(f"{path}: corrupt manifest (its checksum differs from its content: a flipped or "
+                                  f"edited byte); {self._repair_hint()}")
+        outside = next((rel for rel in manifest["shards"] if not _inside(rel)), None)
+        if outside is not None:
+            raise RunDirError(f"{path}: the manifest names {outside[:200]!r}, a file outside the run directory "
+                              "(refused: a manifest records only the run's own files)")
+        return manifest
 
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
@@ -260,9 +334,114 @@ class RunDir:
 
     def _save(self, manifest: dict[str, Any]) -> None:
         manifest["updated"] = _now()
+        manifest["format_version"] = MANIFEST_VERSION
+        manifest[CHECKSUM_KEY] = manifest_checksum(manifest)
+        self._keep_previous()
         atomic_write_bytes(self.manifest_path, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
         if self._snapshot is not None:
             self._snapshot = manifest  # this process's own updates stay visible inside snapshot()
+
+    def _keep_previous(self) -> None:
+        """The current manifest becomes manifest.json.prev (a hard link renamed into place: atomic and
+        free of copies). Every update reads (and so verifies) the manifest before it saves."""
+        if not self.manifest_path.is_file():
+            return
+        link = self.root / f".{MANIFEST_PREV}.{os.getpid()}.link.tmp"
+        with contextlib.suppress(FileNotFoundError):
+            link.unlink()
+        try:
+            os.link(self.manifest_path, link)
+        except OSError:  # no hard links here: a copy
+            atomic_write_bytes(self.root / MANIFEST_PREV, self.manifest_path.read_bytes())
+            return
+        os.replace(link, self.root / MANIFEST_PREV)
+
+    def repair(self) -> str:
+        """Recover a lost or corrupt manifest (what `gtl repair` runs); returns what was done.
+
+        A good manifest is left alone. Otherwise the previous version (manifest.json.prev, one update
+        behind: files recorded after it no longer match and are recomputed) is restored when it is
+        intact; failing that, a manifest is rebuilt from the files: the config from config.yaml, every
+        shard that reads back whole (Parquet page checksums verified) recorded, the others moved
+        aside, and an iteration with a training record counted as done (the next `gtl iteration`
+        re-verifies every finished iteration and recomputes what is missing)."""
+        with self._locked():
+            try:
+                self.load()
+                return f"{self.manifest_path}: intact, nothing to repair"
+            except RunDirError:
+                pass
+            prev = self.root / MANIFEST_PREV
+            if prev.is_file():
+                try:
+                    text = prev.read_text()
+                    self._parse(text, prev)
+                except (RunDirError, OSError, UnicodeDecodeError):
+                    pass
+                else:
+                    self._set_aside(self.manifest_path)
+                    atomic_write_bytes(self.manifest_path, text.encode())
+                    return f"{self.manifest_path}: restored the previous version ({prev.name})"
+            return self._rebuild()
+
+    def _set_aside(self, path: Path) -> None:
+        if path.exists():
+            os.replace(path, path.with_name(f"{path.name}.stale-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"))
+
+    def _rebuild(self) -> str:
+        import yaml
+
+        from .errors import ShardError
+        from .parquet_shards import read_task_shard, read_trajectory_shard
+
+        cfg_path = self.root / CONFIG_YAML
+        if not cfg_path.is_file():
+            raise RunDirError(f"{self.root}: no {MANIFEST}, no {MANIFEST_PREV} and no {CONFIG_YAML}: nothing to "
+                              "rebuild a run from")
+        try:
+            config = yaml.safe_load(cfg_path.read_text())
+        except (yaml.YAMLError, UnicodeDecodeError, OSError) as exc:
+            raise RunDirError(f"{cfg_path}: unreadable ({type(exc).__name__}); cannot rebuild the manifest") from None
+        if not isinstance(config, dict):
+            raise RunDirError(f"{cfg_path}: not a config mapping; cannot rebuild the manifest")
+        self._set_aside(self.manifest_path)
+        manifest = {"format_version": MANIFEST_VERSION, "created": _now(), "config": _jsonable(config, "config"),
+                    "config_sha256": sha256_file(cfg_path), "iterations": {}, "shards": {},
+                    "rebuilt": _now()}
+        recorded, set_aside = 0, []
+        folders = [(p, int(p.name[5:])) for p in sorted(self.root.glob("iter_*")) if p.name[5:].isdigit()]
+        for folder, k in folders:
+            for kind in ("tasks", "trajectories", "targets"):
+                for path in sorted((folder / kind).glob("shard_*.parquet")):
+                    try:
+                        if kind == "trajectories":
+                            rows = len(read_trajectory_shard(path)[1])
+                        else:
+                            rows = len(read_task_shard(path)[1])
+                    except ShardError:
+                        self._set_aside(path)
+                        set_aside.append(path.name)
+                        continue
+                    entries = [(path, kind, rows)]
+                    mcap = path.with_suffix(".mcap")
+                    if kind == "trajectories" and mcap.is_file():
+                        entries.append((mcap, "mcap", rows))
+                    for p, kd, n in entries:
+                        manifest["shards"][p.relative_to(self.root).as_posix()] = {
+                            "iteration": k, "kind": kd, "rows": n, "sha256": sha256_file(p),
+                            "bytes": p.stat().st_size, "extra": {"rebuilt": True}, "time": _now()}
+                        recorded += 1
+            ckpt = self.checkpoint_path(k)
+            if ckpt.is_file() and self.training_path(k).is_file():
+                manifest["shards"][ckpt.relative_to(self.root).as_posix()] = {
+                    "iteration": k, "kind": "checkpoint", "rows": 0, "sha256": sha256_file(ckpt),
+                    "bytes": ckpt.stat().st_size, "extra": {"rebuilt": True}, "time": _now()}
+                manifest["iterations"][str(k)] = {"state": DONE, "history": [{"state": DONE, "time": _now()}],
+                                                  "rebuilt": True}
+        self._save(manifest)
+        aside = f", {len(set_aside)} unreadable shard(s) moved aside" if set_aside else ""
+        return (f"{self.manifest_path}: rebuilt from the files ({recorded} file(s) recorded{aside}; iterations "
+                f"counted as done: {sorted(int(k) for k in manifest['iterations'])}); the config is {cfg_path}'s")
 
     @contextlib.contextmanager
     def snapshot(self) -> Iterator["RunDir"]:
@@ -296,18 +475,39 @@ class RunDir:
             if self.exists():
                 manifest = self.load()
                 old = manifest.get("config", {})
-                differing = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+                # where a run executes is not part of its meaning (docs/cluster.md)
+                differing = sorted(k for k in set(old) | set(config)
+                                   if k != "execution" and old.get(k) != config.get(k))
                 if differing:
                     raise RunDirError(f"{self.root} already holds a run with a different config; differing keys: {differing}")
                 return manifest
+            found = self.run_files()
+            if found:  # a run whose manifest was lost: never start a new one over its files
+                raise RunDirError(f"{self.root}: holds run files ({', '.join(found[:4])}) but no {MANIFEST}: refusing "
+                                  f"to start a new run over them; {self._repair_hint()}")
             atomic_write_bytes(self.root / CONFIG_YAML, config_yaml_text.encode())
             manifest = {"format_version": MANIFEST_VERSION, "created": _now(), "config": config,
-                        "iterations": {}, "shards": {}}
+                        "config_sha256": sha256_file(self.root / CONFIG_YAML), "iterations": {}, "shards": {}}
             self._save(manifest)
             return manifest
 
-    def config(self) -> dict[str, Any]:
-        return self.load()["config"]
+    def config(self) -> StoredConfig:
+        """The run's config snapshot (a StoredConfig: parse_config then knows it came from a run dir)."""
+        return StoredConfig(self.load()["config"])
+
+    def verify_config_yaml(self) -> Path:
+        """config.yaml checked against the digest the manifest recorded at creation (CorruptShardError
+        if it was edited: the run's config is the manifest's, config.yaml only its readable copy)."""
+        path = self.root / CONFIG_YAML
+        digest = self.load().get("config_sha256")
+        if digest is None:
+            return path  # a run created before the digest was recorded
+        if not path.is_file():
+            raise CorruptShardError(path, "is missing (the run's config snapshot)")
+        if sha256_file(path) != digest:
+            raise CorruptShardError(path, "differs from the config the run was created with (edited after the run "
+                                          "started: a run's config is fixed; start a new run directory for another)")
+        return path
 
     # ------------------------------------------------------------------ shards
     def _relative(self, path: str | os.PathLike) -> str:
@@ -339,6 +539,10 @@ class RunDir:
             full = self.root / rel
             if not full.is_file():
                 raise RunDirError(f"record_shard: {full} does not exist")
+            if kind == "checkpoint":  # a checkpoint carries its own digest (storage/checkpoints.py)
+                from .checkpoints import seal_checkpoint
+
+                seal_checkpoint(full)
             staged.append((rel, {"iteration": int(iteration), "kind": str(kind), "rows": int(rows),
                                  "sha256": sha256_file(full), "bytes": full.stat().st_size,
                                  "extra": _jsonable(extra or {}, "record_shard extra")}))
@@ -347,6 +551,7 @@ class RunDir:
             manifest = self.load()
             changed = False
             for rel, entry in staged:
+                entry.update(self._provenance(manifest, rel, entry["kind"]))
                 old = manifest["shards"].get(rel)
                 if old and all(old.get(k) == v for k, v in entry.items()):
                     out.append(old)  # unchanged: no write, original time kept
@@ -359,6 +564,57 @@ class RunDir:
                 self._save(manifest)
         return out
 
+    @staticmethod
+    def input_of(manifest: dict[str, Any], rel: str) -> str | None:
+        """The task shard a trajectory shard was solved from, as a manifest key (None if unknown):
+        `<folder>/tasks/<name>` beside `<folder>/trajectories/<name>` (fresh tasks, evaluation sets),
+        else the targets iteration k-1 published for iteration k (guided tasks)."""
+        parts = rel.split("/")
+        if len(parts) < 3 or parts[-2] != "trajectories" or not parts[-1].endswith(".parquet"):
+            return None
+        sibling = "/".join([*parts[:-2], "tasks", parts[-1]])
+        if sibling in manifest["shards"]:
+            return sibling
+        head = parts[0]
+        if len(parts) == 3 and head.startswith("iter_") and head[5:].isdigit() and int(head[5:]) > 0:
+            targets = f"iter_{int(head[5:]) - 1:03d}/targets/{parts[-1]}"
+            if targets in manifest["shards"]:
+                return targets
+        return None
+
+    def _provenance(self, manifest: dict[str, Any], rel: str, kind: str) -> dict[str, Any]:
+        """What a trajectory shard was made from: its input shard's sha256 (as read now, which must be
+        the one the manifest recorded: an output solved from a changed input is refused) and the
+        digest of the run's config. `shard_is_complete` compares them with the current entries, so an
+        output whose input was republished differently is recomputed, never trained on."""
+        if kind != "trajectories":
+            return {}
+        out: dict[str, Any] = {"config_sha256": config_digest(
+            {k: v for k, v in manifest["config"].items() if k != "execution"})}
+        src = self.input_of(manifest, rel)
+        if src is not None:
+            full, entry = self.root / src, manifest["shards"][src]
+            digest = sha256_file(full) if full.is_file() else None
+            if digest != entry["sha256"]:
+                raise CorruptShardError(self.root / rel, f"was solved from {full}, which no longer matches the "
+                                                         "manifest (changed or missing): not recorded; the next "
+                                                         "`gtl iteration` republishes the input and solves it again")
+            out["inputs"] = {src: digest}
+        return out
+
+    def inputs_match(self, entry: dict[str, Any], manifest: dict[str, Any] | None = None) -> bool:
+        """True when the inputs an output entry recorded are still the manifest's (and the config too)."""
+        manifest = manifest if manifest is not None else self._read()
+        for src, digest in (entry.get("inputs") or {}).items():
+            current = manifest["shards"].get(src)
+            if current is None or current.get("sha256") != digest:
+                return False
+        want = entry.get("config_sha256")
+        if want is not None and want != config_digest(
+                {k: v for k, v in manifest["config"].items() if k != "execution"}):
+            return False
+        return True
+
     def shard_entry(self, path: str | os.PathLike) -> dict[str, Any] | None:
         return self._read()["shards"].get(self._relative(path))
 
@@ -368,6 +624,14 @@ class RunDir:
         full = self.root / self._relative(path)
         if entry is None or entry["iteration"] != int(iteration) or entry["kind"] != kind or not full.is_file():
             return False
+        if not self.inputs_match(entry):  # made from an input that was since replaced: stale
+            return False
+        if kind == "mcap":  # a side file is as current as its Parquet shard (present, same inputs)
+            parquet = full.with_suffix(".parquet")
+            pentry = self.shard_entry(parquet)
+            if pentry is None or not parquet.is_file() or parquet.stat().st_size != pentry["bytes"] \
+                    or not self.inputs_match(pentry):
+                return False
         return full.stat().st_size == entry["bytes"] and sha256_file(full) == entry["sha256"]
 
     def prepare_shard(self, iteration: int, kind: str, path: str | os.PathLike) -> bool:
@@ -394,10 +658,20 @@ class RunDir:
             return None
         if not full.is_file():
             raise CorruptShardError(full, "is recorded in the manifest but missing")
+        if not self.inputs_match(entry):
+            raise CorruptShardError(full, f"was made from {', '.join(entry.get('inputs') or ['another config'])}, "
+                                          "which changed since: stale; the next `gtl iteration` solves it again")
         if full.stat().st_size != entry["bytes"] or sha256_file(full) != entry["sha256"]:
-            raise CorruptShardError(full, f"checksum differs from the manifest's (recorded {entry['time']}); "
-                                          "the file is corrupt: the next `gtl iteration` moves it aside and recomputes it")
+            raise CorruptShardError(full, f"checksum differs from the manifest's (recorded {entry.get('time')}); "
+                                          f"the file is corrupt: {self._recovery(entry)}")
         return entry
+
+    def _recovery(self, entry: dict[str, Any]) -> str:
+        """What recomputes a corrupt file of this kind."""
+        if entry.get("kind") == "checkpoint":
+            return (f"`gtl train --run-dir {self.root} --iteration {entry.get('iteration')}` retrains it "
+                    "(`gtl iteration` refuses to go on until then)")
+        return "the next `gtl iteration` moves it aside and recomputes it"
 
     def shards(self, iteration: int | None = None, kind: str | None = None) -> dict[str, dict[str, Any]]:
         """Manifest entries (relative path -> entry), optionally filtered."""
@@ -432,6 +706,22 @@ class RunDir:
         while k in done:
             k += 1
         return k
+
+
+def find_run(path: str | os.PathLike, levels: int = 5) -> RunDir | None:
+    """The run directory a file lies in (the nearest of its parents with a manifest), or None."""
+    for parent in list(Path(path).absolute().parents)[:levels]:
+        if (parent / MANIFEST).is_file():
+            return RunDir(parent)
+    return None
+
+
+def verify_in_run(path: str | os.PathLike) -> dict[str, Any] | None:
+    """What every reader of a single file given by the user runs first: where the file lies in a run
+    directory, check it against the manifest (CorruptShardError on a mismatch, RunDirError on a
+    corrupt manifest). Returns the entry, or None outside a run or for a file the run never recorded."""
+    rd = find_run(path)
+    return rd.verify(path, required=False) if rd is not None else None
 
 
 class ShardFolder:

@@ -398,7 +398,10 @@ def test_gtl_submit_prints_an_array_script_that_solves_and_records(tmp_path, tin
     cfg_path, _ = tiny_config(execution={"executor": "slurm", "options": options})
     run_dir = tmp_path / "run"
     open_run(run_dir, cfg_path, show_progress=False)
-    script = _gtl("submit", "--print-script", "--run-dir", run_dir, "--time", 20).stdout
+    # a run directory's stored setup lines are never printed into a script to run: they come from --config
+    refused = _gtl("submit", "--print-script", "--run-dir", run_dir, "--time", 20, check=False)
+    assert refused.returncode == 2 and "execution.options.setup" in refused.stderr
+    script = _gtl("submit", "--print-script", "--run-dir", run_dir, "--time", 20, "--config", cfg_path).stdout
     _golden("array_script.sbatch", _normalised(script, run_dir.absolute()))
     assert (run_dir / "slurm_logs").is_dir()
     # what Slurm would do: run the script once per array element (the #SBATCH lines are comments to bash)

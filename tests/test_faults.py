@@ -469,3 +469,408 @@ def test_only_yaml_safe_load():
                 if bad in text and path.name != "test_faults.py":
                     offenders.append(f"{path.relative_to(ROOT)}: {bad}")
     assert offenders == []
+
+
+# =================================================================== issue 15: a chain of trust
+def _edit_manifest(rd: RunDir, fn) -> None:
+    """Change the manifest as someone with write access would (its checksum made to match)."""
+    with rd._update() as manifest:
+        fn(manifest)
+
+
+# --------------------------------------------------- defect 4: a run directory cannot run code
+@pytest.mark.parametrize("command", ["evaluate", "iteration", "submit"])
+def test_shell_options_stored_in_a_run_directory_never_run(finished, tmp_path, command):
+    rd = _copy_run(finished, tmp_path)
+    marker = tmp_path / "code_ran"
+    setup = [f"touch {marker}"]
+
+    def hostile(manifest):
+        manifest["config"]["execution"] = {"executor": "slurm", "workers": 1,
+                                           "options": {"cluster": "local", "setup": setup, "poll_s": 0.1}}
+    _edit_manifest(rd, hostile)
+    args = {"evaluate": ["evaluate", "--run-dir", rd.root, "--no-control", "--json"],
+            "iteration": ["iteration", "--run-dir", rd.root, "--no-progress"],
+            "submit": ["submit", "--print-script", "--run-dir", rd.root]}[command]
+    _refused(_gtl(*args), "execution.options.setup", "stored config", "--config")
+    assert not marker.exists()
+    for reader in (["inspect", rd.root], ["validate", rd.trajectories_dir(0)],
+                   ["plot", "--shard", rd.trajectories_dir(0) / "shard_00000.parquet", "--out", tmp_path / "t.png"]):
+        _ok(_gtl(*reader))  # readers build no executor at all
+    assert not marker.exists()
+
+
+def test_stored_execution_options_marked_and_given_ones_trusted(tiny_config, tmp_path):
+    from gtl_pipeline.config import parse_config
+    from orchestrator.executors import make_backend
+    from orchestrator.stages import open_run, with_execution
+
+    cfg_path, _ = tiny_config(execution={"executor": "slurm", "options": {"cluster": "local", "setup": ["true"]}})
+    ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)
+    assert ctx.cfg.execution.stored_options == {}  # the user's own config: trusted
+    stored = parse_config(ctx.rd.config()).execution
+    assert set(stored.stored_options) == {"cluster", "setup"}
+    with pytest.raises(Exception, match="execution.options.setup"):
+        make_backend(stored, tmp_path / "run").create()
+    given = with_execution(parse_config(ctx.rd.config()), {"options": {"setup": ["echo mine"]}, "stored_options": {}})
+    assert make_backend(given.execution).stored_options == {}
+    with pytest.raises(Exception, match="execution.stored_options"):
+        parse_config({**ctx.rd.config(), "execution": {"stored_options": {}}})
+
+
+def test_sbatch_options_refuse_control_characters():
+    from gtl_pipeline.checks import ConfigError
+    from orchestrator.executors.slurm import check_options
+
+    for options, field in (({"partition": "cpu\ntouch /tmp/x"}, "partition"),
+                           ({"additional": {"constraint": "a\nb"}}, "additional.constraint")):
+        with pytest.raises(ConfigError, match=field):
+            check_options({"cluster": "local", **options})
+
+
+# ------------------------------------- defects 2, 3: a lost or corrupt manifest, and its recovery
+def test_deleted_manifest_is_refused_in_one_line_and_repaired(finished, tmp_path):
+    rd = _copy_run(finished, tmp_path)
+    config_before = (rd.root / "config.yaml").read_bytes()
+    listing = _listing(rd.root)
+    rd.manifest_path.unlink()
+    (rd.root / "manifest.json.prev").unlink()
+    for args in (["iteration", "--run-dir", rd.root, "--no-progress"], ["evaluate", "--run-dir", rd.root],
+                 ["inspect", rd.root / "iter_000"]):
+        if args[0] != "inspect":
+            _refused(_gtl(*args), "no manifest.json", "gtl repair")
+    assert (rd.root / "config.yaml").read_bytes() == config_before  # not overwritten by a default run
+    assert {p for p in _listing(rd.root) if "stale" in p} == set()  # nothing moved aside
+    assert _listing(rd.root) - {".run.lock", ".manifest.lock"} <= listing
+    assert "rebuilt" in _ok(_gtl("repair", rd.root)).stdout
+    assert rd.completed_iterations() == [0]
+    assert summarize(rd.root)["checksums"]["mismatched"] == []
+    _ok(_gtl("iteration", "--run-dir", rd.root, "--no-progress"))
+    assert rd.completed_iterations() == [0, 1]
+
+
+@pytest.mark.parametrize("fault", ["bit", "truncated", "garbage"])
+def test_corrupt_manifest_is_caught_and_the_previous_version_restored(finished, tmp_path, fault):
+    rd = _copy_run(finished, tmp_path)
+    text = rd.manifest_path.read_text()
+    assert '"n_tasks": 12' in text
+    bad = {"bit": text.replace('"n_tasks": 12', '"n_tasks": 13', 1), "truncated": text[: len(text) // 2],
+           "garbage": "{" + "x" * 50}[fault]
+    rd.manifest_path.write_text(bad)
+    _refused(_gtl("iteration", "--run-dir", rd.root, "--no-progress"), "manifest", "gtl repair")
+    _refused(_gtl("inspect", rd.root), "manifest")
+    assert "previous version" in _ok(_gtl("repair", rd.root)).stdout
+    assert rd.config()["gtl"]["n_tasks"] == 12
+    assert "intact" in _ok(_gtl("repair", rd.root)).stdout
+
+
+def test_manifest_entries_outside_the_run_are_refused(finished, tmp_path):
+    rd = _copy_run(finished, tmp_path)
+    outside = tmp_path / "elsewhere.parquet"
+    outside.write_bytes(b"x")
+
+    def point_out(manifest):
+        manifest["shards"]["../elsewhere.parquet"] = {"iteration": 0, "kind": "tasks", "rows": 1, "bytes": 1,
+                                                      "sha256": sha256_file(outside), "extra": {}, "time": "t"}
+    _edit_manifest(rd, point_out) if False else None
+    manifest = json.loads(rd.manifest_path.read_text())
+    point_out(manifest)
+    from storage.run_dir import manifest_checksum
+
+    manifest["checksum"] = manifest_checksum(manifest)
+    rd.manifest_path.write_text(json.dumps(manifest))
+    _refused(_gtl("inspect", rd.root), "outside the run directory")
+
+
+# ------------------------------------------------------ defect 6: readers that skip the check
+FILE_KINDS = {"trajectories": "iter_000/trajectories/shard_00001.parquet",
+              "checkpoint": "iter_000/checkpoint.pt"}
+FAULTS = ("flip_first_quarter", "flip_middle", "flip_last", "truncate")
+READERS = {"trajectories": [("validate", lambda p, t: ["validate", p]),
+                            ("plot", lambda p, t: ["plot", "--shard", p, "--out", t / "fig.png"]),
+                            ("inspect", lambda p, t: ["inspect", p])],
+           "checkpoint": [("predict", lambda p, t: ["predict", "--checkpoint", p, *_tau(), "--json"])]}
+MATRIX = [(kind, fault, name) for kind in FILE_KINDS for fault in FAULTS for name, _ in READERS[kind]]
+
+
+def _damage(path: Path, fault: str) -> None:
+    n = path.stat().st_size
+    if fault == "truncate":
+        path.write_bytes(path.read_bytes()[: n - 7])
+    else:
+        _flip(path, {"flip_first_quarter": n // 4, "flip_middle": n // 2, "flip_last": n - 1}[fault], 0x10)
+
+
+@pytest.mark.parametrize("kind, fault, command", MATRIX, ids=["-".join(m) for m in MATRIX])
+def test_every_reader_refuses_a_damaged_file(finished, tmp_path, kind, fault, command):
+    """file kind x fault x command: inside the run (the manifest), and as a lone copy (the file's own
+    checks: Parquet page checksums and footer, the checkpoint's digest)."""
+    rd = _copy_run(finished, tmp_path)
+    path = rd.root / FILE_KINDS[kind]
+    lone = tmp_path / "lone" / path.name
+    lone.parent.mkdir()
+    shutil.copyfile(path, lone)
+    make = dict(READERS[kind])[command]
+    for target in (path, lone):
+        _damage(target, fault)
+        proc = _gtl(*make(target, tmp_path))
+        if command == "inspect" and target == lone:
+            if proc.returncode == 0:  # a footer-only summary: the page checksums are checked by a full read
+                with pytest.raises(Exception):
+                    read_trajectory_shard(target)
+            continue
+        _refused(proc, target.name)
+
+
+def test_parquet_page_checksums_catch_flips_in_a_lone_shard(finished, tmp_path):
+    """A flipped byte in a shard's data pages reads back as an error, not as changed values."""
+    src = finished["run"] / "iter_000" / "trajectories" / "shard_00000.parquet"
+    original = read_trajectory_shard(src)[1]
+    rng = np.random.default_rng(3)
+    n = src.stat().st_size
+    changed = 0
+    for offset in rng.integers(4, n - 8, 60).tolist():
+        path = tmp_path / "s.parquet"
+        shutil.copyfile(src, path)
+        _flip(path, int(offset), int(rng.integers(1, 256)))
+        try:
+            batch = read_trajectory_shard(path)[1]
+        except Exception:  # noqa: BLE001 - refused: what we want
+            continue
+        same = all(np.array_equal(getattr(batch, k), getattr(original, k), equal_nan=True) for k in ("X", "U", "tau", "T"))
+        changed += not same
+    assert changed == 0
+
+
+def test_lone_checkpoint_carries_its_digest(finished, tmp_path):
+    from storage import verify_checkpoint
+    from storage.errors import CheckpointError
+
+    ckpt = tmp_path / "c.pt"
+    shutil.copyfile(finished["run"] / "iter_000" / "checkpoint.pt", ckpt)
+    assert verify_checkpoint(ckpt) is True
+    good = ckpt.read_bytes()
+    for offset in (0, 100, len(good) // 2, len(good) - 30, len(good) - 1):
+        ckpt.write_bytes(good)
+        _flip(ckpt, offset, 0x04)
+        with pytest.raises(CheckpointError):
+            verify_checkpoint(ckpt)
+
+
+# --------------------------------------------------------------- defect 8: messages that mislead
+def test_messages_say_what_to_do(finished, tmp_path):
+    rd = _copy_run(finished, tmp_path)
+    ckpt = rd.checkpoint_path(0)
+    _flip(ckpt, ckpt.stat().st_size // 2)
+    line = _refused(_gtl("iteration", "--run-dir", rd.root, "--no-progress"), "checkpoint.pt")
+    assert "gtl train" in line and "--iteration 0" in line and "next `gtl iteration`" not in line
+    shard = rd.tasks_dir(0) / "shard_00000.parquet"
+    line = _refused(_gtl("predict", "--checkpoint", shard, *_tau()), "Parquet")
+    assert "could run code" not in line
+    line = _refused(_gtl("validate", rd.tasks_dir(0)), "no trajectory shards", "task shards")
+
+
+# ------------------------------------------------------------------ defect 7: config and input limits
+LIMITS = [("gtl.n_tasks", 10**12), ("gtl.n_tasks", 1), ("evaluation.n_tasks", 10**12), ("evaluation.n_boot", 10**12),
+          ("training.steps", 10**10), ("execution.max_resends", -1), ("execution.shard_timeout_s", 1e300)]
+
+
+@pytest.mark.parametrize("field, value", LIMITS, ids=[f"{f}={v!r}" for f, v in LIMITS])
+def test_config_limits_are_one_line_and_write_nothing(tmp_path, field, value):
+    section, key = field.split(".")
+    bad = _write_config(tmp_path / "bad.yaml", _tiny(**{section: {key: value}}))
+    _refused(_gtl("iteration", "--config", bad, "--run-dir", tmp_path / "R", "--no-progress"), field)
+    assert not (tmp_path / "R").exists()
+
+
+@pytest.mark.parametrize("text, names", [
+    ("gtl:\n  n_tasks: 12\n  n_tasks: 80\n", ["duplicated key", "n_tasks", "first given on line"]),
+    ("gtl: {rho: 1.0}\ngtl: {rho: 2.0}\n", ["duplicated key", "gtl"]),
+    ("a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{c}: &{c} [{', '.join([f'*{p}'] * 10)}]\n" for p, c in zip("abcdefgh", "bcdefghi")) + "gtl: {seed: *i}\n",
+     ["YAML nodes"]),
+])
+def test_duplicated_keys_and_alias_bombs_are_refused(tmp_path, text, names):
+    base = yaml.safe_dump(_tiny())
+    path = tmp_path / "bad.yaml"
+    path.write_text(("\n".join(l for l in base.splitlines() if not l.startswith("gtl:") and not l.startswith("  n_tasks")
+                               and not l.startswith("  shard_size") and not l.startswith("  rho")) + "\n" + text)
+                    if "gtl:" in text else base + text)
+    t0 = time.perf_counter()
+    _refused(_gtl("iteration", "--config", path, "--run-dir", tmp_path / "R", "--no-progress"), *names)
+    assert time.perf_counter() - t0 < 30 and not (tmp_path / "R").exists()
+
+
+def test_rejected_values_are_shown_truncated():
+    from gtl_pipeline.checks import ConfigError, check_int, short_repr
+
+    big = [[list(range(1000))] * 1000] * 1000  # 1e9 elements if printed in full
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError) as err:
+        check_int("gtl.seed", big)
+    assert time.perf_counter() - t0 < 1 and len(str(err.value)) < 200
+    assert len(short_repr("x" * 10**6)) <= 80
+
+
+def _task_shard(tmp_path, tau, ids=None, **extra):
+    from storage import ShardMeta, TaskBatch, write_task_shard
+
+    from gtl_pipeline.config import parse_config
+
+    problem = parse_config(copy.deepcopy(TINY_SWINGUP)).make_problem()
+    meta = ShardMeta(**problem.describe(), iteration=0, rho=0.0, gamma=1.0)
+    tau = np.asarray(tau, dtype=float)
+    ids = np.arange(len(tau)) if ids is None else np.asarray(ids)
+    batch = TaskBatch(task_id=ids, iteration=0, tau=tau, **extra)
+    return problem, meta, batch
+
+
+GOOD_TAU = [0.3, 0.5, 1.5, 2.0, 0.1]
+CRAFTED = [("nan", [[np.nan, 0.5, 1.5, 2.0, 0.1]], None, "pole_mass = nan"),
+           ("inf", [[0.3, np.inf, 1.5, 2.0, 0.1]], None, "pole_length = inf"),
+           ("-inf", [[0.3, 0.5, -np.inf, 2.0, 0.1]], None, "T_min = -inf"),
+           ("range", [[0.3, 8.4, 1.5, 2.0, 0.1]], None, "outside the problem's range"),
+           ("duplicate", [GOOD_TAU, GOOD_TAU], [4, 4], "task id 4 appears 2 times"),
+           ("negative id", [GOOD_TAU], [-3], "negative")]
+
+
+@pytest.mark.parametrize("name, tau, ids, reason", CRAFTED, ids=[c[0] for c in CRAFTED])
+def test_crafted_task_shards_are_refused_before_solving(tmp_path, name, tau, ids, reason):
+    from storage import ShardError, validate_task_batch
+
+    problem, meta, batch = _task_shard(tmp_path, tau, ids)
+    with pytest.raises(ShardError, match=reason) as err:
+        validate_task_batch(meta, batch, problem.task_space.low, problem.task_space.high, tmp_path / "t.parquet")
+    assert "\n" not in str(err.value)
+    problem, meta, batch = _task_shard(tmp_path, [GOOD_TAU])
+    validate_task_batch(meta, batch, problem.task_space.low, problem.task_space.high)
+
+
+def test_trajectory_outputs_are_written_as_a_pair(finished, tmp_path):
+    from storage import ShardError, write_trajectory_outputs
+
+    meta, batch = read_trajectory_shard(finished["run"] / "iter_000" / "trajectories" / "shard_00000.parquet")
+    out = tmp_path / "out" / "shard_00000.parquet"
+    write_trajectory_outputs(out, meta, batch)
+    assert out.is_file() and out.with_suffix(".mcap").is_file()
+    assert np.array_equal(read_trajectory_shard(out)[1].X, batch.X)
+    dup = type(batch).concat([batch, batch])
+    out2 = tmp_path / "out" / "shard_00001.parquet"
+    with pytest.raises((ShardError, ValueError)):
+        write_trajectory_outputs(out2, meta, dup)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["shard_00000.mcap", "shard_00000.parquet"]
+
+
+# ----------------------------------------------- defect 5: worker kills within the resend budget
+def killing_worker(task_shard, output, problem_config, warm_from_targets):
+    """A stand-in for solve_shard that SIGKILLs its own process the first `kills[shard]` times."""
+    from workers.solve_shard import ShardReport
+
+    name = Path(task_shard).stem
+    kills = problem_config["kills"].get(name, 0)
+    marks = Path(problem_config["marks"])
+    done = len(list(marks.glob(f"{name}.*")))
+    if done < kills:
+        (marks / f"{name}.{done}").touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.05)
+    return ShardReport(str(task_shard), str(output), 1, {"solved": 1}, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("kills, max_resends, failed", [
+    ({"shard_00003": 1, "shard_00011": 1}, 2, []),  # two kills (the old budget: the whole batch failed)
+    ({"shard_00003": 2, "shard_00007": 1, "shard_00015": 2}, 2, []),
+    ({"shard_00005": 3}, 2, [5]),  # beyond the budget: only that shard fails
+    ({"shard_00005": 1}, 0, [5]),
+])
+def test_worker_kills_lose_only_running_shards(tmp_path, kills, max_resends, failed):
+    from gtl_pipeline.config import ExecutionConfig
+    from orchestrator.dispatch import DispatchError, ShardJob, dispatch_shards
+    from orchestrator.executors import make_backend
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    jobs = [ShardJob(i, str(tmp_path / f"shard_{i:05d}.parquet"), str(tmp_path / f"out_{i:05d}.parquet"), 1)
+            for i in range(20)]
+    backend = make_backend(ExecutionConfig(executor="local", workers=2, max_resends=max_resends))
+    landed = []
+    cfg = {"kills": kills, "marks": str(marks)}
+    if failed:
+        with pytest.raises(DispatchError) as err:
+            dispatch_shards(backend, jobs, cfg, lambda job, rep: landed.append(job.index), show_progress=False,
+                            worker_fn=killing_worker)
+        msg = str(err.value)
+        # the shard killed past its budget fails; with no resends, so may the one running beside it (a
+        # broken pool stops every worker: only shards that were running are lost, never queued ones)
+        lost = sorted(set(range(20)) - set(landed))
+        assert failed[0] in lost and len(lost) <= (2 if max_resends == 0 else 1), (lost, msg)
+        assert msg.startswith(f"{len(lost)} of 20 shards failed") and len(msg) < 600, msg
+        assert f"shard {failed[0]:05d}: worker lost" in msg and "max_resends" in msg
+        failed = lost
+    else:
+        dispatch_shards(backend, jobs, cfg, lambda job, rep: landed.append(job.index), show_progress=False,
+                        worker_fn=killing_worker)
+    assert sorted(landed) == sorted(set(range(20)) - set(failed))  # 0 lost, 0 duplicated
+
+
+# --------------------------------------------------------------------------- defect 9: timeouts
+def test_timeout_clock_starts_when_the_worker_starts_the_shard(tmp_path):
+    """A fresh spawned pool takes a while to start its workers; a limit shorter than that start-up
+    but longer than the shards themselves times nothing out."""
+    from gtl_pipeline.config import ExecutionConfig
+    from orchestrator.dispatch import ShardJob, dispatch_shards
+    from orchestrator.executors import make_backend
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    jobs = [ShardJob(i, str(tmp_path / f"shard_{i:05d}.parquet"), str(tmp_path / f"out_{i:05d}.parquet"), 1)
+            for i in range(4)]
+    backend = make_backend(ExecutionConfig(executor="local", workers=2))
+    reps = dispatch_shards(backend, jobs, {"kills": {}, "marks": str(marks)}, None, show_progress=False,
+                           shard_timeout_s=0.6, worker_fn=killing_worker)
+    assert len(reps) == 4
+    assert not list(tmp_path.glob(".*.started.tmp"))
+
+
+def test_a_stored_timeout_too_small_says_how_to_change_it(tmp_path):
+    cfg = _write_config(tmp_path / "cfg.yaml", _tiny(gtl={"n_tasks": 4, "shard_size": 2},
+                                                     execution={"shard_timeout_s": 0.001, "workers": 1}))
+    line = _refused(_gtl("iteration", "--config", cfg, "--run-dir", tmp_path / "R", "--no-progress"), "timed out")
+    assert "--shard-timeout" in line
+    _ok(_gtl("iteration", "--run-dir", tmp_path / "R", "--no-progress", "--shard-timeout", 0, timeout=600))
+
+
+# ------------------------------------------- defect 1: outputs tied to their inputs and config
+def test_an_output_whose_input_changed_is_recomputed_not_trained_on(finished, tmp_path):
+    rd = _copy_run(finished, tmp_path)
+    traj = rd.trajectories_dir(0) / "shard_00001.parquet"
+    entry = rd.shard_entry(traj)
+    assert entry["inputs"] == {"iter_000/tasks/shard_00001.parquet": sha256_file(rd.tasks_dir(0) / "shard_00001.parquet")}
+    assert entry["config_sha256"]
+    task = rd.tasks_dir(0) / "shard_00001.parquet"
+    meta, batch = read_task_shard(task)
+    batch.tau[0, 1] = 8.4e-6  # another task under the same name, recorded as if it were legitimate
+    from storage import write_task_shard
+
+    task.unlink()
+    write_task_shard(task, meta, batch)
+    rd.record_shard(0, "tasks", task, len(batch))
+    assert not rd.shard_is_complete(0, "trajectories", traj)
+    with pytest.raises(CorruptShardError, match="changed since"):
+        rd.shards_of(0, "trajectories").verified()
+    _refused(_gtl("train", "--run-dir", rd.root, "--iteration", 0), "changed since")
+
+
+def test_worker_refuses_a_flipped_input_and_an_edited_config(finished, tmp_path):
+    rd = _copy_run(finished, tmp_path)
+    target = rd.targets_dir(0) / "shard_00001.parquet"
+    out = rd.trajectories_dir(1) / "shard_00001.parquet"
+    _flip(target, target.stat().st_size // 2)
+    _refused(_gtl("worker", "solve-shard", target, "--out", out, "--record"), target.name, "checksum")
+    assert not out.exists()
+    _flip(target, target.stat().st_size // 2)  # back
+    cfg = rd.root / "config.yaml"
+    cfg.write_text(cfg.read_text().replace("intervals: 30", "intervals: 31"))
+    _refused(_gtl("worker", "solve-shard", target, "--out", out, "--record"), "config.yaml", "differs")
+    assert not out.exists()
+    assert summarize(rd.root)["checksums"]["mismatched"] == ["config.yaml"]

@@ -54,6 +54,10 @@ class BackendSpec:
     recreate_on_loss: bool = True
     bounded: bool = False
     in_flight: Callable[[int, dict], int | None] | None = None
+    # Options that run commands or code on this machine or a cluster (shell lines, job script
+    # directives, a scheduler that sends back pickles): honoured only from the user's own config or
+    # command line, never from a run directory's stored snapshot (someone else may have written it).
+    trusted_only: tuple[str, ...] = ()
 
 
 @dataclass
@@ -64,8 +68,12 @@ class Backend:
     workers: int
     options: dict[str, Any]
     run_dir: Path | None = None
+    max_resends: int = 2  # execution.max_resends: how often a shard lost with its worker is resent
+    stored_options: dict[str, str] = field(default_factory=dict)  # ExecutionConfig.stored_options
 
     def create(self) -> Executor:
+        """A fresh executor (only when there is work: commands that only read a run never get here)."""
+        check_trusted(self.spec, self.options, self.stored_options, self.run_dir)
         return self.spec.factory(self.workers, {**self.options, "run_dir": self.run_dir})
 
     def max_in_flight(self, timeout: bool = False) -> int | None:
@@ -113,6 +121,27 @@ def check_execution(execution) -> BackendSpec:
     return spec
 
 
+def untrusted_options(spec: BackendSpec, options: dict, stored_options: dict) -> list[str]:
+    """The command-bearing options (spec.trusted_only) whose value is the one a run directory's stored
+    config holds, i.e. that nobody gave in this invocation."""
+    import json
+
+    return [k for k in spec.trusted_only if k in options and k in (stored_options or {})
+            and stored_options[k] == json.dumps(options[k], sort_keys=True, default=str)]
+
+
+def check_trusted(spec: BackendSpec, options: dict, stored_options: dict, run_dir=None) -> None:
+    """ConfigError (one line) when a command-bearing option would come from a run directory."""
+    bad = untrusted_options(spec, options, stored_options)
+    if bad:
+        where = f"{run_dir}'s" if run_dir is not None else "the run directory's"
+        raise ConfigError(f"execution.options.{bad[0]}: taken from {where} stored config, and it runs commands "
+                          f"(executor {spec.name!r}); such options are used only from your own config or command "
+                          "line: pass --config with the execution section to use (or --executor to run elsewhere)")
+
+
 def make_backend(execution, run_dir: str | Path | None = None) -> Backend:
     return Backend(check_execution(execution), execution.n_workers, dict(execution.options),
-                   Path(run_dir) if run_dir is not None else None)
+                   Path(run_dir) if run_dir is not None else None,
+                   max_resends=int(getattr(execution, "max_resends", 2)),
+                   stored_options=dict(getattr(execution, "stored_options", {}) or {}))

@@ -361,4 +361,5 @@ def create(workers: int, options: dict) -> Executor:
 
 
 BACKEND_SPEC = BackendSpec(name="dask", factory=create, loss_types=_killed_worker_type(), options=OPTIONS,
-                           check_options=check_options, recreate_on_loss=False)
+                           check_options=check_options, recreate_on_loss=False,
+                           trusted_only=("scheduler", "scheduler_file", "jobqueue"))

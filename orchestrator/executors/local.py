@@ -71,5 +71,11 @@ def shutdown(executor: Executor, abandon: bool) -> None:
     executor.shutdown(wait=not abandon, cancel_futures=True)
 
 
+def in_flight(workers: int, options: dict) -> int:
+    """At most one shard per worker in the pool: when a worker dies the pool fails every call it holds,
+    so a shard merely queued there would be counted as lost with it."""
+    return workers
+
+
 BACKEND_SPEC = BackendSpec(name="local", factory=create, loss_types=(BrokenProcessPool,), shutdown=shutdown,
-                           bounded=True)
+                           bounded=True, in_flight=in_flight)

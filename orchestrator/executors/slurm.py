@@ -23,7 +23,7 @@ import time
 from concurrent.futures import Executor, Future
 from pathlib import Path
 
-from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping
+from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping, short_repr
 
 from .base import BackendSpec
 
@@ -59,6 +59,10 @@ def _loss_types() -> tuple[type[BaseException], ...]:
     return (SlurmJobLost,)
 
 
+def _one_line(text: str) -> bool:
+    return not any(ord(c) < 32 or ord(c) == 127 for c in text)
+
+
 def check_options(options: dict) -> None:
     import importlib.util
 
@@ -73,7 +77,9 @@ def check_options(options: dict) -> None:
     for key in ("partition", "mem", "account", "qos", "folder", "job_name"):
         if options.get(key) is not None:
             check(isinstance(options[key], str) and bool(options[key].strip()), f"execution.options.{key}",
-                  f"must be a non-empty string, got {options[key]!r}")
+                  f"must be a non-empty string, got {short_repr(options[key])}")
+            check(_one_line(options[key]), f"execution.options.{key}",
+                  "must be one line without control characters (it becomes an #SBATCH line)")
     for key, low in (("cpus_per_task", 1), ("array_parallelism", 1), ("max_requeue", 0)):
         if options.get(key) is not None:
             check_int(f"execution.options.{key}", options[key], low, 1_000_000)
@@ -82,12 +88,14 @@ def check_options(options: dict) -> None:
     setup = options.get("setup")
     if setup is not None:
         check(isinstance(setup, list) and all(isinstance(s, str) for s in setup), "execution.options.setup",
-              f"must be a list of shell lines, got {setup!r}")
+              f"must be a list of shell lines, got {short_repr(setup)}")
     if options.get("additional") is not None:
         extra = check_mapping("execution.options.additional", options["additional"])
         for k, v in extra.items():
             check(isinstance(v, (str, int, float, bool)), f"execution.options.additional.{k}",
-                  f"must be a string or a number, got {v!r}")
+                  f"must be a string or a number, got {short_repr(v)}")
+            check(_one_line(str(k)) and _one_line(str(v)), f"execution.options.additional.{k}",
+                  "must be one line without control characters (it becomes an #SBATCH line)")
 
 
 def sbatch_parameters(options: dict) -> dict:
@@ -274,4 +282,5 @@ def in_flight(workers: int, options: dict) -> int | None:
 
 
 BACKEND_SPEC = BackendSpec(name="slurm", factory=create, loss_types=_loss_types(), options=OPTIONS,
-                           check_options=check_options, recreate_on_loss=False, in_flight=in_flight)
+                           check_options=check_options, recreate_on_loss=False, in_flight=in_flight,
+                           trusted_only=("setup", "additional"))
