@@ -230,10 +230,13 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
                     reports.append(rep)
                     progress.update(rep["rows"], rep["counts"])
             if timeout:
-                now = time.perf_counter()
+                now = time.time()  # the stamps' clock
                 for fut, entry in list(in_flight.items()):
-                    if entry[1] is None and fut.running() and _stamp_path(entry[0].output).exists():
-                        entry[1] = now  # the worker has started the shard (not merely been sent it)
+                    if entry[1] is None and fut.running():
+                        try:  # when the worker started the shard (not when it was sent it)
+                            entry[1] = _stamp_path(entry[0].output).stat().st_mtime
+                        except OSError:
+                            pass
                     if entry[1] is not None and now - entry[1] > timeout:
                         del in_flight[fut]
                         fut.cancel()

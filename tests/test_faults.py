@@ -833,7 +833,7 @@ def test_timeout_clock_starts_when_the_worker_starts_the_shard(tmp_path):
 
 
 def test_a_stored_timeout_too_small_says_how_to_change_it(tmp_path):
-    cfg = _write_config(tmp_path / "cfg.yaml", _tiny(gtl={"n_tasks": 4, "shard_size": 2},
+    cfg = _write_config(tmp_path / "cfg.yaml", _tiny(gtl={"n_tasks": 6, "shard_size": 6},
                                                      execution={"shard_timeout_s": 0.001, "workers": 1}))
     line = _refused(_gtl("iteration", "--config", cfg, "--run-dir", tmp_path / "R", "--no-progress"), "timed out")
     assert "--shard-timeout" in line
