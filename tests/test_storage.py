@@ -380,7 +380,7 @@ def test_summarize_shard_and_run(tmp_path):
     assert it0["trajectories"]["rows"] == 2 * N and it0["trajectories"]["shards"] == 2
     assert it0["tasks"]["rows"] == 2 * N and it0["trajectories"]["outcome"]["solved"] == 6
     assert r["iterations"]["1"]["trajectories"]["guide_distance"]["n"] == N
-    assert r["checksums"]["checked"] == 6 and r["checksums"]["ok"] == 6  # 5 files + config.yaml and not r["checksums"]["mismatched"]
+    assert r["checksums"]["checked"] == 6 and r["checksums"]["ok"] == 6 and not r["checksums"]["mismatched"]  # 5 files + config.yaml
 
     # corrupt one shard, drop an unrecorded one: both reported, at run and iteration level
     victim = run.shard_path(0, "tasks", 1)
