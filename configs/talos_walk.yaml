@@ -42,11 +42,14 @@ problem:
   accel_weight: 0.0
   cost_scale: 100.0              # J0 [J], nominal cost (median J)
   T_scale: 0.1
-  ipopt:
-    mumps_pivot_order: 5         # METIS ordering: 2-4x faster per iteration than the default
-    tol: 1.0e-6
-    acceptable_tol: 1.0e-4
-    max_iter: 500
+  solver:                        # problems/backends.py
+    backend: ipopt
+    codegen: auto                # per-block C, compiled once and cached (~/.cache/gtl-pipeline/codegen)
+    options:
+        mumps_pivot_order: 5         # METIS ordering: 2-4x faster per iteration than the default
+        tol: 1.0e-6
+        acceptable_tol: 1.0e-4
+        max_iter: 500
 gtl:
   method: gtl0
   n_tasks: 200           # ~1 CPU s per cold solve (docs/walking.md): 200 tasks take ~2 min on 2 cores

@@ -5,6 +5,10 @@ import pytest
 import yaml
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# Compiled per-block code (problems/blocks.py): -O0 compiles the walking blocks in a third of -O1's time,
+# and one cache for the whole session (the workers the tests spawn inherit both).
+os.environ.setdefault("GTL_CODEGEN_FLAGS", "-O0")
+os.environ.setdefault("GTL_CODEGEN_CACHE", str(Path(__file__).resolve().parent.parent / ".pytest_cache" / "codegen"))
 
 from tests import point_mass_problem  # noqa: E402,F401 - registers the test-only problem (tests/point_mass_problem.py)
 

@@ -24,8 +24,7 @@ class HopelessSwingUp(SwingUpProblem):
 
     name = "swingup_hopeless"
 
-    def ipopt_options(self) -> dict:
-        return {**super().ipopt_options(), "max_iter": 1}
+    solver_defaults = {"ipopt": {**SwingUpProblem.solver_defaults["ipopt"], "max_iter": 1}}
 
 
 for _cls in (BrokenSwingUp, HopelessSwingUp):

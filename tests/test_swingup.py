@@ -16,10 +16,10 @@ def problem_and_solver():
 
 def test_solves_sampled_tasks_with_one_nlp(problem_and_solver):
     pb, solver = problem_and_solver
-    nlp = solver._cold
+    nlp = solver._solver(guided=False, warm=None)
     taus = pb.task_space.sample(6, seed=3)
     results = [solver.solve(t) for t in taus]
-    assert solver._cold is nlp  # built once, re-solved with new parameter values
+    assert solver._solver(guided=False, warm=None) is nlp and len(solver._solvers) == 1  # built once, re-solved
     assert all(r.outcome == "solved" for r in results)
     for tau, r in zip(taus, results):
         t = pb.task_space.as_dict(tau)

@@ -5,13 +5,11 @@ task. It writes its own Parquet + MCAP output and returns only small metadata, s
 runs under a local process pool, Dask or a Slurm array job. Re-running a finished shard reads the
 existing output instead of recomputing; a corrupt output is moved aside (never silently lost).
 
-Guided tasks (a task shard with targets Z) are warm-started from Z: a cold start from the default
-guess would ignore the network and defeat GTL. A guided solve that fails is retried once from the
-cold guess and recorded as start='cold_fallback'. A task that carries a previous primal-dual
-iterate (full GTL re-solving its fixed tasks) starts from it instead (start='warm_iterate'), with
-Ipopt's warm-start options; should that fail, the Z warm start and then the cold guess follow. A
-task shard with `keep_iterates` makes the worker write its solves' iterates beside its output
-(storage/iterates.py) for the next iteration.
+What each task starts from is the solver backend's start ladder (problems/backends.py,
+`Backend.solve_task`): a stored primal-dual iterate (full GTL re-solving its fixed tasks,
+start='warm_iterate'), then the targets Z (guided tasks, start='warm'), then the cold guess
+(start='cold_fallback' after a failure). A task shard with `keep_iterates` makes the worker write
+its solves' iterates beside its output (storage/iterates.py) for the next iteration.
 """
 from __future__ import annotations
 
@@ -60,34 +58,6 @@ class ShardReport:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def _add_cost(res: SolveResult, failed: SolveResult | None) -> SolveResult:
-    if failed is not None:  # the failed attempt was paid for too
-        res.solve_time_s += failed.solve_time_s
-        res.wall_time_s += failed.wall_time_s
-    return res
-
-
-def solve_task(solver: ProblemSolver, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
-               warm_from_targets: bool = True, iterate: Iterate | None = None) -> SolveResult:
-    """One task, with the GTL warm-start policy and the recorded fallbacks.
-
-    `iterate`: a previous primal-dual point (w, lam_g, lam_x) of this task's NLP to start from."""
-    problem = solver.problem
-    guided = Z_X is not None and rho > 0
-    kw = dict(Z_X=Z_X, Z_T=Z_T, lam_X=lam_X, lam_T=lam_T, rho=rho, gamma=gamma) if guided else {}
-    first = None
-    if iterate is not None:
-        first = solver.solve(tau, warm=iterate, warm_duals=True, start="warm_iterate", **kw)
-        if first.success:
-            return first
-    if guided and warm_from_targets:
-        res = _add_cost(solver.solve(tau, x0=problem.guess_from_trajectory(tau, Z_X, Z_T), start="warm", **kw), first)
-        if res.success:
-            return res
-        return _add_cost(solver.solve(tau, start="cold_fallback", **kw), res)
-    return _add_cost(solver.solve(tau, start="cold_fallback" if first is not None else None, **kw), first)
 
 
 def _iterate_of(tasks, i: int, solver: ProblemSolver) -> Iterate | None:
@@ -162,8 +132,8 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     for i, task_id in enumerate(tasks.task_id):
         pick = lambda a: None if a is None else a[i]  # noqa: E731
         Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
-        res = solve_task(solver, tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
-                         iterate=_iterate_of(tasks, i, solver))
+        res = solver.solve_task(tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
+                                iterate=_iterate_of(tasks, i, solver))
         rows.append(result_row(task_id, tasks.tau[i], res, Z_X, Z_T, lam_X, lam_T))
         results.append(res)
         if progress is not None:

@@ -34,9 +34,10 @@ def outcome_of(status: str) -> str:
 
 
 # Keys every problem section accepts, whatever the problem (merge_options adds them to its defaults).
-# solve_time_limit_s: Ipopt's max_wall_time for one solve; a solve that runs out is recorded with its
-# status (Maximum_WallTime_Exceeded), outcome 'failed', and so left out of training. None: no limit.
-COMMON_OPTIONS = {"solve_time_limit_s": None}
+# solve_time_limit_s: the backend's time limit for one solve (Ipopt's max_wall_time); a solve that runs
+# out is recorded with its status (Maximum_WallTime_Exceeded), outcome 'failed', and so left out of
+# training. None: no limit. solver: backend, codegen and backend options (problems/backends.py).
+COMMON_OPTIONS = {"solve_time_limit_s": None, "solver": None}
 
 
 def merge_options(problem_name: str, defaults: dict, config: dict | None) -> dict:
@@ -49,6 +50,9 @@ def merge_options(problem_name: str, defaults: dict, config: dict | None) -> dic
     limit = config.get("solve_time_limit_s")
     if limit is not None:
         check_float("problem.solve_time_limit_s", limit, 0.0, low_open=True)
+    from gtl_pipeline.problems.backends import parse_solver_section
+
+    parse_solver_section(config.get("solver"))  # checked now, with the config; resolved by Problem.solver_spec
     return {**defaults, **config}
 
 
@@ -134,6 +138,13 @@ class Transcription:
     bounds: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
     extras: dict[str, ca.SX] = field(default_factory=dict)  # name -> [L_T, k]
     scalars: dict[str, ca.SX] = field(default_factory=dict)  # name -> scalar per trajectory (e.g. cost terms)
+    # The same NLP as block calls (problems/blocks.py): lets the solver compile per-block code; g and J
+    # above are then its inlined SX evaluation. None: the problem is one SX graph only.
+    blocks: "BlockNLP | None" = None
+    # (name, start, stop) runs of g for the active-set report; variable-bound groups by name
+    constraint_groups: list = field(default_factory=list)
+    bound_groups: dict = field(default_factory=dict)
+    cost_terms_fn: "ca.Function | None" = None  # (w, tau) -> the problem's cost split
 
 
 @dataclass
@@ -185,13 +196,15 @@ class Problem(ABC):
     @abstractmethod
     def guess_from_trajectory(self, tau: np.ndarray, X: np.ndarray, T: float) -> np.ndarray: ...
 
-    def ipopt_options(self) -> dict:
-        return {"max_iter": 1000, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10}
+    # The problem's own options per backend (problems/backends.py), under the config's problem.solver.options.
+    solver_defaults: ClassVar[dict[str, dict]] = {
+        "ipopt": {"max_iter": 1000, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10}}
 
-    def solver_limits(self) -> dict:
-        """Ipopt options from the problem-independent keys (COMMON_OPTIONS) of the problem section."""
-        limit = (getattr(self, "opts", None) or {}).get("solve_time_limit_s")
-        return {"max_wall_time": float(limit)} if limit else {}
+    def solver_spec(self) -> dict:
+        """The resolved `problem.solver` section: backend, codegen mode and flags, backend options."""
+        from gtl_pipeline.problems.backends import parse_solver_section
+
+        return parse_solver_section((getattr(self, "opts", None) or {}).get("solver"))
 
     @property
     def p(self) -> int:

@@ -1,27 +1,42 @@
-"""The solver of a problem: its CasADi NLP built once, re-solved for every task (see problems/base.py).
+"""The solver of a problem: its NLP built once per process, re-solved for every task.
 
-Guided objective: ``J / J0 + rho / 2 * D`` with
+Composes the three parts (see problems/base.py, problems/schemes.py, problems/backends.py): the
+problem's transcription (one SX graph, or blocks that can be compiled), the backend (Ipopt,
+sqpmethod, fatrop) with its options, and the evaluation mode (`codegen`).
 
+Two NLPs share the transcription: the original one (parameters tau) and the guided one, whose
+objective adds the guidance term and whose parameters are (tau, Z, lam, rho, gamma):
+
+    J / J0 + rho / 2 * D,
     D = (1/L_T) sum_t sum_c (w_c (X_tc - Z_tc + lam_tc))^2 + (w_T (gamma (T - Z_T) + lam_T))^2,
 
-``(w, w_T) = problem.channel_weights()`` (1 / channel_scales, 1 / T_scale). These are the weights
-of the training loss too (training.py, loss 'problem'): with lam = 0, D of a solution X against a
+``(w, w_T) = problem.channel_weights()`` (1 / channel_scales, 1 / T_scale), the weights of the
+training loss too (training.py, loss 'problem'): with lam = 0, D of a solution X against a
 prediction Z is the loss of Z against X, so the ADMM penalty and the network's fit measure the same
-thing. What rho means: rho * D is a fraction of the nominal cost J0; rho = 1 and a deviation of one
-scale s_c in one channel over the whole trajectory add J0 / 2 to the objective, and
-rho * D / (J / J0) (reported by `gtl iterate` as rho*D/J) is how hard the guidance pulls against
-optimality.
+thing. rho * D / (J / J0) (logged per iteration) is how hard the guidance pulls against optimality.
+Each NLP and each start kind (cold, primal guess, primal-dual iterate) gets its own nlpsol, built on
+first use.
 """
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
-from gtl_pipeline.problems.base import Problem, SolveResult, outcome_of
+from gtl_pipeline.problems.backends import get_backend
+from gtl_pipeline.problems.base import Problem, SolveResult
+from gtl_pipeline.problems.blocks import CompileUnavailable, warn
+
+
+def codegen_flags(spec: dict) -> tuple[str, ...]:
+    """problem.solver.codegen_flags, or $GTL_CODEGEN_FLAGS (space-separated) where set: the test
+    suite compiles with -O0, in about a third of -O1's time."""
+    env = os.environ.get("GTL_CODEGEN_FLAGS")
+    return tuple(env.split()) if env else tuple(spec["codegen_flags"])
 
 
 class Iterate(NamedTuple):
@@ -33,14 +48,16 @@ class Iterate(NamedTuple):
 
 
 class ProblemSolver:
-    """Owns the compiled nlpsol of one problem; `solve` re-solves it for a new task.
+    """Owns the nlpsol instances of one problem; `solve` re-solves them for a new task.
 
     Not thread-safe (Ipopt + MUMPS): one per process.
     """
 
-    def __init__(self, problem: Problem):
+    def __init__(self, problem: Problem, spec: dict | None = None, log=None):
         t0 = time.perf_counter()
         self.problem = problem
+        self.spec = spec if spec is not None else problem.solver_spec()
+        self.backend = get_backend(self.spec["backend"])
         tr = problem.transcribe()
         self.tr = tr
         L_T, p = problem.L_T, problem.p
@@ -52,43 +69,66 @@ class ProblemSolver:
         w_X, w_T = problem.channel_weights()  # the training loss's weights too (one norm)
         dev = (tr.X_samples - Z_X + lam_X) * ca.repmat(ca.DM(w_X).T, L_T, 1)  # row [1, p] per sample
         D = ca.sumsqr(dev) / L_T + (w_T * (gamma * (tr.T - Z_T) + lam_T)) ** 2
-        J_norm = tr.J / problem.cost_scale
-        self.P = ca.vertcat(tr.tau, ca.vec(Z_X), Z_T, ca.vec(lam_X), lam_T, rho, gamma)
-        nlp = {"x": tr.w, "p": self.P, "f": J_norm + rho / 2 * D, "g": tr.g}
-        self._nlp = nlp
-        ipopt = {"print_level": 0, "sb": "yes", **problem.ipopt_options(), **problem.solver_limits()}
-        self._base_opts = {"ipopt": ipopt,
-                           "print_time": False, "error_on_fail": False}
-        self._cold = ca.nlpsol("gtl_cold", "ipopt", nlp, self._base_opts)
-        self._warm = None  # built lazily: only dual warm starts need it
-        extra_names = list(tr.extras)
-        self._extra_names = extra_names
+        self._guide = ca.vertcat(ca.vec(Z_X), Z_T, ca.vec(lam_X), lam_T, rho, gamma)
+        self.P = ca.vertcat(tr.tau, self._guide)
+        self._penalty = rho / 2 * D
+        self.mode = self._choose_mode(log)
+        self._solvers: dict[tuple[bool, str | None], ca.Function] = {}
+        self._extra_names = list(tr.extras)
         self._scalar_names = list(problem.scalar_names)
         if set(tr.scalars) != set(self._scalar_names):
             raise ValueError(f"{problem.name}: transcription scalars {sorted(tr.scalars)} != scalar_names {self._scalar_names}")
         self._outputs = ca.Function(
             "outputs", [tr.w, self.P],
-            [tr.X_samples, tr.T, tr.U_samples, tr.J, D, *[tr.extras[k] for k in extra_names],
+            [tr.X_samples, tr.T, tr.U_samples, tr.J, D, *[tr.extras[k] for k in self._extra_names],
              *[tr.scalars[k] for k in self._scalar_names]],
         )
+        self._solver(guided=False, warm=None)  # the original NLP now: what a build time should count
         self.build_time_s = time.perf_counter() - t0
+
+    def _choose_mode(self, log) -> str:
+        """'compiled' when the transcription has blocks and codegen is not off (and gcc exists), else 'sx'."""
+        want = self.spec["codegen"]
+        if want == "off" or self.tr.blocks is None:
+            if want == "on" and self.tr.blocks is None:
+                warn(f"{self.problem.name}: problem.solver.codegen: on, but this problem has no blocks; using SX")
+            return "sx"
+        try:
+            self.tr.blocks.library(flags=codegen_flags(self.spec), log=log)
+            return "compiled"
+        except CompileUnavailable as exc:
+            if want == "on":
+                raise
+            warn(f"{exc}: solving {self.problem.name} with the SX interpreter (slower)")
+            return "sx"
+
+    def _nlp(self, guided: bool) -> tuple[dict, dict]:
+        tr, pb = self.tr, self.problem
+        if self.mode == "compiled":
+            c = tr.blocks.compiled(extra=(tr.w, self._guide, self._penalty) if guided else None)
+            return c["nlp"], {**c["options"], "calc_lam_p": False}
+        f = tr.J / pb.cost_scale + (self._penalty if guided else 0)
+        return {"x": tr.w, "p": self.P if guided else tr.tau, "f": f, "g": tr.g}, {}
+
+    def _solver(self, guided: bool, warm: str | None) -> ca.Function:
+        key = (guided, warm)
+        if key not in self._solvers:
+            nlp, extra = self._nlp(guided)
+            pb, spec = self.problem, self.spec
+            opts = self.backend.options(pb.solver_defaults.get(self.backend.name, {}), spec["options"],
+                                        (getattr(pb, "opts", None) or {}).get("solve_time_limit_s"),
+                                        warm, spec.get("warm_mu_init"))
+            name = f"gtl_{'guided' if guided else 'original'}_{warm or 'cold'}"
+            self._solvers[key] = ca.nlpsol(name, self.backend.plugin, nlp, {**opts, **extra})
+        return self._solvers[key]
 
     @property
     def size(self) -> dict:
-        return {"variables": int(self.n_w), "constraints": int(self.n_g), "parameters": int(self.P.numel())}
-
-    def _warm_solver(self):
-        if self._warm is None:
-            opts = {**self._base_opts}
-            # Adaptive mu from a primal-dual warm start: Talos walking warm median 0.25 CPU s vs 0.42 s
-            # with the monotone strategy that cold starts prefer (benchmarks/bench_walk.py).
-            opts["ipopt"] = {**opts["ipopt"], "warm_start_init_point": "yes", "mu_init": 1e-4,
-                             "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-                             "warm_start_slack_bound_push": 1e-6, "mu_strategy": "adaptive"}
-            self._warm = ca.nlpsol("gtl_warm", "ipopt", self._nlp, opts)
-        return self._warm
+        return {"variables": int(self.n_w), "constraints": int(self.n_g), "parameters": int(self.P.numel()),
+                "mode": self.mode, "backend": self.backend.name}
 
     def parameters(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0) -> np.ndarray:
+        """The guided NLP's parameter vector (tau, Z, lam, rho, gamma); zeros where unguided."""
         pb = self.problem
         zeros = np.zeros((pb.L_T, pb.p))
         guided = Z_X is not None
@@ -105,34 +145,46 @@ class ProblemSolver:
         ]
         return np.concatenate([np.asarray(x, float).ravel() for x in parts])
 
+    def solve_task(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
+                   warm_from_targets: bool = True, iterate: Iterate | None = None) -> SolveResult:
+        """One task with the backend's start ladder (stored iterate, targets, cold) and fallbacks."""
+        guided = Z_X is not None and rho > 0
+        kw = dict(Z_X=Z_X, Z_T=Z_T, lam_X=lam_X, lam_T=lam_T, rho=rho, gamma=gamma) if guided else {}
+        return self.backend.solve_task(self, tau, kw, warm_from_targets, iterate)
+
     def solve(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
               x0: np.ndarray | None = None, warm: SolveResult | Iterate | None = None, warm_duals: bool = False,
               start: str | None = None) -> SolveResult:
-        """Solve one task. x0 overrides the cold guess; `warm` + `warm_duals` reuses primal and dual values."""
+        """Solve one task. x0 overrides the cold guess; `warm` + `warm_duals` reuses primal and dual values.
+
+        The original NLP unless rho > 0 with targets (the guided one)."""
         tau = np.asarray(tau, float).ravel()
+        guided = Z_X is not None and rho > 0
         pvec = self.parameters(tau, Z_X, Z_T, lam_X, lam_T, rho, gamma)
         lbw, ubw, lbg, ubg = self.tr.bounds(tau)
-        args = {"p": pvec, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
-        solver = self._cold
+        args = {"p": pvec if guided else tau, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
+        kind = None
         if warm is not None and warm.w is not None:
             args["x0"] = warm.w
             if warm_duals and warm.lam_g is not None:
-                solver = self._warm_solver()
+                kind = "primal_dual"
                 args["lam_g0"], args["lam_x0"] = warm.lam_g, warm.lam_x
+            else:
+                kind = "primal"
             start = start or "warm"
         elif x0 is not None:
             args["x0"] = x0
+            kind = "primal"
             start = start or "warm"
         else:
             args["x0"] = self.problem.initial_guess(tau)
             start = start or "cold"
+        solver = self._solver(guided, kind if kind == "primal_dual" or self.spec.get("warm_mu_init") else None)
         c0, t0 = time.process_time(), time.perf_counter()
         try:
             sol = solver(**args)
-            stats = solver.stats()
-            status = str(stats.get("return_status", "unknown"))
-            iters = int(stats.get("iter_count", -1))
-        except RuntimeError as exc:  # an evaluation error inside Ipopt: record it, never crash the shard
+            status, outcome, iters = self.backend.status(solver.stats())
+        except RuntimeError as exc:  # an evaluation error inside the solver: record it, never crash the shard
             return self._failed(f"Exception: {exc}".splitlines()[0][:200], start, time.process_time() - c0,
                                 time.perf_counter() - t0)
         cpu, wall = time.process_time() - c0, time.perf_counter() - t0
@@ -142,10 +194,9 @@ class ProblemSolver:
         n_ex = len(self._extra_names)
         extras = {k: np.asarray(v) for k, v in zip(self._extra_names, outs[5:5 + n_ex])}
         scalars = {k: float(np.asarray(v).item()) for k, v in zip(self._scalar_names, outs[5 + n_ex:])}
-        guided = Z_X is not None
         return SolveResult(
-            X=X, T=T.item(), U=U, status=status, outcome=outcome_of(status), iterations=iters,
-            solve_time_s=cpu, wall_time_s=wall, cost=J.item(), guide_distance=D.item() if guided else math.nan,
+            X=X, T=T.item(), U=U, status=status, outcome=outcome, iterations=iters,
+            solve_time_s=cpu, wall_time_s=wall, cost=J.item(), guide_distance=D.item() if Z_X is not None else math.nan,
             start=start, extras=extras, scalars=scalars, w=w, lam_g=np.asarray(sol["lam_g"]).ravel(),
             lam_x=np.asarray(sol["lam_x"]).ravel(),
         )

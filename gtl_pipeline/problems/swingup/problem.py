@@ -194,8 +194,7 @@ class SwingUpProblem(Problem):
         u = np.clip(u, -fmax, fmax)
         return self._pack(xk, xm, np.interp(s_k, s, u), np.interp(s_m, s, u), T)
 
-    def ipopt_options(self) -> dict:
-        # Adaptive mu: 200/200 sampled tasks converged (monotone: 197, three cycling to max_iter),
-        # median 18 iterations instead of 25 (measured on this 2-core box).
-        return {"max_iter": 500, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10,
-                "mu_strategy": "adaptive"}
+    # Adaptive mu: 200/200 sampled tasks converged (monotone: 197, three cycling to max_iter),
+    # median 18 iterations instead of 25 (measured on this 2-core box).
+    solver_defaults = {"ipopt": {"max_iter": 500, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10,
+                                 "mu_strategy": "adaptive"}}

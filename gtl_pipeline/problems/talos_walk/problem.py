@@ -38,7 +38,7 @@ import numpy as np
 from gtl_pipeline.checks import check
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 from gtl_pipeline.robots import talos
-from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS, mirror_joints_casadi
+from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS
 
 from .profile import swing_profile
 
@@ -134,7 +134,6 @@ OPTIONS = {
     "cost_scale": None,          # J0: nominal cost (measured median over the default task space)
     "store_cost_terms": True,    # extra 'cost_terms' [L_T, 6]: cumulative cost terms (COST_TERMS)
     "initial_guess": "half_sitting",  # cold start: 'half_sitting' | 'ik' (see initial_guess)
-    "ipopt": None,               # extra Ipopt options (override ipopt_options())
 }
 
 VARIANTS = {
@@ -212,7 +211,6 @@ class TalosWalkProblem(Problem):
         cs = opts["channel_scales"]
         check(isinstance(cs, (list, tuple)) and len(cs) == 2 * NJ and all(float(s) > 0 for s in cs),
               "problem.channel_scales", f"must be {2 * NJ} positive numbers")
-        check(opts["ipopt"] is None or isinstance(opts["ipopt"], dict), "problem.ipopt", "must be a mapping")
         check(opts["initial_guess"] in ("half_sitting", "ik"), "problem.initial_guess", "must be 'half_sitting' or 'ik'")
         supported, default_ranges = TASK_SETS[opts["tasks"]]
         ranges = dict(default_ranges)
@@ -249,6 +247,7 @@ class TalosWalkProblem(Problem):
         d = dict(self.__dict__)
         d["_sym"] = None
         d["_ik_cache"] = None
+        d["_lift_fn"] = None
         return d
 
     # ------------------------------------------------------------------ task -> model quantities
@@ -307,11 +306,6 @@ class TalosWalkProblem(Problem):
     def _pack(self, q, v, a, vb, ab, f, T, vplus, lam) -> np.ndarray:
         K = np.vstack([q, v, a, vb, ab, f])  # [54, N+1]
         return np.concatenate([K.ravel(order="F"), [T], vplus, lam])
-
-    def _sample_grid(self):
-        s = np.linspace(0.0, 1.0, self.L_T) * self.N
-        k = np.minimum(np.floor(s).astype(int), self.N - 1)
-        return k, s - k
 
     def symbolic_model(self):
         from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
@@ -379,7 +373,9 @@ class TalosWalkProblem(Problem):
         us = sm.rnea(q, vf, af, morph, fext={LF: fs}, base=oMb, fp=fp1)[6:]
         sample = ca.Function("sample", [q, v, a, morph, grav],
                              [ca.vertcat(oMb[1], rot_to_quat(oMb[0])), vbs, us, fs])
-        return {"knot": knot, "impact": impact, "sample": sample, "swing": swing}
+        # the base motion and stance wrench implied by joint knots (the lift of a predicted trajectory)
+        lift = ca.Function("lift", [q, v, a, morph, grav], [vbs, abs_, fs])
+        return {"knot": knot, "impact": impact, "sample": sample, "swing": swing, "lift": lift}
 
     # ------------------------------------------------------------------ transcription
     def wrench_constraints(self, f, margin_min=None):
@@ -398,219 +394,10 @@ class TalosWalkProblem(Problem):
         return ca.vertcat(*rows)
 
     def transcribe(self) -> Transcription:
-        import casadi as ca
-        o = self.opts
-        N = self.N
-        w = ca.SX.sym("w", self.n_w)
-        tau = ca.SX.sym("tau", self.task_space.m)
-        tq = self.task_quantities(tau)
-        tn, morph, grav, up, fwd = tq["tn"], tq["morph"], tq["gravity"], tq["up"], tq["fwd"]
-        V = self._split(w)
-        T = V["T"]
-        # gait16: T is fixed to the task's duration (its bounds), so the step h is a parameter and the
-        # collocation constraints and samples are linear in w (fewer Hessian entries)
-        h = (tn["duration"] if self.gait16 else T) / N
-        mu = float(o["friction_mu"]) / (SQRT2 if o["friction_model"] == "inscribed" else 1.0)
-        g, lbg, ubg = [], [], []
-        self.constraint_groups = []  # (name, start, stop, kind) for the active-set report
+        """The NLP as blocks (talos_walk/transcription.py): inlined SX and compiled evaluations of one NLP."""
+        from .transcription import transcribe
 
-        def add(expr, lo, hi, name="other"):
-            expr = ca.vec(expr)
-            n = expr.numel()
-            start = sum(x.numel() for x in g)
-            g.append(expr)
-            lbg.append(np.broadcast_to(np.asarray(lo, float), (n,)).copy())
-            ubg.append(np.broadcast_to(np.asarray(hi, float), (n,)).copy())
-            self.constraint_groups.append((name, start, start + n))
-
-        lim = talos.joint_limits()
-        tau_max = lim["tau_max"] * float(o["limit_margin"])
-        cos_tilt = math.cos(float(o["max_pelvis_tilt"]))
-        sin_yaw = math.sin(float(o["max_pelvis_yaw"]))
-        sep = float(o["foot_separation"])
-
-        fns = self._functions()
-        u_knots = []
-        q_ref = ca.DM(self.q_reference())
-        e_u, e_post, e_acc = [], [], []
-        mean_pz, mean_pitch, mean_py = 0, 0, 0
-
-        def swing_path(pr, cz, s, kind):
-            line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"]) if self.gait16 else swing_profile(s, tq["c"])
-            add(pr[2] - req, 0.0, np.inf, f"clearance{kind}")  # clearance profile
-            add(cz - line, 0.0, np.inf, f"sole_corners_above_terrain{kind}")
-            add(pr[1], -np.inf, -sep, f"foot_separation{kind}")  # no foot collision
-
-        def pelvis(Rb, kind):  # pelvis orientation: tilt of its z axis from the vertical, heading
-            add(ca.dot(Rb[6:9], up) - cos_tilt, 0.0, np.inf, f"pelvis_tilt{kind}")
-            add(Rb[1], -sin_yaw, sin_yaw, f"pelvis_yaw{kind}")  # R[1,0] (column-major)
-
-        for k in range(N + 1):
-            qk, vk, ak = V["q"][:, k], V["v"][:, k], V["a"][:, k]
-            vb, ab, fk = V["vb"][:, k], V["ab"][:, k], V["f"][:, k] * F_SCALE
-            base_rows, vl, al, uk, pr, Rr, cz, cvz, vr, Rb, pb = fns["knot"](qk, vk, ak, vb, ab, fk, morph, grav)
-            u_knots.append(uk)
-            add(base_rows, 0.0, 0.0, "dynamics_base_rows")  # base rows of the RNEA (unactuated)
-            add(vl, 0.0, 0.0, "stance_sole_velocity")  # stance sole does not move
-            add(al, 0.0, 0.0, "stance_sole_acceleration")  # ... nor accelerate
-            add(uk, -tau_max, tau_max, "torque_limit")
-            add(fk[2], o["min_normal_force"], np.inf, "min_normal_force")
-            W = self.wrench_constraints(fk)
-            add(W[0:4], 0.0, np.inf, "friction")
-            add(W[4:8], 0.0, np.inf, "cop")
-            if W.numel() > 8:
-                add(W[8:10], 0.0, np.inf, "yaw_torque")
-            pelvis(Rb, "")
-            zb = Rb[6:9]
-            wq = (0.5 if k in (0, N) else 1.0) / N
-            mean_pz += wq * ca.dot(pb, up)
-            mean_pitch += wq * ca.dot(zb, fwd)
-            mean_py += wq * pb[1]
-            if 0 < k < N:
-                swing_path(pr, cz, k / N, "")
-            if k == 0:  # the trailing foot lifts: no sole corner moves down at lift-off
-                add(cvz, 0.0, np.inf, "trailing_foot_lift")
-            if k == N:
-                # flat landing at (+L, -W, h) (6 equalities; the initial footprint follows by periodicity)
-                add(pr - ca.vertcat(tq["L"], -tq["W"], tq["h"]), 0.0, 0.0, "landing_position")
-                add(ca.vertcat(Rr[2], Rr[5], Rr[1]), 0.0, 0.0, "landing_orientation")
-                vmax, wmax = float(o["max_landing_speed"]), float(o["max_landing_angular_speed"])
-                add(vr[0:3], -vmax, vmax, "landing_speed")
-                add(vr[3:6], -wmax, wmax, "landing_angular_speed")
-                if self.gait16:
-                    add(vr[2] + tn["touchdown_speed"], 0.0, 0.0, "touchdown_speed")
-                    add(Rb[1] - ca.sin(tn["pelvic_rotation"]), 0.0, 0.0, "pelvic_rotation")
-                # plastic impact of the right sole
-                vplus, lam = V["vplus"], V["lam"] * L_SCALE
-                res, vrp = fns["impact"](qk, ca.vertcat(vb, vk), vplus, lam, morph)
-                add(res, 0.0, 0.0, "impact_dynamics")
-                add(vrp, 0.0, 0.0, "impact_sole_stops")
-                add(lam[2], float(o["min_impulse"]), np.inf, "impulse_normal")
-                Wl = self.wrench_constraints(lam)
-                add(Wl[0:4], 0.0, np.inf, "impulse_friction")
-                if o["impulse_cop"]:
-                    add(Wl[4:], 0.0, np.inf, "impulse_cop_yaw")
-                e_imp = -0.5 * ca.dot(vr, lam)  # 1/2 dv^T M dv = -1/2 (J v-)^T Lambda (J v+ = 0)
-                # periodicity: mirrored post-impact state = initial state
-                add(mirror_joints_casadi(qk) - V["q"][:, 0], 0.0, 0.0, "periodicity")
-                add(mirror_joints_casadi(vplus[6:]) - V["v"][:, 0], 0.0, 0.0, "impact_periodicity")
-            e_u.append(ca.sumsqr(uk))
-            e_post.append(ca.sumsqr(qk - q_ref))
-            e_acc.append(ca.sumsqr(ak))
-        if self.gait16:  # gait features imposed as means over the step (trapezoid)
-            add(mean_pz - tn["pelvis_height"] * tq["straight_height"], 0.0, 0.0, "pelvis_height")
-            add(mean_pitch - ca.sin(tn["trunk_pitch"]), 0.0, 0.0, "trunk_pitch")
-            add(mean_py + tn["pelvis_sway"] * tq["W"], 0.0, 0.0, "pelvis_sway")
-        # collocation and the path constraints at the interval midpoints
-        fns_s = fns["sample"]
-        lin_acc = o["scheme"] == "linear_acceleration"
-        pm = float(o["position_limit_margin"])
-        q_lo, q_hi = lim["q_min"] + pm, lim["q_max"] - pm
-        q_lo_m = q_lo.copy()
-        q_lo_m[3] = max(q_lo_m[3], float(o["knee_min"]))  # the stance knee bound
-        v_max = lim["v_max"] * float(o["limit_margin"])
-        Q, Vv, A = V["q"], V["v"], V["a"]
-
-        def interp(k, s):
-            """(q, v, a) of the scheme's interpolant at the fraction s of interval k."""
-            if lin_acc:
-                da = A[:, k + 1] - A[:, k]
-                qs = Q[:, k] + h * (s * Vv[:, k] + h * (s * s / 2 * A[:, k] + s ** 3 / 6 * da))
-                vs = Vv[:, k] + h * (s * A[:, k] + s * s / 2 * da)
-                return qs, vs, A[:, k] + s * da
-            dv = Vv[:, k + 1] - Vv[:, k]
-            qs = Q[:, k] + h * (s * Vv[:, k] + s * s / 2 * dv)
-            return qs, Vv[:, k] + s * dv, dv / h  # = (a_k + a_k+1) / 2: the interpolant's acceleration
-
-        for k in range(N):
-            q0, q1, v0, v1 = V["q"][:, k], V["q"][:, k + 1], V["v"][:, k], V["v"][:, k + 1]
-            a0, a1 = V["a"][:, k], V["a"][:, k + 1]
-            if lin_acc:  # exact integration of a linear acceleration
-                add(q1 - q0 - h * v0 - h * h / 6 * (2 * a0 + a1), 0.0, 0.0, "collocation")
-            else:
-                add(q1 - q0 - h / 2 * (v0 + v1), 0.0, 0.0, "collocation")
-            add(v1 - v0 - h / 2 * (a0 + a1), 0.0, 0.0, "collocation")
-            if o["interior_points"] or o["interior_wrench"]:
-                qm, vm_, am = interp(k, 0.5)
-                if o["interior_points"]:
-                    add(qm, q_lo_m, q_hi, "joint_position_limit_midpoint")
-                    add(vm_, -v_max, v_max, "joint_velocity_limit_midpoint")
-                    prm, czm, Rbm = fns["swing"](qm, morph)
-                    swing_path(prm, czm, (k + 0.5) / N, "_midpoint")
-                    pelvis(Rbm, "_midpoint")
-                if o["interior_wrench"]:
-                    _, _, _, fm = fns_s(qm, vm_, am, morph, grav)
-                    add(fm[2], o["min_normal_force"], np.inf, "min_normal_force_midpoint")
-                    Wm = self.wrench_constraints(fm)
-                    add(Wm, 0.0, np.inf, "wrench_midpoint")
-        # ---- cost
-        tr2 = float(o["torque_ref"]) ** 2
-        c_e = float(o["effort_coefficient"])
-
-        def integral(e):
-            inc = [h / 2 * (e[k] + e[k + 1]) for k in range(N)]
-            cum = [0]
-            for x in inc:
-                cum.append(cum[-1] + x)
-            return cum
-
-        C_u = [c_e * x for x in integral(e_u)]
-        C_p = [c_e * float(o["posture_weight"]) * tr2 * x for x in integral(e_post)]
-        C_a = [c_e * float(o["accel_weight"]) * tr2 * x for x in integral(e_acc)]
-        C_j = [0]
-        for k in range(N):  # sum_k h ||(a_k+1 - a_k) / h||^2
-            C_j.append(C_j[-1] + c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(V["a"][:, k + 1] - V["a"][:, k]) / h)
-        E_imp = float(o["impact_weight"]) * e_imp
-        J = C_u[-1] + E_imp + C_p[-1] + C_a[-1] + C_j[-1]
-        g = ca.vertcat(*g)
-        lbg_c, ubg_c = np.concatenate(lbg), np.concatenate(ubg)
-
-        # ---- samples
-        kk, sig = self._sample_grid()
-        X_rows, U_rows, F_rows, BQ_rows, BV_rows, C_rows = [], [], [], [], [], []
-        for i, (k, s) in enumerate(zip(kk, sig)):
-            qs, vs, As = interp(k, s)
-            X_rows.append(ca.vertcat(qs, vs).T)
-            bq, bv, us, fs = fns_s(qs, vs, As, morph, grav)
-            BQ_rows.append(bq.T)
-            BV_rows.append(bv.T)
-            U_rows.append(us.T)
-            F_rows.append(fs.T)
-            if o["store_cost_terms"]:
-                cu, cp, ca_, cj = ((1 - s) * C[k] + s * C[k + 1] for C in (C_u, C_p, C_a, C_j))
-                ci = E_imp if i == self.L_T - 1 else 0.0
-                C_rows.append(ca.horzcat(cu, ci, cp, ca_, cj, cu + ci + cp + ca_ + cj))
-        extras = {"base_q": ca.vertcat(*BQ_rows), "base_v": ca.vertcat(*BV_rows), "stance_wrench": ca.vertcat(*F_rows)}
-        if o["store_cost_terms"]:
-            extras["cost_terms"] = ca.vertcat(*C_rows)
-        X_samples, U_samples = ca.vertcat(*X_rows), ca.vertcat(*U_rows)
-        self.cost_terms_fn = ca.Function("cost_terms", [w, tau], [ca.vertcat(C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J)])
-        scalars = {n: ca.SX(v) for n, v in zip(self.scalar_names, (C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J))}
-
-        knee_min = float(o["knee_min"])
-        names = self.task_space.names
-        n_w = self.n_w
-        self.bound_groups = {"joint_position_limit": (q_lo, q_hi), "stance_knee_min": knee_min}
-
-        def bounds(tau_num):
-            t = dict(zip(names, np.asarray(tau_num, float).ravel()))
-            inf = np.inf
-            ql = np.tile(q_lo[:, None], (1, N + 1))
-            ql[3, :] = np.maximum(ql[3, :], knee_min)  # stance (left) knee
-            qh = np.tile(q_hi[:, None], (1, N + 1))
-            vl = np.tile(-v_max[:, None], (1, N + 1))
-            free = np.full((6, N + 1), inf)
-            fl = np.full((6, N + 1), -inf)
-            fl[2, :] = 0.0
-            freej = np.full((NJ, N + 1), inf)
-            T_lo, T_hi = self.duration_bounds(t)
-            lbw = self._pack(ql, vl, -freej, -free, -free, fl, T_lo, np.full(18, -inf), np.full(6, -inf))
-            ubw = self._pack(qh, -vl, freej, free, free, free, T_hi, np.full(18, inf), np.full(6, inf))
-            assert lbw.size == n_w
-            return lbw, ubw, lbg_c, ubg_c
-
-        return Transcription(w=w, g=g, J=J, tau=tau, X_samples=X_samples, T=T, U_samples=U_samples,
-                             bounds=bounds, extras=extras, scalars=scalars)
+        return transcribe(self)
 
     # ------------------------------------------------------------------ guesses
     def initial_guess(self, tau) -> np.ndarray:
@@ -683,18 +470,23 @@ class TalosWalkProblem(Problem):
         Xk = np.stack([np.interp(sk, s, X[:, i]) for i in range(X.shape[1])])
         q, v = Xk[:NJ], Xk[NJ:]
         a = np.gradient(v, sk * T, axis=1)
-        w0 = self.initial_guess(tau)
-        V = self._split(ca.DM(w0))
-        z6 = np.asarray(V["vb"])
-        f = np.asarray(V["f"])
+        vb, ab, f = self._lift(tau, q, v, a)
         vplus = np.concatenate([np.zeros(6), X[0, NJ:][JOINT_PERM] * JOINT_SIGNS])
-        return self._pack(q, v, a, z6, z6, f, T, vplus, np.zeros(6))
+        return self._pack(q, v, a, vb, ab, f / F_SCALE, T, vplus, np.zeros(6))
 
-    def ipopt_options(self) -> dict:
-        opts = {"max_iter": 500, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
-                "mumps_pivot_order": 5, "linear_solver": "mumps"}
-        opts.update(self.opts.get("ipopt") or {})
-        return opts
+    def _lift(self, tau, q, v, a):
+        """Base twist, base acceleration and stance wrench of joint knots [12, N+1] (the stance sole
+        fixed): the primal lift of a trajectory given by its joints, instead of zeros and static weight."""
+        import casadi as ca
+        if getattr(self, "_lift_fn", None) is None:
+            self._lift_fn = self._functions()["lift"].map(self.N + 1)
+        tq = self.task_quantities(np.asarray(tau, float))
+        vb, ab, f = self._lift_fn(q, v, a, ca.DM(tq["morph"]), ca.DM(tq["gravity"]))
+        return np.asarray(vb), np.asarray(ab), np.asarray(f)
+
+    # mumps_pivot_order 5 (METIS): 2-4x faster per iteration than the default ordering (solver-notes).
+    solver_defaults = {"ipopt": {"max_iter": 500, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
+                                 "mumps_pivot_order": 5, "linear_solver": "mumps"}}
 
 
 def wm_scale(t: dict, seg: str) -> float:

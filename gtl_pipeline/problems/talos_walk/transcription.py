@@ -1,0 +1,324 @@
+"""The walking NLP as blocks: one knot kind (21 instances), one interval kind (20), one impact kind (1).
+
+The variable layout is the problem's (`TalosWalkProblem._split`): per knot q, v, a, base twist,
+base acceleration, stance wrench; then T, the post-impact velocity and the impact impulse. Every
+constraint of the step is an output of one block instance (a knot's dynamics, contact, pelvis and
+swing-foot rows; an interval's collocation defects and midpoint path rows; the impact and
+periodicity), or a weighted sum over knots (the gait features imposed as means over the step).
+Outputs a row does not use (the landing rows of an interior knot) are computed and dropped: one
+knot kind means one compiled knot Hessian.
+
+The rows come in the order of the earlier inlined transcription (knot by knot, the means, then
+interval by interval), so the active-set report's groups read as before.
+
+`transcribe(problem)` returns the problem's `Transcription` with `blocks` set: `blocks.sx()` is
+the inlined SX graph (the reference evaluation), `blocks.compiled()` the compiled one.
+"""
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from gtl_pipeline.problems.base import Transcription
+from gtl_pipeline.problems.blocks import BlockKind, BlockNLP
+from gtl_pipeline.problems.schemes import get_scheme, sample_grid
+from gtl_pipeline.robots import talos
+from gtl_pipeline.robots.mirror import mirror_joints_casadi
+
+from .profile import swing_profile
+
+NJ = 12
+
+
+def _segments(parts: list[tuple[str, ca.SX]]) -> tuple[ca.SX, dict[str, slice]]:
+    segs, i = {}, 0
+    for name, e in parts:
+        n = e.numel()
+        segs[name] = slice(i, i + n)
+        i += n
+    return ca.vertcat(*[ca.vec(e) for _, e in parts]), segs
+
+
+def transcribe(pb) -> Transcription:
+    from .problem import F_SCALE, L_SCALE
+
+    o, N = pb.opts, pb.N
+    scheme = get_scheme(o["scheme"])
+    var_T = not pb.gait16  # legacy8: T is a variable (h = T / N); gait16: h = duration / N is a parameter
+    P_K = pb.PER_KNOT
+    iT = (N + 1) * P_K
+    w = ca.SX.sym("w", pb.n_w)
+    tau = ca.SX.sym("tau", pb.task_space.m)
+    tq = pb.task_quantities(tau)
+    tn, morph, grav, up, fwd = tq["tn"], tq["morph"], tq["gravity"], tq["up"], tq["fwd"]
+    nm = morph.numel()
+    fns = pb._functions()
+    lim = talos.joint_limits()
+    tau_max = lim["tau_max"] * float(o["limit_margin"])
+    cos_tilt = math.cos(float(o["max_pelvis_tilt"]))
+    sin_yaw = math.sin(float(o["max_pelvis_yaw"]))
+    sep = float(o["foot_separation"])
+    c_e, tr2 = float(o["effort_coefficient"]), float(o["torque_ref"]) ** 2
+    q_ref = ca.DM(pb.q_reference())
+    pm = float(o["position_limit_margin"])
+    q_lo, q_hi = lim["q_min"] + pm, lim["q_max"] - pm
+    q_lo_m = q_lo.copy()
+    q_lo_m[3] = max(q_lo_m[3], float(o["knee_min"]))  # the stance knee bound
+    v_max = lim["v_max"] * float(o["limit_margin"])
+    h_par = tn["duration"] / N if pb.gait16 else 0.0
+    inf = np.inf
+
+    def swing_rows(pr, cz, line, req):
+        return [("clearance", pr[2] - req), ("corners", cz - line), ("separation", pr[1])]
+
+    def pelvis_rows(Rb, up_vec):
+        return [("tilt", ca.dot(Rb[6:9], up_vec) - cos_tilt), ("yaw", Rb[1])]
+
+    # ---------------------------------------------------------------- knot kind
+    z = ca.SX.sym("z", P_K + var_T)
+    q, v, a, vb, ab = z[0:12], z[12:24], z[24:36], z[36:42], z[42:48]
+    f = z[48:54] * F_SCALE
+    pk = ca.SX.sym("pk", nm + 3 + 3 + 3 + 2 + 3 + 2 + 2)
+    m_s, g_s, up_s, fwd_s = pk[0:nm], pk[nm:nm + 3], pk[nm + 3:nm + 6], pk[nm + 6:nm + 9]
+    line_s, req_s = pk[nm + 9], pk[nm + 10]
+    land_s = pk[nm + 11:nm + 14]
+    td_s, rot_s, wtrap_s, h_s = pk[nm + 14], pk[nm + 15], pk[nm + 16], pk[nm + 17]
+    h_k = z[P_K] / N if var_T else h_s
+    base_rows, vl, al, uk, pr, Rr, cz, cvz, vr, Rb, pbase = fns["knot"](q, v, a, vb, ab, f, m_s, g_s)
+    W = pb.wrench_constraints(f)
+    parts = [("base_rows", base_rows), ("stance_velocity", vl), ("stance_acceleration", al), ("torque", uk),
+             ("normal_force", f[2]), ("friction", W[0:4]), ("cop", W[4:8])]
+    if W.numel() > 8:
+        parts.append(("yaw_torque", W[8:10]))
+    parts += pelvis_rows(Rb, up_s)
+    parts += [("mean", ca.vertcat(ca.dot(pbase, up_s), ca.dot(Rb[6:9], fwd_s), pbase[1]))]
+    parts += swing_rows(pr, cz, line_s, req_s)
+    parts += [("lift", cvz), ("landing_position", pr - land_s), ("landing_orientation", ca.vertcat(Rr[2], Rr[5], Rr[1])),
+              ("landing_speed", vr[0:3]), ("landing_angular_speed", vr[3:6])]
+    if pb.gait16:
+        parts += [("touchdown", vr[2] + td_s), ("pelvic_rotation", Rb[1] - rot_s)]
+    c_knot, seg_k = _segments(parts)
+    e_knot = ca.sumsqr(uk) + float(o["posture_weight"]) * tr2 * ca.sumsqr(q - q_ref) + \
+        float(o["accel_weight"]) * tr2 * ca.sumsqr(a)
+    f_knot = c_e * wtrap_s * h_k * e_knot / pb.cost_scale
+    knot_kind = BlockKind("walk_knot", ca.Function("walk_knot", [z, pk], [f_knot, c_knot]), seg_k)
+
+    # ---------------------------------------------------------------- interval kind
+    zi = ca.SX.sym("zi", 6 * NJ + var_T)
+    q0, v0, a0, q1, v1, a1 = (zi[i * NJ:(i + 1) * NJ] for i in range(6))
+    pi_ = ca.SX.sym("pi", nm + 3 + 3 + 2 + 1)
+    m_s, g_s, up_s = pi_[0:nm], pi_[nm:nm + 3], pi_[nm + 3:nm + 6]
+    line_m, req_m, h_s = pi_[nm + 6], pi_[nm + 7], pi_[nm + 8]
+    h_i = zi[6 * NJ] / N if var_T else h_s
+    dq, dv = scheme.defects(q0, v0, a0, q1, v1, a1, h_i)
+    parts = [("defect_q", dq), ("defect_v", dv)]
+    if o["interior_points"] or o["interior_wrench"]:
+        qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_i, 0.5)
+        if o["interior_points"]:
+            prm, czm, Rbm = fns["swing"](qm, m_s)
+            parts += [("q_mid", qm), ("v_mid", vm_)] + swing_rows(prm, czm, line_m, req_m) + pelvis_rows(Rbm, up_s)
+        if o["interior_wrench"]:
+            _, _, _, fm = fns["sample"](qm, vm_, am, m_s, g_s)
+            parts += [("normal_force_mid", fm[2]), ("wrench_mid", pb.wrench_constraints(fm))]
+    c_int, seg_i = _segments(parts)
+    f_int = c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(a1 - a0) / h_i / pb.cost_scale
+    int_kind = BlockKind("walk_interval", ca.Function("walk_interval", [zi, pi_], [f_int, c_int]), seg_i)
+
+    # ---------------------------------------------------------------- impact kind (the last knot)
+    ze = ca.SX.sym("ze", 4 * NJ + 6 + 18 + 6)
+    qN, vN, q0e, v0e = (ze[i * NJ:(i + 1) * NJ] for i in range(4))
+    vbN, vplus, lam = ze[48:54], ze[54:72], ze[72:78] * L_SCALE
+    pe = ca.SX.sym("pe", nm)
+    zero6, zero12 = ca.DM.zeros(6), ca.DM.zeros(NJ)
+    vr_N = fns["knot"](qN, vN, zero12, vbN, zero6, zero6, pe, ca.DM([0, 0, -talos.GRAVITY]))[8]
+    res, vrp = fns["impact"](qN, ca.vertcat(vbN, vN), vplus, lam, pe)
+    Wl = pb.wrench_constraints(lam)
+    parts = [("impact_dynamics", res), ("impact_sole_stops", vrp), ("impulse_normal", lam[2]),
+             ("impulse_friction", Wl[0:4]), ("impulse_cop_yaw", Wl[4:]),
+             ("periodicity", mirror_joints_casadi(qN) - q0e), ("impact_periodicity", mirror_joints_casadi(vplus[6:]) - v0e)]
+    c_imp, seg_e = _segments(parts)
+    e_imp = -0.5 * ca.dot(vr_N, lam)  # 1/2 dv^T M dv = -1/2 (J v-)^T Lambda (J v+ = 0)
+    f_imp = float(o["impact_weight"]) * e_imp / pb.cost_scale
+    imp_kind = BlockKind("walk_impact", ca.Function("walk_impact", [ze, pe], [f_imp, c_imp]), seg_e)
+
+    # ---------------------------------------------------------------- instances
+    nlp = BlockNLP(pb.n_w, tau)
+
+    def knot_vars(k):
+        idx = list(range(k * P_K, (k + 1) * P_K))
+        return idx + ([iT] if var_T else [])
+
+    td = tn["touchdown_speed"] if pb.gait16 else 0.0
+    rot = ca.sin(tn["pelvic_rotation"]) if pb.gait16 else 0.0
+    land = ca.vertcat(tq["L"], -tq["W"], tq["h"])
+    kp = []
+    for k in range(N + 1):
+        line, req = swing_profile(k / N, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(k / N, tq["c"])
+        wtrap = 0.5 if k in (0, N) else 1.0
+        kp.append(ca.vertcat(morph, grav, up, fwd, line, req, land, td, rot, wtrap, h_par))
+    gk = nlp.add_group(knot_kind, [knot_vars(k) for k in range(N + 1)], kp)
+
+    def ivars(k):
+        s0, s1 = k * P_K, (k + 1) * P_K
+        return list(range(s0, s0 + 3 * NJ)) + list(range(s1, s1 + 3 * NJ)) + ([iT] if var_T else [])
+
+    ip = []
+    for k in range(N):
+        s = (k + 0.5) / N
+        line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(s, tq["c"])
+        ip.append(ca.vertcat(morph, grav, up, line, req, h_par))
+    gi = nlp.add_group(int_kind, [ivars(k) for k in range(N)], ip)
+    sN = N * P_K
+    e_idx = (list(range(sN, sN + 24)) + list(range(0, 24)) + list(range(sN + 36, sN + 42)) +
+             list(range(iT + 1, iT + 25)))
+    # order of ze: qN, vN, q0, v0, vbN, vplus, lam
+    ge = nlp.add_group(imp_kind, [e_idx], [morph])
+
+    # ---------------------------------------------------------------- rows, in the earlier order
+    wl = pb.wrench_constraints(ca.SX.sym("f", 6)).numel()
+    mu_rows = float(o["min_normal_force"])
+    vmax, wmax = float(o["max_landing_speed"]), float(o["max_landing_angular_speed"])
+    for k in range(N + 1):
+        R = lambda seg, lo, hi, name: nlp.rows(gk, k, seg, lo, hi, name)  # noqa: E731
+        R("base_rows", 0, 0, "dynamics_base_rows")
+        R("stance_velocity", 0, 0, "stance_sole_velocity")
+        R("stance_acceleration", 0, 0, "stance_sole_acceleration")
+        R("torque", -tau_max, tau_max, "torque_limit")
+        R("normal_force", mu_rows, inf, "min_normal_force")
+        R("friction", 0, inf, "friction")
+        R("cop", 0, inf, "cop")
+        if wl > 8:
+            R("yaw_torque", 0, inf, "yaw_torque")
+        R("tilt", 0, inf, "pelvis_tilt")
+        R("yaw", -sin_yaw, sin_yaw, "pelvis_yaw")
+        if 0 < k < N:
+            R("clearance", 0, inf, "clearance")
+            R("corners", 0, inf, "sole_corners_above_terrain")
+            R("separation", -inf, -sep, "foot_separation")
+        if k == 0:
+            R("lift", 0, inf, "trailing_foot_lift")
+        if k == N:
+            R("landing_position", 0, 0, "landing_position")
+            R("landing_orientation", 0, 0, "landing_orientation")
+            R("landing_speed", -vmax, vmax, "landing_speed")
+            R("landing_angular_speed", -wmax, wmax, "landing_angular_speed")
+            if pb.gait16:
+                R("touchdown", 0, 0, "touchdown_speed")
+                R("pelvic_rotation", 0, 0, "pelvic_rotation")
+            E = lambda seg, lo, hi, name: nlp.rows(ge, 0, seg, lo, hi, name)  # noqa: E731
+            E("impact_dynamics", 0, 0, "impact_dynamics")
+            E("impact_sole_stops", 0, 0, "impact_sole_stops")
+            E("impulse_normal", float(o["min_impulse"]), inf, "impulse_normal")
+            E("impulse_friction", 0, inf, "impulse_friction")
+            if o["impulse_cop"]:
+                E("impulse_cop_yaw", 0, inf, "impulse_cop_yaw")
+            E("periodicity", 0, 0, "periodicity")
+            E("impact_periodicity", 0, 0, "impact_periodicity")
+    if pb.gait16:  # gait features imposed as means over the step (trapezoid)
+        m0 = knot_kind.seg("mean").start
+        wq = [(0.5 if k in (0, N) else 1.0) / N for k in range(N + 1)]
+        for j, (name, off) in enumerate((
+                ("pelvis_height", -tn["pelvis_height"] * tq["straight_height"]),
+                ("trunk_pitch", -ca.sin(tn["trunk_pitch"])),
+                ("pelvis_sway", tn["pelvis_sway"] * tq["W"]))):
+            nlp.sum_row([(gk, k, m0 + j, wq[k]) for k in range(N + 1)], 0, 0, name, offset=off)
+    for k in range(N):
+        R = lambda seg, lo, hi, name: nlp.rows(gi, k, seg, lo, hi, name)  # noqa: E731
+        R("defect_q", 0, 0, "collocation")
+        R("defect_v", 0, 0, "collocation")
+        if o["interior_points"]:
+            R("q_mid", q_lo_m, q_hi, "joint_position_limit_midpoint")
+            R("v_mid", -v_max, v_max, "joint_velocity_limit_midpoint")
+            R("clearance", 0, inf, "clearance_midpoint")
+            R("corners", 0, inf, "sole_corners_above_terrain_midpoint")
+            R("separation", -inf, -sep, "foot_separation_midpoint")
+            R("tilt", 0, inf, "pelvis_tilt_midpoint")
+            R("yaw", -sin_yaw, sin_yaw, "pelvis_yaw_midpoint")
+        if o["interior_wrench"]:
+            R("normal_force_mid", mu_rows, inf, "min_normal_force_midpoint")
+            R("wrench_mid", 0, inf, "wrench_midpoint")
+
+    f_sx, g_sx = nlp.sx(w)
+    outputs = _outputs(pb, w, tau, tq, fns, scheme)
+    knee_min = float(o["knee_min"])
+    names = pb.task_space.names
+
+    def bounds(tau_num):
+        t = dict(zip(names, np.asarray(tau_num, float).ravel()))
+        ql = np.tile(q_lo[:, None], (1, N + 1))
+        ql[3, :] = np.maximum(ql[3, :], knee_min)  # stance (left) knee
+        qh = np.tile(q_hi[:, None], (1, N + 1))
+        vl_ = np.tile(-v_max[:, None], (1, N + 1))
+        free = np.full((6, N + 1), inf)
+        fl = np.full((6, N + 1), -inf)
+        fl[2, :] = 0.0
+        freej = np.full((NJ, N + 1), inf)
+        T_lo, T_hi = pb.duration_bounds(t)
+        lbw = pb._pack(ql, vl_, -freej, -free, -free, fl, T_lo, np.full(18, -inf), np.full(6, -inf))
+        ubw = pb._pack(qh, -vl_, freej, free, free, free, T_hi, np.full(18, inf), np.full(6, inf))
+        return lbw, ubw, lbg, ubg
+
+    lbg, ubg = np.asarray(nlp.lbg), np.asarray(nlp.ubg)
+    return Transcription(w=w, g=g_sx, J=f_sx * pb.cost_scale, tau=tau, bounds=bounds, blocks=nlp,
+                         constraint_groups=nlp.constraint_groups(),
+                         bound_groups={"joint_position_limit": (q_lo, q_hi), "stance_knee_min": knee_min},
+                         **outputs)
+
+
+def _outputs(pb, w, tau, tq, fns, scheme) -> dict:
+    """Samples (X, U, extras) and the per-trajectory cost split, as SX of (w, tau): evaluated once per solve."""
+    o, N = pb.opts, pb.N
+    V = pb._split(w)
+    tn, morph, grav = tq["tn"], tq["morph"], tq["gravity"]
+    T = V["T"]
+    h = (tn["duration"] if pb.gait16 else T) / N
+    from .problem import F_SCALE, L_SCALE
+    c_e, tr2 = float(o["effort_coefficient"]), float(o["torque_ref"]) ** 2
+    q_ref = ca.DM(pb.q_reference())
+    Q, Vv, A = V["q"], V["v"], V["a"]
+    e_u, e_post, e_acc = [], [], []
+    for k in range(N + 1):
+        uk = fns["knot"](Q[:, k], Vv[:, k], A[:, k], V["vb"][:, k], V["ab"][:, k], V["f"][:, k] * F_SCALE, morph, grav)[3]
+        e_u.append(ca.sumsqr(uk))
+        e_post.append(ca.sumsqr(Q[:, k] - q_ref))
+        e_acc.append(ca.sumsqr(A[:, k]))
+    vrN = fns["knot"](Q[:, N], Vv[:, N], A[:, N], V["vb"][:, N], V["ab"][:, N], V["f"][:, N] * F_SCALE, morph, grav)[8]
+    e_imp = -0.5 * ca.dot(vrN, V["lam"] * L_SCALE)
+
+    def integral(e):
+        cum = [0]
+        for k in range(N):
+            cum.append(cum[-1] + h / 2 * (e[k] + e[k + 1]))
+        return cum
+
+    C_u = [c_e * x for x in integral(e_u)]
+    C_p = [c_e * float(o["posture_weight"]) * tr2 * x for x in integral(e_post)]
+    C_a = [c_e * float(o["accel_weight"]) * tr2 * x for x in integral(e_acc)]
+    C_j = [0]
+    for k in range(N):  # sum_k h ||(a_k+1 - a_k) / h||^2
+        C_j.append(C_j[-1] + c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(A[:, k + 1] - A[:, k]) / h)
+    E_imp = float(o["impact_weight"]) * e_imp
+    J = C_u[-1] + E_imp + C_p[-1] + C_a[-1] + C_j[-1]
+    kk, sig = sample_grid(pb.L_T, N)
+    X_rows, U_rows, F_rows, BQ_rows, BV_rows, C_rows = [], [], [], [], [], []
+    for i, (k, s) in enumerate(zip(kk, sig)):
+        qs, vs, As = scheme.interp(Q[:, k], Vv[:, k], A[:, k], Q[:, k + 1], Vv[:, k + 1], A[:, k + 1], h, s)
+        X_rows.append(ca.vertcat(qs, vs).T)
+        bq, bv, us, fs = fns["sample"](qs, vs, As, morph, grav)
+        BQ_rows.append(bq.T)
+        BV_rows.append(bv.T)
+        U_rows.append(us.T)
+        F_rows.append(fs.T)
+        if o["store_cost_terms"]:
+            cu, cp, ca_, cj = ((1 - s) * C[k] + s * C[k + 1] for C in (C_u, C_p, C_a, C_j))
+            ci = E_imp if i == pb.L_T - 1 else 0.0
+            C_rows.append(ca.horzcat(cu, ci, cp, ca_, cj, cu + ci + cp + ca_ + cj))
+    extras = {"base_q": ca.vertcat(*BQ_rows), "base_v": ca.vertcat(*BV_rows), "stance_wrench": ca.vertcat(*F_rows)}
+    if o["store_cost_terms"]:
+        extras["cost_terms"] = ca.vertcat(*C_rows)
+    split = (C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J)
+    return {"X_samples": ca.vertcat(*X_rows), "T": T, "U_samples": ca.vertcat(*U_rows), "extras": extras,
+            "scalars": {n: ca.SX(v) for n, v in zip(pb.scalar_names, split)},
+            "cost_terms_fn": ca.Function("cost_terms", [w, tau], [ca.vertcat(*split)])}
