@@ -25,6 +25,7 @@ from orchestrator.stages import (Context, StageError, TaskSet, fit_targets, open
                                  training_norm, write_tasks)
 from orchestrator.validate import validate_predictions
 from storage.atomic import atomic_write_bytes, sha256_file
+from storage.checkpoints import seal_checkpoint
 
 EV = EVALUATION_ITERATION
 
@@ -78,6 +79,7 @@ def _control_model(ctx: Context, k_max: int, steps: int = 0):
     res = train(tau, X, T, training, cfg.network, **training_norm(ctx))
     save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen, "steps": steps,
                                     "param_names": problem.task_space.names, "state_names": problem.state_names})
+    seal_checkpoint(path)  # not recorded in the manifest: its own digest vouches for it (storage/checkpoints.py)
     return path, n_seen
 
 

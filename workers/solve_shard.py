@@ -25,7 +25,7 @@ from gtl_pipeline.problems.base import Problem, SolveResult
 from gtl_pipeline.problems.registry import make_problem
 from gtl_pipeline.problems.solver import Iterate, ProblemSolver
 from storage import (ShardError, ShardFolder, ShardMeta, TrajectoryBatch, read_task_shard, read_trajectory_shard,
-                     write_mcap_shard, write_trajectory_shard)
+                     validate_task_batch, write_mcap_shard, write_trajectory_outputs)
 from storage.iterates import iterate_path, write_iterates
 
 _SOLVERS: dict[str, tuple[Problem, ProblemSolver]] = {}
@@ -128,6 +128,7 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     if tmeta.param_names != problem.task_space.names:
         raise ShardError(task_shard, f"task parameters {tmeta.param_names} do not match problem "
                                      f"{problem.name}'s {problem.task_space.names}")
+    validate_task_batch(tmeta, tasks, problem.task_space.low, problem.task_space.high, task_shard)
     rows, results = [], []
     for i, task_id in enumerate(tasks.task_id):
         pick = lambda a: None if a is None else a[i]  # noqa: E731
@@ -143,8 +144,6 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     out.parent.mkdir(parents=True, exist_ok=True)
     if tmeta.keep_iterates:  # before the shard: a recorded shard then has its iterates (a hint, not verified)
         _write_iterates(out, tasks.task_id, results, solver)
-    write_trajectory_shard(out, meta, batch)
-    if write_mcap:
-        write_mcap_shard(ShardFolder.mcap_path_of(out), meta, batch)
+    write_trajectory_outputs(out, meta, batch, write_mcap=write_mcap)
     return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome),
                        time.process_time() - t_cpu, time.perf_counter() - t_wall, build_s)
