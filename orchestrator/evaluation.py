@@ -56,10 +56,10 @@ def _training_steps(ctx: Context, method, k: int) -> int:
     return total
 
 
-def _control_model(ctx: Context, k_max: int, steps: int = 0):
+def _control_model(ctx: Context, k_max: int, steps: int = 0, validation=None):
     """Regression on original optima of the (k_max+1) * N tasks that GTL-0 saw up to iteration k_max,
     trained for `steps` gradient steps (the cumulative budget of W^{k_max}: equal data AND equal training;
-    0 = the config's budget)."""
+    0 = the config's budget). `validation`: the method's model-selection set, so both are selected alike."""
     import dataclasses
 
     from gtl_pipeline.training import save_checkpoint, train
@@ -76,7 +76,7 @@ def _control_model(ctx: Context, k_max: int, steps: int = 0):
     tau, X, T, _ = fit_targets(parts)
     set_torch_threads(cfg)
     training = dataclasses.replace(cfg.training, steps=steps) if steps else cfg.training
-    res = train(tau, X, T, training, cfg.network, **training_norm(ctx))
+    res = train(tau, X, T, training, cfg.network, validation=validation, **training_norm(ctx))
     save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen, "steps": steps,
                                     "param_names": problem.task_space.names, "state_names": problem.state_names})
     seal_checkpoint(path)  # not recorded in the manifest: its own digest vouches for it (storage/checkpoints.py)
@@ -159,7 +159,8 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
     originals = solve_set(ctx, f"{prefix}originals", test, it)
     models = [(method.label(k), rd.checkpoint(k), k) for k in iterations]
     if control and iterations[-1] > 0 and method.guided(iterations[-1]):
-        path, n_seen = _control_model(ctx, iterations[-1], _training_steps(ctx, method, iterations[-1]))
+        path, n_seen = _control_model(ctx, iterations[-1], _training_steps(ctx, method, iterations[-1]),
+                                      validation=method.validation_set(ctx))
         models.append((f"regression_control_{n_seen}tasks", path, None))
     ch = bundle.error_indices(problem)
     ok_orig = originals.outcome != "failed"

@@ -66,7 +66,8 @@ def _next_iteration(run_dir: str | os.PathLike, config_path=None, show_progress:
     outcomes, starts = counts(data.outcome), counts(data.start)
     guide = guidance_stats(data, ctx.problem.cost_scale, method.rho(k))
     ctx.rd.set_iteration_state(k, "training", counts=outcomes, starts=starts, guidance=guide, solve_wall_s=t_solve)
-    train_summary = train_stage(ctx, k, method.training_iterations(k), method.init_from(k))
+    train_summary = train_stage(ctx, k, method.training_iterations(k), method.init_from(k),
+                                validation=method.validation_set(ctx))
     t_train = time.perf_counter() - t0 - t_solve
     stop = method.should_stop(ctx, k)
     if not stop and method.guided(k + 1):

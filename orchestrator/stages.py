@@ -252,8 +252,9 @@ def training_norm(ctx: Context) -> dict:
             "channel_weights": ctx.problem.channel_weights()}
 
 
-def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | None = None) -> dict:
-    """Fit W^k on the successful solves of `iterations`, starting from W^{init_from} (or from scratch)."""
+def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | None = None, validation=None) -> dict:
+    """Fit W^k on the successful solves of `iterations`, starting from W^{init_from} (or from scratch);
+    `validation` (tau, X, T): the set that selects the model (None: a hold-out of the training data)."""
     from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
 
     set_torch_threads(ctx.cfg)
@@ -282,7 +283,7 @@ def train_stage(ctx: Context, k: int, iterations: list[int], init_from: int | No
             print(f"iter {k} train: step {info['step']}/{info['steps_total']} ({vals})", file=sys.stderr, flush=True)
 
     result = train(tau, X, T, ctx.cfg.training, ctx.cfg.network, init_state=init_state, progress=progress,
-                   **training_norm(ctx))
+                   validation=validation, **training_norm(ctx))
     if bar is not None:
         bar.close()
     summary = {"iteration": k, "n_train": result.n_train, "n_val": result.n_val, "best_epoch": result.best_epoch,

@@ -45,6 +45,12 @@ class Method(ABC):
         """Name of W^k in evaluations and figures."""
         return "regression" if k == 0 else f"{self.name}_iter{k}"
 
+    def validation_set(self, ctx):
+        """(tau, X, T) that selects W^k instead of a hold-out of the training tasks, or None (the
+        hold-out, `training.val_fraction`). Full GTL gives the validation tasks' original optima:
+        every task of its fixed set is then fitted, none is a hold-out whose multipliers drift."""
+        return None
+
     def summary(self, ctx, k: int) -> dict:
         """Method-specific numbers recorded with iteration k (e.g. multiplier change)."""
         return {}
