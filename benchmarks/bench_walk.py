@@ -63,7 +63,7 @@ def _active_set(tau, r) -> list[str]:
     lbw, ubw, lbg, ubg = solver.tr.bounds(tau)
     g = np.asarray(_S["g_fn"](r.w, solver.parameters(tau))).ravel()
     active = set()
-    for name, a, b in getattr(pb, "constraint_groups", []):
+    for name, a, b in solver.tr.constraint_groups:
         lo, hi, x = lbg[a:b], ubg[a:b], g[a:b]
         ineq = hi > lo
         with np.errstate(invalid="ignore"):
@@ -94,11 +94,11 @@ def _active_set(tau, r) -> list[str]:
 
 
 def _cost_split(tau, r):
-    pb = _S["pb"]
-    if r.success and hasattr(pb, "cost_terms_fn"):
+    fn = _S["solver"].tr.cost_terms_fn
+    if r.success and fn is not None:
         from gtl_pipeline.problems.talos_walk.problem import COST_TERMS
 
-        return dict(zip(COST_TERMS, np.asarray(pb.cost_terms_fn(r.w, tau)).ravel().tolist()))
+        return dict(zip(COST_TERMS, np.asarray(fn(r.w, tau)).ravel().tolist()))
     return None
 
 
@@ -190,6 +190,175 @@ def summarize(res: list[dict], names: list[str]) -> None:
             print(f"  {k:40s} {c / len(act):6.1%}")
 
 
+# ---------------------------------------------------------------------------------------------- levers
+# Each lever: (name, problem-section overrides, start). start: 'cold' | 'pd' (primal-dual iterate of the
+# neighbouring task's baseline solve) | 'samples' (the neighbour's samples, lifted: what a prediction
+# gives) | 'samples_nolift' (the same with the base motion zeroed and a static-weight wrench, the
+# earlier guess) | 'guided' (rho = 1 towards the neighbour's samples, started from them).
+LEVERS = [
+    ("baseline: SX interpreter, Ipopt, tol 1e-6", {"solver": {"codegen": "off"}}, "cold"),
+    ("compiled per-block C, -O1", {"solver": {"codegen": "on", "codegen_flags": ["-O1"]}}, "cold"),
+    ("compiled, -O0", {"solver": {"codegen": "on", "codegen_flags": ["-O0"]}}, "cold"),
+    ("compiled, linear solver SPRAL (instead of MUMPS)", {"solver": {"options": {"linear_solver": "spral"}}}, "cold"),
+    ("compiled, cold guess from inverse kinematics (initial_guess: ik)", {"initial_guess": "ik"}, "cold"),
+    ("compiled, tol 1e-4 / acceptable 1e-3", {"solver": {"options": {"tol": 1e-4, "acceptable_tol": 1e-3}}}, "cold"),
+    ("compiled, mu_strategy adaptive", {"solver": {"options": {"mu_strategy": "adaptive"}}}, "cold"),
+    ("sqpmethod + osqp (SX)", {"solver": {"backend": "sqpmethod", "codegen": "off", "options": None}}, "cold"),
+    # fatrop takes no user derivative functions (grad_f / jac_g / hess_lag): the SX graph
+    ("fatrop (SX), structure_detection auto", {"solver": {"backend": "fatrop", "codegen": "off", "options": None}}, "cold"),
+    ("warm: primal-dual iterate of a neighbour", {}, "pd"),
+    ("warm: neighbour's samples, no lift (earlier guess)", {}, "samples_nolift"),
+    ("warm: neighbour's samples, lifted", {}, "samples"),
+    ("warm: neighbour's samples, lifted, mu_init 1e-3", {"solver": {"warm_mu_init": 1e-3}}, "samples"),
+    ("guided rho=1 from the neighbour's samples (lifted)", {}, "guided"),
+    ("guided rho=1 from the neighbour's samples, mu_init 1e-3", {"solver": {"warm_mu_init": 1e-3}}, "guided"),
+]
+
+
+def _merge(section: dict, over: dict) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in section.items()}
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            base = dict(out[k])
+            for k2, v2 in v.items():  # None: drop the config's value (another backend's options)
+                base[k2] = {**base.get(k2, {}), **v2} if isinstance(v2, dict) and isinstance(base.get(k2), dict) else v2
+                if v2 is None and k2 == "options":
+                    base[k2] = {}
+            out[k] = base
+        else:
+            out[k] = v
+    return out
+
+
+def _lever_solves(section, start, taus, taus2, base_results):
+    """Solve every task with one lever; returns per task (outcome, iterations, CPU s, X, validated)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from gtl_pipeline.problems.registry import get_bundle, make_problem
+
+    c0 = time.process_time()
+    pb = make_problem(section)
+    try:
+        solver = pb.build()
+    except Exception as exc:  # a backend that cannot take this NLP: recorded, not raised
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
+    build = time.process_time() - c0
+    val = get_bundle(section["name"]).get_validator()
+    tol = val.tolerances(section)
+    rows = []
+    for i, tau in enumerate(taus):
+        nb = base_results[i] if base_results else None
+        if start == "cold":
+            r, t = solver.solve(tau), tau
+        elif nb is None or not nb.success:
+            rows.append(None)
+            continue
+        else:
+            t = taus2[i]
+            if start == "pd":
+                r = solver.solve(t, warm=nb, warm_duals=True)
+            elif start in ("samples", "samples_nolift"):
+                x0 = pb.guess_from_trajectory(t, nb.X, nb.T)
+                if start == "samples_nolift":
+                    V = pb.split_numeric(x0)
+                    g0 = pb.split_numeric(pb.initial_guess(t))
+                    x0 = pb._pack(V["q"], V["v"], V["a"], 0 * V["vb"], 0 * V["ab"], g0["f"], float(np.asarray(V["T"]).item()),
+                                  V["vplus"].ravel(), V["lam"].ravel())
+                r = solver.solve(t, x0=x0, start=start)
+            else:  # guided
+                r = solver.solve(t, Z_X=nb.X, Z_T=nb.T, rho=1.0, x0=pb.guess_from_trajectory(t, nb.X, nb.T))
+        ok = r.success and val.check(pb.task_space.as_dict(t), r.X, r.T, r.U, r.extras, tol=tol).passed
+        rows.append((r.outcome, r.iterations, r.solve_time_s, r.X, ok, r))
+    return {"rows": rows, "build": build, "mode": solver.mode}
+
+
+def elimination_counts(section: dict) -> dict:
+    """The elimination lever, sized before building it: SX instructions of one knot's constraint
+    Jacobian and Lagrangian Hessian with the base twist, base acceleration and stance wrench as
+    variables (54 per knot, today's NLP) against those eliminated (36 per knot: the explicit
+    functions of q, v, a that the samples use)."""
+    import casadi as ca
+
+    from gtl_pipeline.problems.registry import make_problem
+
+    pb = make_problem(section)
+    fns = pb._functions()
+    q, v, a = ca.SX.sym("q", 12), ca.SX.sym("v", 12), ca.SX.sym("a", 12)
+    vb, ab, f = ca.SX.sym("vb", 6), ca.SX.sym("ab", 6), ca.SX.sym("f", 6)
+    nm = 9 if pb.gait16 else 3
+    morph, grav = ca.SX.sym("m", nm), ca.SX.sym("g", 3)
+    out = {}
+    for name, z, c in (
+            ("explicit (54 per knot)", ca.vertcat(q, v, a, vb, ab, f),
+             ca.vertcat(*[ca.vec(x) for x in fns["knot"](q, v, a, vb, ab, f, morph, grav)[:4]])),
+            ("eliminated (36 per knot)", ca.vertcat(q, v, a),
+             ca.vertcat(*[ca.vec(x) for x in fns["sample"](q, v, a, morph, grav)[2:4]]))):
+        lam = ca.SX.sym("lam", c.numel())
+        u = c[-12:] if name.startswith("eliminated") else c[18:30]  # the joint torques (cost ||u||^2)
+        H = ca.Function("H", [z, morph, grav, lam], [ca.triu(ca.hessian(ca.dot(lam, c) + ca.sumsqr(u), z)[0])])
+        J = ca.Function("J", [z, morph, grav], [ca.jacobian(c, z)])
+        out[name] = (J.n_instructions(), H.n_instructions())
+    return out
+
+
+def levers(section: dict, n: int, seed: int) -> None:
+    """Every lever on the same n tasks (and the same neighbours), one process, one after the other:
+    ratios of median CPU s against the baseline measured in this run."""
+    from gtl_pipeline.problems.registry import make_problem
+    from gtl_pipeline.problems.talos_walk import transcription  # noqa: F401 (the walking blocks)
+
+    ts = make_problem(section).task_space
+    taus = ts.sample(n, seed)
+    rng = np.random.default_rng(seed + 1)
+    taus2 = np.clip(taus + 0.05 * (ts.high - ts.low) * rng.choice([-1, 1], taus.shape), ts.low, ts.high)
+    base = None
+    base_X = None
+    table = []
+    for name, over, start in LEVERS:
+        sec = _merge(section, over)
+        t0 = time.perf_counter()
+        try:  # each lever in a fresh process: a backend that crashes (sqpmethod + osqp did) is recorded
+            with ProcessPoolExecutor(1) as ex:
+                res = ex.submit(_lever_solves, sec, start, taus, taus2, base).result()
+        except Exception as exc:  # BrokenProcessPool
+            res = {"error": f"the solving process died ({type(exc).__name__})"}
+        if "error" in res:
+            table.append((name, res["error"]))
+            print(f"{name}: {res['error']}", flush=True)
+            continue
+        rows = res["rows"]
+        if base is None:
+            base = [r[5] for r in rows]
+            base_X = {i: r[3] for i, r in enumerate(rows) if r[0] != "failed"}
+        done = [r for r in rows if r is not None]
+        ok = [r for r in done if r[0] != "failed"]
+        cpu = np.array([r[2] for r in ok]) if ok else np.array([np.nan])
+        it = np.array([r[1] for r in ok]) if ok else np.array([np.nan])
+        # how far the returned point moves from the baseline's (the noise floor a solver change adds)
+        dq = [np.abs(r[3][:, :12] - base_X[i][:, :12]).max() for i, r in enumerate(rows)
+              if r is not None and r[0] != "failed" and i in base_X and start == "cold"]
+        entry = dict(name=name, n=len(done), solved=len(ok), valid=sum(r[4] for r in done), median=float(np.median(cpu)),
+                     p90=float(np.percentile(cpu, 90)), iters=float(np.median(it)), build=res["build"], mode=res["mode"],
+                     dq=float(np.median(dq)) if dq else None, dq_max=float(np.max(dq)) if dq else None,
+                     wall=time.perf_counter() - t0)
+        table.append(entry)
+        print(json.dumps(entry), flush=True)
+    elim = elimination_counts(section)
+    b = table[0]["median"]
+    print(f"\nlevers on {n} tasks (seed {seed}), one process, CPU s of the solving process; ratio = baseline median / median")
+    print("| lever | solved | + validator | median CPU s | p90 | iterations | ratio | build CPU s | max dq vs baseline (median / max) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for e in table:
+        if isinstance(e, tuple):
+            print(f"| {e[0]} | not run: {e[1]} | | | | | | | |")
+            continue
+        dq = f"{e['dq']:.1e} / {e['dq_max']:.1e}" if e["dq"] is not None else "-"
+        print(f"| {e['name']} | {e['solved']}/{e['n']} | {e['valid']}/{e['n']} | {e['median']:.3f} | {e['p90']:.3f} | "
+              f"{e['iters']:.0f} | {b / e['median']:.2f}x | {e['build']:.1f} | {dq} |")
+    print("\nelimination of base twist / acceleration / stance wrench (not built): SX instructions per knot")
+    for k, (nj, nh) in elim.items():
+        print(f"  {k:26s} constraint Jacobian {nj:>8,d}   Lagrangian Hessian {nh:>8,d}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default=os.path.join(os.path.dirname(__file__), "..", "configs", "talos_walk.yaml"))
@@ -200,11 +369,15 @@ def main():
     ap.add_argument("--out", default="/tmp/bench_walk")
     ap.add_argument("--set", nargs="*", default=[], help="problem option overrides key=value (YAML values)")
     ap.add_argument("--summary-only", action="store_true")
+    ap.add_argument("--levers", action="store_true", help="the levers table on --n tasks (one process)")
     a = ap.parse_args()
     from gtl_pipeline.config import load_config
 
     cfg = load_config(a.config, {f"problem.{k}": yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in a.set)})
     section = cfg.problem
+    if a.levers:
+        levers(dict(section), a.n, a.seed)
+        return
     ts = cfg.make_problem().task_space
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "results.jsonl")

@@ -33,6 +33,27 @@ def _config(name: str) -> dict:
     }
 
 
+COMBINATIONS = [(n, i) for n in PROBLEMS for i in range(len(get_bundle(n).solver_variants))]
+
+
+@pytest.mark.parametrize("name, variant", COMBINATIONS)
+def test_every_declared_scheme_and_backend_solves_a_valid_task(name, variant):
+    """Each (scheme, backend, evaluation) combination a bundle declares: build, solve, validate."""
+    from gtl_pipeline.problems.registry import make_problem
+
+    bundle = get_bundle(name)
+    section = {"name": name, **bundle.smoke_options, **bundle.solver_variants[variant]}
+    problem = make_problem(section)
+    solver = problem.build()
+    tau = problem.task_space.sample(1, seed=2)[0]
+    res = solver.solve(tau)
+    assert res.success, (section, res.status)
+    val = bundle.get_validator()
+    if val is not None:
+        rep = val.check(problem.task_space.as_dict(tau), res.X, res.T, res.U, res.extras, tol=val.tolerances(section))
+        assert rep.passed or section.get("scheme") == "trapezoidal", rep.failed_checks  # trapezoidal: coarser samples
+
+
 def test_every_builtin_and_the_test_only_problem_is_registered():
     assert {"swingup", "talos_walk", "point_mass"} <= set(PROBLEMS)
 

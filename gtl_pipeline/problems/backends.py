@@ -55,10 +55,14 @@ class Backend:
 
     name: ClassVar[str]
     plugin: ClassVar[str]
+    # Whether the plugin takes user derivative functions (grad_f, jac_g, hess_lag): the compiled
+    # per-block evaluation needs them. Only CasADi's Ipopt interface does.
+    takes_derivatives: ClassVar[bool] = False
 
     def options(self, defaults: dict, user: dict, wall_limit_s: float | None, warm: str | None,
-                warm_mu_init: float | None) -> dict:
-        """nlpsol options. warm: None (cold), 'primal' (a guess), 'primal_dual' (an iterate)."""
+                warm_mu_init: float | None, equality=None) -> dict:
+        """nlpsol options. warm: None (cold), 'primal' (a guess), 'primal_dual' (an iterate);
+        equality: which constraint rows are equalities (lbg == ubg)."""
         raise NotImplementedError
 
     def status(self, stats: dict) -> tuple[str, str, int]:
@@ -95,8 +99,9 @@ def _add_cost(res, failed):
 
 class Ipopt(Backend):
     name = plugin = "ipopt"
+    takes_derivatives = True
 
-    def options(self, defaults, user, wall_limit_s, warm, warm_mu_init):
+    def options(self, defaults, user, wall_limit_s, warm, warm_mu_init, equality=None):
         ip = {"print_level": 0, "sb": "yes", **defaults, **user}
         if wall_limit_s:
             ip["max_wall_time"] = float(wall_limit_s)
@@ -122,18 +127,19 @@ class SQPMethod(Backend):
 
     name = plugin = "sqpmethod"
 
-    def options(self, defaults, user, wall_limit_s, warm, warm_mu_init):
+    def options(self, defaults, user, wall_limit_s, warm, warm_mu_init, equality=None):
         opts = {"qpsol": "osqp", "print_header": False, "print_iteration": False, "print_status": False,
                 "print_time": False, "error_on_fail": False, "max_iter": 100, "tol_pr": 1e-6, "tol_du": 1e-6,
-                "convexify_strategy": "regularize",
-                "qpsol_options": {"error_on_fail": False, "print_problem": False, "verbose": False,
-                                  "osqp": {"verbose": False, "max_iter": 4000, "eps_abs": 1e-8, "eps_rel": 1e-8,
-                                           "polish": True}}}
+                "convexify_strategy": "regularize"}
         opts.update(defaults)
         opts.update(user)
-        if wall_limit_s:
-            opts["max_cpu_time"] = float(wall_limit_s)
-        return opts
+        qp = {"error_on_fail": False}
+        if opts["qpsol"] == "osqp":
+            qp["osqp"] = {"verbose": False, "max_iter": 4000, "eps_abs": 1e-8, "eps_rel": 1e-8, "polish": True}
+        elif opts["qpsol"] == "qrqp":
+            qp.update(print_iter=False, print_header=False, print_info=False)
+        opts["qpsol_options"] = {**qp, **opts.get("qpsol_options", {})}
+        return opts  # sqpmethod has no time limit option: max_iter bounds it
 
 
 class Fatrop(Backend):
@@ -142,9 +148,10 @@ class Fatrop(Backend):
 
     name = plugin = "fatrop"
 
-    def options(self, defaults, user, wall_limit_s, warm, warm_mu_init):
+    def options(self, defaults, user, wall_limit_s, warm, warm_mu_init, equality=None):
         fo = {"print_level": 0, **defaults, **user}
-        opts = {"structure_detection": "auto", "print_time": False, "error_on_fail": False, "fatrop": fo}
+        opts = {"structure_detection": "auto", "print_time": False, "error_on_fail": False, "fatrop": fo,
+                "equality": [bool(e) for e in equality] if equality is not None else []}
         if warm == "primal_dual":
             fo.setdefault("warm_start_init_point", True)
             fo.setdefault("mu_init", 1e-4)

@@ -74,6 +74,10 @@ class ProblemBundle:
     # channels) and the task parameter its continuity sweep varies (None: the first one).
     report_channels: tuple[str, ...] | None = None
     sweep_parameter: str | None = None
+    # The (scheme, backend, evaluation) combinations this problem declares it works with, as problem-section
+    # overrides over smoke_options; the contract test solves and validates a task with each. The smoke
+    # options themselves (the default backend) are the first combination.
+    solver_variants: tuple[Mapping[str, Any], ...] = ({},)
     doc: str = ""
 
     def problem_class(self) -> type:

@@ -89,9 +89,11 @@ class ProblemSolver:
     def _choose_mode(self, log) -> str:
         """'compiled' when the transcription has blocks and codegen is not off (and gcc exists), else 'sx'."""
         want = self.spec["codegen"]
-        if want == "off" or self.tr.blocks is None:
-            if want == "on" and self.tr.blocks is None:
-                warn(f"{self.problem.name}: problem.solver.codegen: on, but this problem has no blocks; using SX")
+        if want == "off" or self.tr.blocks is None or not self.backend.takes_derivatives:
+            if want == "on":
+                why = "this problem has no blocks" if self.tr.blocks is None else \
+                    f"backend {self.backend.name} takes no user derivative functions"
+                warn(f"{self.problem.name}: problem.solver.codegen: on, but {why}; using the SX interpreter")
             return "sx"
         try:
             self.tr.blocks.library(flags=codegen_flags(self.spec), log=log)
@@ -110,17 +112,24 @@ class ProblemSolver:
         f = tr.J / pb.cost_scale + (self._penalty if guided else 0)
         return {"x": tr.w, "p": self.P if guided else tr.tau, "f": f, "g": tr.g}, {}
 
-    def _solver(self, guided: bool, warm: str | None) -> ca.Function:
-        key = (guided, warm)
+    def _solver(self, guided: bool, warm: str | None, max_iter: int | None = None) -> ca.Function:
+        key = (guided, warm, max_iter)
         if key not in self._solvers:
             nlp, extra = self._nlp(guided)
             pb, spec = self.problem, self.spec
-            opts = self.backend.options(pb.solver_defaults.get(self.backend.name, {}), spec["options"],
+            user = {**spec["options"], **({"max_iter": int(max_iter)} if max_iter is not None else {})}
+            opts = self.backend.options(pb.solver_defaults.get(self.backend.name, {}), user,
                                         (getattr(pb, "opts", None) or {}).get("solve_time_limit_s"),
-                                        warm, spec.get("warm_mu_init"))
-            name = f"gtl_{'guided' if guided else 'original'}_{warm or 'cold'}"
+                                        warm, spec.get("warm_mu_init"), equality=self._equality())
+            name = f"gtl_{'guided' if guided else 'original'}_{warm or 'cold'}" + (f"_it{max_iter}" if max_iter else "")
             self._solvers[key] = ca.nlpsol(name, self.backend.plugin, nlp, {**opts, **extra})
         return self._solvers[key]
+
+    def _equality(self) -> list[bool]:
+        """Rows with lbg == ubg, at the centre of the task space (the problems' lbg/ubg do not depend on tau)."""
+        ts = self.problem.task_space
+        _, _, lbg, ubg = self.tr.bounds(0.5 * (ts.low + ts.high))
+        return list(np.asarray(lbg) == np.asarray(ubg))
 
     @property
     def size(self) -> dict:
@@ -154,10 +163,13 @@ class ProblemSolver:
 
     def solve(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
               x0: np.ndarray | None = None, warm: SolveResult | Iterate | None = None, warm_duals: bool = False,
-              start: str | None = None) -> SolveResult:
+              start: str | None = None, max_iter: int | None = None) -> SolveResult:
         """Solve one task. x0 overrides the cold guess; `warm` + `warm_duals` reuses primal and dual values.
 
-        The original NLP unless rho > 0 with targets (the guided one)."""
+        The original NLP unless rho > 0 with targets (the guided one). `max_iter`: a bounded budget
+        (a repair of a prediction: a few iterations of the original NLP from it); the result is what
+        the solver holds when the budget runs out (status Maximum_Iterations_Exceeded, outcome
+        'failed'), so its X can still be validated."""
         tau = np.asarray(tau, float).ravel()
         guided = Z_X is not None and rho > 0
         pvec = self.parameters(tau, Z_X, Z_T, lam_X, lam_T, rho, gamma)
@@ -179,7 +191,8 @@ class ProblemSolver:
         else:
             args["x0"] = self.problem.initial_guess(tau)
             start = start or "cold"
-        solver = self._solver(guided, kind if kind == "primal_dual" or self.spec.get("warm_mu_init") else None)
+        solver = self._solver(guided, kind if kind == "primal_dual" or self.spec.get("warm_mu_init") else None,
+                              max_iter)
         c0, t0 = time.process_time(), time.perf_counter()
         try:
             sol = solver(**args)

@@ -469,7 +469,8 @@ class TalosWalkProblem(Problem):
         sk = np.linspace(0, 1, self.N + 1)
         Xk = np.stack([np.interp(sk, s, X[:, i]) for i in range(X.shape[1])])
         q, v = Xk[:NJ], Xk[NJ:]
-        a = np.gradient(v, sk * T, axis=1)
+        A = np.gradient(X[:, NJ:], s * T, axis=0)  # on the samples, then at the knots: finer than knot differences
+        a = np.stack([np.interp(sk, s, A[:, i]) for i in range(NJ)])
         vb, ab, f = self._lift(tau, q, v, a)
         vplus = np.concatenate([np.zeros(6), X[0, NJ:][JOINT_PERM] * JOINT_SIGNS])
         return self._pack(q, v, a, vb, ab, f / F_SCALE, T, vplus, np.zeros(6))

@@ -1,0 +1,159 @@
+"""The solver layer: block-separable NLPs compiled per block (problems/blocks.py), the backends and
+the `problem.solver` section (problems/backends.py), the compiled walking NLP against its SX graph."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from gtl_pipeline.checks import ConfigError
+from gtl_pipeline.problems import blocks as blocks_mod
+from gtl_pipeline.problems.backends import BACKENDS, parse_solver_section
+from gtl_pipeline.problems.blocks import BlockKind, BlockNLP, CompileUnavailable, compile_functions
+
+
+def _toy(p_scale=1.0):
+    """A chain of 5 'knots' x_k in R^2: a stage kind on (x_k, x_k+1) with a nonlinear defect and cost,
+    a point kind with an inequality, and a mean row over every knot with a parameter offset."""
+    n_k = 5
+    p = ca.SX.sym("p", 2)
+    z = ca.SX.sym("z", 4)
+    pz = ca.SX.sym("pz", 1)
+    stage = BlockKind("toy_stage", ca.Function("toy_stage", [z, pz], [
+        (z[0] - pz) ** 2 + ca.sin(z[1]) * z[2] + z[3] ** 4,
+        ca.vertcat(z[2] - z[0] - 0.1 * ca.cos(z[1]), z[3] * z[0] - z[1] ** 2)]), {"defect": slice(0, 2)})
+    x = ca.SX.sym("x", 2)
+    px = ca.SX.sym("px", 1)
+    point = BlockKind("toy_point", ca.Function("toy_point", [x, px], [
+        0.1 * ca.sumsqr(x), ca.vertcat(x[0] ** 2 + x[1] ** 2 - px, ca.exp(x[1]))]), {"circle": slice(0, 1), "m": slice(1, 2)})
+    nlp = BlockNLP(2 * n_k, p)
+    gs = nlp.add_group(stage, [[2 * k, 2 * k + 1, 2 * k + 2, 2 * k + 3] for k in range(n_k - 1)],
+                       [p[0] * p_scale * (k + 1) / n_k for k in range(n_k - 1)])
+    gp = nlp.add_group(point, [[2 * k, 2 * k + 1] for k in range(n_k)], [p[1] + k for k in range(n_k)])
+    for k in range(n_k - 1):
+        nlp.rows(gs, k, "defect", 0, 0, "defect")
+    for k in range(n_k):
+        nlp.rows(gp, k, "circle", -np.inf, 0, "circle")
+    nlp.sum_row([(gp, k, 1, 1.0 / n_k) for k in range(n_k)], 0, 0, "mean", offset=-(1.3 + p[1]))
+    return nlp
+
+
+def test_compiled_blocks_evaluate_the_same_nlp_as_the_inlined_graph(tmp_path):
+    nlp = _toy()
+    w = ca.SX.sym("w", nlp.n_w)
+    f, g = nlp.sx(w)
+    S = ca.nlpsol("s", "ipopt", {"x": w, "p": nlp.p, "f": f, "g": g}, {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False})
+    c = nlp.compiled(cache_dir=tmp_path, flags=("-O0",))
+    C = ca.nlpsol("c", "ipopt", c["nlp"], {**c["options"], "ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False,
+                                           "calc_lam_p": False})
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        x, p, lam = rng.standard_normal(nlp.n_w), rng.standard_normal(2), rng.standard_normal(nlp.n_g)
+        for name, args in (("nlp_f", [x, p]), ("nlp_g", [x, p]), ("nlp_grad_f", [x, p]), ("nlp_jac_g", [x, p]),
+                           ("nlp_hess_l", [x, p, 0.7, lam])):
+            a, b = S.get_function(name)(*args), C.get_function(name)(*args)
+            a, b = (a if isinstance(a, (list, tuple)) else [a]), (b if isinstance(b, (list, tuple)) else [b])
+            for u, v in zip(a, b):
+                assert float(ca.norm_inf(ca.DM(u) - ca.DM(v))) < 1e-12, name
+    bounds = dict(lbg=nlp.lbg, ubg=nlp.ubg, p=[0.3, 0.2])
+    rs, rc = S(x0=np.full(nlp.n_w, 0.1), **bounds), C(x0=np.full(nlp.n_w, 0.1), **bounds)
+    assert S.stats()["success"] and C.stats()["success"]
+    assert S.stats()["iter_count"] == C.stats()["iter_count"]
+    np.testing.assert_allclose(np.asarray(rs["x"]), np.asarray(rc["x"]), atol=1e-10)
+    assert [n for n, _, _ in nlp.constraint_groups()] == ["defect", "circle", "mean"]
+
+
+def test_compiled_code_is_cached_by_digest(tmp_path):
+    logs = []
+    _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)
+    assert len(logs) == 1 and "compiling" in logs[0]
+    n_libs = len(list(tmp_path.glob("*.so")))
+    _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)  # same code: loaded, not compiled
+    assert len(logs) == 1 and len(list(tmp_path.glob("*.so"))) == n_libs
+    _toy(p_scale=2.0).library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)  # only the parameters changed
+    assert len(logs) == 2 and "compiling 1 functions" in logs[1]
+    assert not list(tmp_path.glob(".gen-*")), "temporary build folders are removed"
+
+
+def test_concurrent_compiles_leave_one_whole_library(tmp_path):
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2) as ex:
+        paths = list(ex.map(_compile_toy_stage, [str(tmp_path)] * 2))
+    assert paths[0] == paths[1]
+    f = ca.external("toy_stage_val", paths[0])
+    assert np.isfinite(float(f([0.1, 0.2, 0.3, 0.4], 0.5)[0]))
+
+
+def _compile_toy_stage(root):
+    k = _toy().groups[0].kind
+    xs, ps = ca.SX.sym("x", k.nx), ca.SX.sym("p", k.np_)
+    return str(compile_functions([[ca.Function("toy_stage_val", [xs, ps], list(k.fn(xs, ps)))]], cache_dir=root,
+                                 flags=("-O0",))["toy_stage_val"])
+
+
+def test_no_compiler_is_one_clear_error(tmp_path):
+    with pytest.raises(CompileUnavailable, match="no C compiler 'no-such-cc'"):
+        _toy().library(cache_dir=tmp_path, compiler="no-such-cc")
+
+
+def test_solver_section_is_checked_with_the_config():
+    assert parse_solver_section(None)["backend"] == "ipopt"
+    assert set(BACKENDS) == {"ipopt", "sqpmethod", "fatrop"}
+    for bad, field in (({"backend": "snopt"}, "problem.solver.backend"), ({"codegen": "maybe"}, "problem.solver.codegen"),
+                       ({"codegen_flags": "-O1"}, "problem.solver.codegen_flags"), ({"tol": 1}, "problem.solver.tol"),
+                       ({"options": [1]}, "problem.solver.options"), ({"warm_mu_init": 2.0}, "problem.solver.warm_mu_init")):
+        with pytest.raises(ConfigError, match=field):
+            parse_solver_section(bad)
+    from gtl_pipeline.problems.swingup.problem import SwingUpProblem
+
+    with pytest.raises(ConfigError, match="problem.solver.backend"):
+        SwingUpProblem({"name": "swingup", "solver": {"backend": "snopt"}})
+
+
+WALK = {"name": "talos_walk", "knots": 8, "L_T": 50}
+
+
+@pytest.fixture(scope="module")
+def walking_pair():
+    from gtl_pipeline.problems.talos_walk import TalosWalkProblem
+
+    compiled = TalosWalkProblem({**WALK, "solver": {"codegen": "on"}}).build()
+    sx = TalosWalkProblem({**WALK, "solver": {"codegen": "off"}}).build()
+    return compiled, sx
+
+
+def test_compiled_walking_nlp_reaches_the_sx_optimum(walking_pair):
+    compiled, sx = walking_pair
+    assert compiled.mode == "compiled" and sx.mode == "sx"
+    pb = compiled.problem
+    for tau in pb.task_space.sample(2, 11):
+        a, b = compiled.solve(tau), sx.solve(tau)
+        assert a.outcome == b.outcome == "solved" and a.iterations == b.iterations
+        assert np.abs(a.X - b.X).max() < 1e-8 and a.cost == pytest.approx(b.cost, rel=1e-9)
+    # guided: the penalty is added to the compiled blocks (SX derivatives of a quadratic) the same way
+    Z = a.X + 0.02
+    ga = compiled.solve(tau, Z_X=Z, Z_T=a.T, rho=1.0, x0=pb.guess_from_trajectory(tau, Z, a.T))
+    gb = sx.solve(tau, Z_X=Z, Z_T=a.T, rho=1.0, x0=pb.guess_from_trajectory(tau, Z, a.T))
+    assert ga.success and np.abs(ga.X - gb.X).max() < 1e-7 and ga.guide_distance == pytest.approx(gb.guide_distance, rel=1e-6)
+    assert 0 < ga.guide_distance < a.guide_distance if not np.isnan(a.guide_distance) else True
+
+
+def test_primal_lift_gives_the_stance_wrench_of_the_joints(walking_pair):
+    """guess_from_trajectory of an optimum's samples carries the optimum's base motion and wrench."""
+    compiled, _ = walking_pair
+    pb = compiled.problem
+    tau = pb.task_space.sample(1, 12)[0]
+    r = compiled.solve(tau)
+    V, G = pb.split_numeric(r.w), pb.split_numeric(pb.guess_from_trajectory(tau, r.X, r.T))
+    S = pb.split_numeric(pb.initial_guess(tau))  # the earlier guess: static weight, base at rest
+    for key in ("f", "vb", "ab"):  # resampled knots: close to the optimum's, far closer than the static guess
+        assert np.abs(G[key] - V[key]).max() < 0.3 * np.abs(S[key] - V[key]).max(), key
+
+
+def test_no_compiler_falls_back_to_the_interpreter_with_one_line(monkeypatch, capsys):
+    from gtl_pipeline.problems.talos_walk import TalosWalkProblem
+
+    monkeypatch.setattr(blocks_mod.shutil, "which", lambda name: None)
+    s = TalosWalkProblem({**WALK, "knots": 4, "solver": {"codegen": "auto"}}).build()
+    assert s.mode == "sx"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no C compiler" in err[0] and "SX interpreter" in err[0]
