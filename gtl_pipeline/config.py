@@ -308,7 +308,9 @@ class EvaluationConfig:
     """Held-out evaluation. `seed` draws the test tasks (never used for a choice); `validation_seed`
     draws the validation tasks that `gtl evaluate --split validation` uses for choosing settings
     (rho, training budget, ...). `central_fraction` < 1 samples both from the central part of each
-    task range (the paper's hardware protocol used the central 90%)."""
+    task range (the paper's hardware protocol used the central 90%). `repair_iterations`: the budget
+    of the repair of each prediction (that many iterations of the original NLP from it, then the
+    validator on the result; 0: no repair solves)."""
 
     n_tasks: int = 200
     seed: int = 10_000
@@ -316,6 +318,7 @@ class EvaluationConfig:
     central_fraction: float = 1.0
     thresholds: tuple[float, ...] = (0.01, 0.015, 0.05)
     n_boot: int = 2000
+    repair_iterations: int = 5
 
     def __post_init__(self):
         check_int("validation_seed", self.validation_seed, 0, 2**63 - 1)
@@ -328,6 +331,7 @@ class EvaluationConfig:
         check_int("n_tasks", self.n_tasks, 1, MAX_TASKS)
         check_int("seed", self.seed, 0, 2**63 - 1)
         check_int("n_boot", self.n_boot, 100, MAX_BOOT)
+        check_int("repair_iterations", self.repair_iterations, 0, 100_000)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ import numpy as np
 
 FORMAT_VERSION = 1
 OUTCOMES = ("solved", "acceptable", "failed")
-STARTS = ("cold", "warm", "cold_fallback", "warm_iterate")  # warm_iterate: from a stored primal-dual iterate
+# warm_iterate: from a stored primal-dual iterate; repair: the original NLP from Z on a bounded budget
+STARTS = ("cold", "warm", "cold_fallback", "warm_iterate", "repair")
 
 
 @dataclass
@@ -40,6 +41,10 @@ class ShardMeta:
     format_version: int = FORMAT_VERSION
     position_names: list[str] | None = None
     keep_iterates: bool = False  # task shards: the worker writes its solves' iterates (storage/iterates.py)
+    # task shards (evaluation): solve the ORIGINAL NLP once from each task's Z instead of the start ladder;
+    # K > 0: at most K iterations (a repair of a prediction, start 'repair'), -1: the solver's own budget
+    # (start 'warm', no cold retry); 0: the ladder. Shards written before this field read as 0.
+    repair_iterations: int = 0
 
     def __post_init__(self) -> None:
         self.param_names = [str(s) for s in self.param_names]
@@ -53,6 +58,10 @@ class ShardMeta:
         self.L_T, self.iteration, self.format_version = int(self.L_T), int(self.iteration), int(self.format_version)
         self.rho, self.gamma = float(self.rho), float(self.gamma)
         self.keep_iterates = bool(self.keep_iterates)
+        if isinstance(self.repair_iterations, bool) or int(self.repair_iterations) != self.repair_iterations \
+                or int(self.repair_iterations) < -1:
+            raise ValueError(f"ShardMeta.repair_iterations: must be an integer >= -1, got {self.repair_iterations!r}")
+        self.repair_iterations = int(self.repair_iterations)
         if len(self.param_units) != len(self.param_names):
             raise ValueError(f"ShardMeta.param_units: {len(self.param_units)} units for {len(self.param_names)} parameters")
         for name in ("param_names", "state_names", "control_names"):

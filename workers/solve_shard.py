@@ -9,7 +9,9 @@ What each task starts from is the solver backend's start ladder (problems/backen
 `Backend.solve_task`): a stored primal-dual iterate (full GTL re-solving its fixed tasks,
 start='warm_iterate'), then the targets Z (guided tasks, start='warm'), then the cold guess
 (start='cold_fallback' after a failure). A task shard with `keep_iterates` makes the worker write
-its solves' iterates beside its output (storage/iterates.py) for the next iteration.
+its solves' iterates beside its output (storage/iterates.py) for the next iteration. A task shard
+with `repair_iterations` (the evaluation's repairs and its rho = 0 control) skips the ladder: one
+solve of the original NLP from Z, on that budget (start='repair'; -1: the solver's own, start='warm').
 """
 from __future__ import annotations
 
@@ -133,13 +135,19 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     for i, task_id in enumerate(tasks.task_id):
         pick = lambda a: None if a is None else a[i]  # noqa: E731
         Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
-        res = solver.solve_task(tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
-                                iterate=_iterate_of(tasks, i, solver))
+        if tmeta.repair_iterations and Z_X is not None:  # the original NLP once from Z (evaluation's repairs)
+            budget = tmeta.repair_iterations if tmeta.repair_iterations > 0 else None
+            res = solver.solve(tasks.tau[i], x0=problem.guess_from_trajectory(tasks.tau[i], Z_X, Z_T),
+                               max_iter=budget, start="repair" if budget else "warm")
+        else:
+            res = solver.solve_task(tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
+                                    iterate=_iterate_of(tasks, i, solver))
         rows.append(result_row(task_id, tasks.tau[i], res, Z_X, Z_T, lam_X, lam_T))
         results.append(res)
         if progress is not None:
             progress(res.outcome)
-    meta = ShardMeta(**problem.describe(), iteration=tmeta.iteration, rho=tmeta.rho, gamma=tmeta.gamma)
+    meta = ShardMeta(**problem.describe(), iteration=tmeta.iteration, rho=tmeta.rho, gamma=tmeta.gamma,
+                     repair_iterations=tmeta.repair_iterations)
     batch = TrajectoryBatch.from_rows(meta, rows)
     out.parent.mkdir(parents=True, exist_ok=True)
     if tmeta.keep_iterates:  # before the shard: a recorded shard then has its iterates (a hint, not verified)
