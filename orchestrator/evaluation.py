@@ -7,18 +7,48 @@ from being feasible. The control separates the GTL effect from data size: a Regr
 from scratch on original optima of as many tasks as GTL-0 has seen. Differences between methods
 come with a paired bootstrap confidence interval over the test tasks.
 
+Feasibility is measured on its own, per model:
+
+- raw: the fraction of predictions that pass the problem's validator at each of its levels
+  ('executable' = every check at the strict tolerances, plus the validator's own `levels`), and
+  the failing checks by count;
+- repaired: each prediction is the start of `evaluation.repair_iterations` iterations of the
+  ORIGINAL NLP (start='repair', workers/solve_shard.py); the point the solver returns (converged
+  or not: a budget that runs out leaves the last iterate) is validated like a prediction (X and T,
+  the same checks, so raw and repaired compare like for like). Reported: pass fraction per level,
+  failing checks, converged fraction (outcome != 'failed'), median iterations and the distance
+  moved (norm-inf over the metric channels between the repaired X and the prediction). Not done
+  for the data-side baselines.
+
+"vs guided" mixes two pulls, the warm start from the prediction and the penalty towards it. For
+the last iteration's model two control solve sets separate them: 'rho0_warm' (rho = 0, the
+original NLP started from the prediction: the start point alone) and 'guided_cold' (rho =
+gtl.rho from the cold guess: the penalty alone), each scored like "vs guided".
+
+Failed solves: against a reference the model's own solve produced (guided and both controls), a
+failed solve is an error of +inf, never a dropped row. A row's `n` counts every task that has a
+reference and `failed` the +inf ones; fractions above a threshold count a failure as above it;
+median and percentiles are order statistics over all n (+inf once the failures reach that rank);
+`mean` is +inf when any solve failed (`mean_solved`: the mean over the others); `mode` is that of
+the finite errors. A failed ORIGINAL solve is a missing reference (NaN, left out, counted in
+`original_failed`), not a failure of the model. The paired bootstrap compares tasks where both
+errors are finite and says how many failures it left out.
+
 Everything solved here lands in RUN_DIR/evaluation/ as ordinary shards, so a re-run only computes
 what is missing.
 """
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 
-from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors
+from gtl_pipeline.checks import check_int
+from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors, threshold_key
 from orchestrator.methods import get_method
 from orchestrator.sampling import EVALUATION_ITERATION, VALIDATION_ITERATION, central, sample_tasks
 from orchestrator.stages import (Context, StageError, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage,
@@ -35,9 +65,36 @@ SPLITS = {"test": lambda ev: (ev.seed, EV, ""),
           "validation": lambda ev: (ev.validation_seed, VALIDATION_ITERATION, "validation_")}
 
 
-def solve_set(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0):
+@dataclasses.dataclass
+class _SetContext(Context):
+    """The context of one evaluation solve set whose task shards carry `repair_iterations`
+    (storage.ShardMeta: the worker solves the original NLP once from Z on that budget)."""
+
+    repair_iterations: int = 0
+
+    def meta(self, iteration: int, rho: float = 0.0, keep_iterates: bool = False):
+        return dataclasses.replace(super().meta(iteration, rho, keep_iterates), repair_iterations=self.repair_iterations)
+
+
+def _set_context(ctx: Context, repair_iterations: int = 0, warm_from_targets: bool | None = None) -> Context:
+    if not repair_iterations and warm_from_targets is None:
+        return ctx
+    cfg = ctx.cfg
+    if warm_from_targets is not None and warm_from_targets != cfg.gtl.warm_start_from_targets:
+        cfg = dataclasses.replace(cfg, gtl=dataclasses.replace(cfg.gtl, warm_start_from_targets=warm_from_targets))
+    fields = {f.name: getattr(ctx, f.name) for f in dataclasses.fields(Context)}
+    return _SetContext(**{**fields, "cfg": cfg}, repair_iterations=repair_iterations)
+
+
+def solve_set(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0,
+              repair_iterations: int = 0, warm_from_targets: bool | None = None):
     """Task shards + solutions under evaluation/<name>/ (idempotent), sorted by task id; `it` is
-    the iteration number the shards are recorded under (EV for test tasks)."""
+    the iteration number the shards are recorded under (EV for test tasks). `repair_iterations`
+    (with Z): one solve of the original NLP from Z, at most that many iterations (-1: the solver's
+    own budget) instead of the start ladder; `warm_from_targets`: False starts guided solves from
+    the cold guess (None: the run's gtl.warm_start_from_targets). The folder name must say both,
+    since a finished shard is reused by name."""
+    ctx = _set_context(ctx, repair_iterations, warm_from_targets)
     folder = ctx.rd.evaluation_shards(name, "tasks", it)
     out = ctx.rd.evaluation_shards(name, "trajectories", it)
     shards = write_tasks(ctx, folder, tasks, it, Z_X=Z_X, Z_T=Z_T, rho=rho)
@@ -83,10 +140,82 @@ def _control_model(ctx: Context, k_max: int, steps: int = 0, validation=None):
     return path, n_seen
 
 
-def _baseline_rows(ctx: Context, tau, originals, ok_orig, ch, rows, errors, feasibility) -> list[str]:
+def _quantile(sorted_e: np.ndarray, q: float) -> float:
+    """numpy's linear percentile over sorted errors that may end in +inf (failed solves): +inf as
+    soon as the interpolation reaches one (numpy would give NaN where the weight is 0)."""
+    h = (len(sorted_e) - 1) * q
+    lo, hi = math.floor(h), math.ceil(h)
+    a, b = float(sorted_e[lo]), float(sorted_e[hi])
+    if math.isinf(a) or (math.isinf(b) and h > lo):
+        return math.inf
+    return a if hi == lo else a + (b - a) * (h - lo)
+
+
+def summarize_with_failures(errors, thresholds) -> dict:
+    """`summarize_errors` in which +inf is a failed solve, counted, not dropped (module docstring):
+    `n` = tasks with a reference (NaN: none), `failed` = the +inf ones, fractions above thresholds
+    and order statistics over all n, `mean` +inf when any failed (`mean_solved` without them)."""
+    e = np.asarray(errors, dtype=float).reshape(-1)
+    e = e[~np.isnan(e)]
+    finite = np.isfinite(e)
+    s = summarize_errors(e[finite], thresholds)
+    s.pop("n_nonfinite", None)
+    n_failed = int((~finite).sum())
+    s.update(n=int(e.size), failed=n_failed, mean_solved=s["mean"])
+    if n_failed:
+        srt = np.sort(e)
+        s.update(mean=math.inf, median=_quantile(srt, 0.5), p90=_quantile(srt, 0.9), p95=_quantile(srt, 0.95),
+                 max=math.inf)
+        for thr in thresholds:
+            s[threshold_key(thr)] = float(np.mean(e > thr))
+    return s
+
+
+def _mean_with_failures(e) -> float:
+    """Mean over the tasks with a reference, +inf when any failed (the rule of the error rows)."""
+    e = np.asarray(e, float)
+    e = e[~np.isnan(e)]
+    return float(e.mean()) if e.size else math.nan
+
+
+def _errors_vs(Z_X, Z_T, ref, ch, failed_is_inf: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Norm-inf error of the predictions against the solutions `ref` (sorted like the tasks) and the
+    error on T; a failed reference solve is +inf (the model's own solve) or NaN (no reference)."""
+    ok = ref.outcome != "failed"
+    bad = math.inf if failed_is_inf else math.nan
+    return (np.where(ok, norm_inf_error(Z_X, ref.X, ch), bad), np.where(ok, np.abs(Z_T - ref.T), bad))
+
+
+def _feasibility_entry(feas: dict) -> dict:
+    return {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"],
+            "levels": feas.get("levels", {})}
+
+
+def _level_columns(prefix: str, levels: dict | None) -> dict:
+    """{prefix_<level>: fraction} for every validator level ('executable' first)."""
+    return {f"{prefix}_{lv}": frac for lv, frac in (levels or {}).items()}
+
+
+def _repair_summary(ctx: Context, tau, Z_X, repaired, ch, budget: int) -> dict:
+    """What a `budget`-iteration repair of each prediction gives (module docstring)."""
+    feas = validate_predictions(ctx.bundle, ctx.problem, tau, repaired.X, repaired.T, ctx.cfg.problem)
+    converged = repaired.outcome != "failed"
+    iters = repaired.iterations[repaired.iterations >= 0]  # -1: the solver raised (no iterate)
+    moved = norm_inf_error(repaired.X, Z_X, ch)  # NaN where the solver raised
+    fin = moved[np.isfinite(moved)]
+    return {"budget": int(budget), "n": int(len(repaired)), "checked": feas["checked"],
+            "pass_fraction": feas["pass_fraction"], "levels": feas.get("levels", {}),
+            "failed_checks": feas["failed_checks"], "converged_fraction": float(converged.mean()),
+            "n_raised": int((repaired.iterations < 0).sum()),
+            "iterations_median": float(np.median(iters)) if iters.size else math.nan,
+            "moved_median": float(np.median(fin)) if fin.size else math.nan,
+            "moved_max": float(np.max(fin)) if fin.size else math.nan}
+
+
+def _baseline_rows(ctx: Context, tau, originals, ch, rows, errors, feasibility) -> list[str]:
     """Baselines (gtl_pipeline/baselines.py: kNN, polynomial ridge, per side of the bundle's switch
     parameter) fitted on iteration 0's original optima, parameters chosen on a split of those; scored
-    against the original optima only (no guided solves). Appends to rows/errors/feasibility."""
+    against the original optima only (no guided solves, no repairs). Appends to rows/errors/feasibility."""
     from gtl_pipeline.baselines import fit_baselines
 
     cfg, problem, bundle, ev = ctx.cfg, ctx.problem, ctx.bundle, ctx.cfg.evaluation
@@ -100,20 +229,29 @@ def _baseline_rows(ctx: Context, tau, originals, ok_orig, ch, rows, errors, feas
     for f in fits:
         name = f"baseline_{f.name}"
         Z_X, Z_T = f.model.predict(tau)
-        e = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
+        e, eT = _errors_vs(Z_X, Z_T, originals, ch, failed_is_inf=False)
         nan = np.full_like(e, np.nan)
-        errors[name] = {"vs_original": e, "vs_guided": nan,
-                        "T_vs_original": np.where(ok_orig, np.abs(Z_T - originals.T), np.nan), "T_vs_guided": nan}
+        errors[name] = {"vs_original": e, "vs_guided": nan, "T_vs_original": eT, "T_vs_guided": nan}
         feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
-        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"],
-                             "levels": feas.get("levels", {})}
+        feasibility[name] = _feasibility_entry(feas)
         rows.append({"model": name, "iteration": None, "vs": "original",
-                     **summarize_errors(e[np.isfinite(e)], ev.thresholds),
-                     "T_mean_abs": float(np.nanmean(errors[name]["T_vs_original"])),
-                     "prediction_feasible": feas["pass_fraction"], "baseline_params": f.params,
+                     **summarize_with_failures(e, ev.thresholds), "T_mean_abs": _mean_with_failures(eT),
+                     "prediction_feasible": feas["pass_fraction"],
+                     "prediction_dynamic": feas.get("levels", {}).get("dynamic"),
+                     **_level_columns("prediction", feas.get("levels")), "baseline_params": f.params,
                      "baseline_val_metric": f.val_metric})
         names.append(name)
     return names
+
+
+# Controls of "vs guided" (last iteration's model): (reference key: errors `vs_<key>`, rows' `vs`; meaning)
+CONTROLS = (("rho0_warm", "rho = 0 (original NLP) from the prediction: the start point's pull alone"),
+            ("guided_cold", "rho = gtl.rho from the cold guess: the penalty's pull alone"))
+
+
+def _counts(values) -> dict:
+    vals, cnt = np.unique(np.asarray(values, dtype=str), return_counts=True)
+    return {str(v): int(c) for v, c in zip(vals, cnt)}
 
 
 def adopt_originals(ctx: Context, source_run, name: str, tasks: TaskSet, it: int) -> int:
@@ -134,11 +272,12 @@ def adopt_originals(ctx: Context, source_run, name: str, tasks: TaskSet, it: int
 
 
 def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, split: str = "test",
-                 originals_from=None) -> dict:
+                 originals_from=None, repair_iterations: int | None = None) -> dict:
     """Errors of every iteration's network on held-out tasks: `split` 'test' (evaluation.seed, for
     reporting only) or 'validation' (evaluation.validation_seed, for every choice of settings).
     `originals_from`: another run (same problem, same split) whose original optima are copied
-    instead of re-solved."""
+    instead of re-solved. `repair_iterations`: the repair budget (None: evaluation.repair_iterations;
+    each budget has its own solve folders, so several coexist)."""
     from gtl_pipeline.training import load_checkpoint
 
     ctx = open_run(run_dir, show_progress=show_progress)
@@ -164,8 +303,10 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
         models.append((f"regression_control_{n_seen}tasks", path, None))
     ch = bundle.error_indices(problem)
     ok_orig = originals.outcome != "failed"
+    K = ev.repair_iterations if repair_iterations is None else check_int("repair_iterations", repair_iterations, 0)
+    last = models[len(iterations) - 1][0]
 
-    rows, errors, feasibility = [], {}, {}
+    rows, control_rows, errors, feasibility, repaired_feas = [], [], {}, {}, {}
     for name, path, k in models:
         Z_X, Z_T = load_checkpoint(path)[0].predict(tau)
         # The folder is keyed by the checkpoint's checksum: a retrained network gets fresh guided
@@ -173,42 +314,67 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
         key = sha256_file(path)[:10]
         guided = solve_set(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
         ok_g = guided.outcome != "failed"
-        e_orig = np.where(ok_orig, norm_inf_error(Z_X, originals.X, ch), np.nan)
-        e_guided = np.where(ok_g, norm_inf_error(Z_X, guided.X, ch), np.nan)
-        errors[name] = {"vs_original": e_orig, "vs_guided": e_guided,
-                        "T_vs_original": np.where(ok_orig, np.abs(Z_T - originals.T), np.nan),
-                        "T_vs_guided": np.where(ok_g, np.abs(Z_T - guided.T), np.nan)}
+        e_orig, eT_orig = _errors_vs(Z_X, Z_T, originals, ch, failed_is_inf=False)
+        e_guided, eT_guided = _errors_vs(Z_X, Z_T, guided, ch, failed_is_inf=True)
+        errors[name] = {"vs_original": e_orig, "vs_guided": e_guided, "T_vs_original": eT_orig,
+                        "T_vs_guided": eT_guided}
         cost_ratio = guided.cost[ok_g & ok_orig] / originals.cost[ok_g & ok_orig]
         # Is the prediction itself physically feasible? (independent re-check, when the problem has one)
         feas = validate_predictions(bundle, problem, tau, Z_X, Z_T, cfg.problem)
-        feasibility[name] = {"pass_fraction": feas["pass_fraction"], "failed_checks": feas["failed_checks"],
-                             "levels": feas.get("levels", {})}
+        feasibility[name] = _feasibility_entry(feas)
+        feas_cols = {"prediction_feasible": feas["pass_fraction"],
+                     "prediction_dynamic": feas.get("levels", {}).get("dynamic"),
+                     **_level_columns("prediction", feas.get("levels"))}
+        if K:  # a few iterations of the original NLP from the prediction, then the validator
+            repaired = solve_set(ctx, f"{prefix}repair{K}_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T,
+                                 repair_iterations=K)
+            rep = repaired_feas[name] = _repair_summary(ctx, tau, Z_X, repaired, ch, K)
+            feas_cols.update({"repaired_feasible": rep["pass_fraction"], **_level_columns("repaired", rep["levels"]),
+                              "repair_converged": rep["converged_fraction"],
+                              "repair_iterations_median": rep["iterations_median"],
+                              "repair_moved_median": rep["moved_median"]})
         for ref, e in (("original", e_orig), ("guided", e_guided)):
-            s = summarize_errors(e[np.isfinite(e)], ev.thresholds)
-            eT = errors[name][f"T_vs_{ref}"]
-            rows.append({"model": name, "iteration": k, "vs": ref, **s, "T_mean_abs": float(np.nanmean(eT)),
-                         "prediction_feasible": feas["pass_fraction"],
-                         "prediction_dynamic": feas.get("levels", {}).get("dynamic")})
+            rows.append({"model": name, "iteration": k, "vs": ref, **summarize_with_failures(e, ev.thresholds),
+                         "T_mean_abs": _mean_with_failures(errors[name][f"T_vs_{ref}"]), **feas_cols})
         rows[-1]["guided_cost_over_optimal_median"] = float(np.median(cost_ratio)) if cost_ratio.size else float("nan")
         rows[-1]["guided_failed"] = int((~ok_g).sum())
-    baselines = _baseline_rows(ctx, tau, originals, ok_orig, ch, rows, errors, feasibility)
+        rows[-1]["starts"] = _counts(guided.start)
+        if name != last:
+            continue
+        # the controls of "vs guided": each from its own solves
+        for ref, _ in CONTROLS:
+            if ref == "rho0_warm":
+                sols = solve_set(ctx, f"{prefix}control_rho0_warm_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T,
+                                 repair_iterations=-1)
+            else:
+                sols = solve_set(ctx, f"{prefix}control_guided_cold_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T,
+                                 rho=cfg.gtl.rho, warm_from_targets=False)
+            e, eT = _errors_vs(Z_X, Z_T, sols, ch, failed_is_inf=True)
+            errors[name][f"vs_{ref}"], errors[name][f"T_vs_{ref}"] = e, eT
+            control_rows.append({"model": name, "iteration": k, "vs": ref, **summarize_with_failures(e, ev.thresholds),
+                                 "T_mean_abs": _mean_with_failures(eT), "starts": _counts(sols.start),
+                                 "rho": 0.0 if ref == "rho0_warm" else cfg.gtl.rho})
+    baselines = _baseline_rows(ctx, tau, originals, ch, rows, errors, feasibility)
     comparisons = []
-    last = models[len(iterations) - 1][0]
     for other in [m[0] for m in models if m[0] != last] + baselines:
         for ref in ("vs_original", "vs_guided"):
             a, b = errors[last][ref], errors[other][ref]
             both = np.isfinite(a) & np.isfinite(b)
             if not both.any():  # baselines have no guided solves
                 continue
+            failed = int(((np.isinf(a) | np.isinf(b)) & ~np.isnan(a) & ~np.isnan(b)).sum())
             for stat in ("mean", "median"):
                 ci = paired_bootstrap_ci(a[both], b[both], statistic=stat, n_boot=ev.n_boot, seed=ev.seed)
                 comparisons.append({"a": last, "b": other, "errors": ref, "statistic": stat,
-                                    **{k: float(v) for k, v in ci.items()}, "n": int(both.sum())})
+                                    **{k: float(v) for k, v in ci.items()}, "n": int(both.sum()),
+                                    "n_failed_left_out": failed})
     result = {"run_dir": str(rd.root), "problem": problem.name, "method": method.name, "split": split,
               "seed": int(seed), "central_fraction": ev.central_fraction, "n_test": int(ev.n_tasks),
               "error_channels": bundle.error_channel_names(problem), "error_unit": bundle.metric.unit,
               "rho": cfg.gtl.rho, "original_failed": int((~ok_orig).sum()), "rows": rows,
-              "comparisons": comparisons, "prediction_feasibility": feasibility,
+              "guided_controls": control_rows, "guided_controls_meaning": dict(CONTROLS), "comparisons": comparisons,
+              "prediction_feasibility": feasibility,
+              "repair_iterations": int(K), "repaired_feasibility": repaired_feas,
               "models": {name: (None if k is None else int(k)) for name, _, k in models},
               "baselines": baselines}
     out = rd.evaluation_file("results", prefix)
@@ -249,14 +415,64 @@ def evaluation_figure(run_dir, n_examples: int = 3):
                 channel_name=problem.state_names[ch], title=f"{problem.name}: {Path(run_dir).name}")
 
 
+def _pct(x) -> str | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def _checks(counts: dict | None) -> str:
+    return ", ".join(f"{k} {v}" for k, v in (counts or {}).items()) or "-"
+
+
+def headline_rows(result: dict) -> list[dict]:
+    """One row per model: error vs the original optima, then raw and repaired feasibility per level."""
+    thr = [k for k in result["rows"][0] if k.startswith("frac_above_")][:1]
+    raw, rep = result.get("prediction_feasibility", {}), result.get("repaired_feasibility", {})
+    out = []
+    for r in result["rows"]:
+        if r["vs"] != "original":
+            continue
+        m = r["model"]
+        row = {"model": m, "n": r["n"], "vs original: median": r["median"], "mean": r["mean"],
+               **{f"> {k[len('frac_above_'):]}": _pct(r[k]) for k in thr}}
+        row.update({f"raw {lv}": _pct(f) for lv, f in (raw.get(m, {}).get("levels") or {}).items()})
+        if m in rep:
+            row.update({f"repaired {lv}": _pct(f) for lv, f in (rep[m].get("levels") or {}).items()})
+            row.update({"repair converged": _pct(rep[m]["converged_fraction"]),
+                        "repair iters": rep[m]["iterations_median"], "moved": rep[m]["moved_median"]})
+        out.append(row)
+    return out
+
+
 def format_evaluation(result: dict) -> str:
     thr = [k for k in result["rows"][0] if k.startswith("frac_above_")]
-    cols = ["model", "vs", "n", "mean", "median", "mode", "p95", *thr, "T_mean_abs", "prediction_dynamic",
-            "prediction_feasible"]
+    K = result.get("repair_iterations")
+    head = headline_rows(result)
+    cols = list(dict.fromkeys(k for r in head for k in r))
     lines = [f"problem {result['problem']}, {result['n_test']} {result.get('split', 'test')} tasks, norm-inf error on "
-             f"{', '.join(result['error_channels'])} [{result.get('error_unit', '')}], rho = {result['rho']}", format_table(result["rows"], cols), "",
-             "paired bootstrap (a - b, 95% CI):"]
+             f"{', '.join(result['error_channels'])} [{result.get('error_unit', '')}], rho = {result['rho']}", "",
+             "per model: error vs the original optima; fraction of raw predictions passing each validator level"
+             + (f"; after a repair of <= {K} iterations of the original NLP from the prediction (converged "
+                f"fraction, median iterations, distance moved)" if K else " (repair: evaluation.repair_iterations = 0)"),
+             format_table(head, cols), ""]
+    rows = []
+    controls = {}
+    for c in result.get("guided_controls", []):
+        controls.setdefault(c["model"], []).append(c)
+    for r in result["rows"]:
+        rows.append(r)
+        if r["vs"] == "guided":
+            rows += controls.get(r["model"], [])
+    err_cols = ["model", "vs", "n", "failed", "mean", "median", "mode", "p95", *thr, "T_mean_abs"]
+    lines += ["errors per reference (failed solves: +inf, counted in `failed`, mean +inf when any failed; "
+              "controls of vs guided: rho0_warm = rho 0 from the prediction, guided_cold = rho from the cold guess):",
+              format_table(rows, err_cols), "", "failing checks by count (raw predictions | repaired):"]
+    rep = result.get("repaired_feasibility", {})
+    for m, v in result.get("prediction_feasibility", {}).items():
+        extra = f" | {_checks(rep[m]['failed_checks'])}" if m in rep else ""
+        lines.append(f"  {m}: {_checks(v.get('failed_checks'))}{extra}")
+    lines += ["", "paired bootstrap (a - b, 95% CI, tasks where both errors are finite):"]
     for c in result["comparisons"]:
+        left = f", {c['n_failed_left_out']} failed left out" if c.get("n_failed_left_out") else ""
         lines.append(f"  {c['statistic']:>6} {c['errors']:<12} {c['a']} - {c['b']}: {c['diff']:+.4g} "
-                     f"[{c['low']:+.4g}, {c['high']:+.4g}] (n={c['n']})")
+                     f"[{c['low']:+.4g}, {c['high']:+.4g}] (n={c['n']}{left})")
     return "\n".join(lines)

@@ -7,9 +7,15 @@
   of the last model and every model's predictions, with jump counts (the paper's Fig. 4);
 - fig_errors.png: per-task error distributions of every model, vs original and vs guided (Fig. 5);
 - fig_training.png: training curves of every iteration;
-- report.md: the Table II analogue (mean, mode, > 0.01, > 0.015, median, p95, error on T) with the
-  run's N, rho, seeds and wall time; with several run directories (training seeds) each statistic is
-  given as mean +- standard deviation over the runs.
+- report.md: the Table II analogue (mean, mode, > 0.01, > 0.015, median, p95, error on T, failed
+  solves) against the original optima, the guided solutions and, for the last model, the two controls
+  of "vs guided" (rho 0 from the prediction; rho from the cold guess), with the run's N, rho, seeds
+  and wall time; then feasibility per model: the fraction of raw predictions passing each validator
+  level, the same after the evaluation's repair (a few iterations of the original NLP from the
+  prediction) with its converged fraction, median iterations and distance moved, and the failing
+  checks by count. Failed solves count as +inf errors (orchestrator/evaluation.py says how each
+  statistic treats them). With several run directories (training seeds) each statistic is given as
+  mean +- standard deviation over the runs, check counts summed over them.
 
 The sweep's solves land in RUN_DIR/evaluation/sweep_<parameter>/ like every other evaluation solve
 (a re-run computes nothing new). Run `gtl evaluate` first.
@@ -17,12 +23,13 @@ The sweep's solves land in RUN_DIR/evaluation/sweep_<parameter>/ like every othe
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from gtl_pipeline.metrics import summarize_errors
+from orchestrator.evaluation import summarize_with_failures
 from orchestrator.methods import get_method
 from orchestrator.sampling import SWEEP_ITERATION, central
 from orchestrator.stages import TaskSet, open_run
@@ -40,47 +47,123 @@ def _load_results(rd) -> tuple[dict, dict]:
     return json.loads(path.read_text()), {k: npz[k] for k in npz.files}
 
 
+REFERENCES = ("original", "guided", "rho0_warm", "guided_cold")  # the last two: controls of vs guided
+
+
+def _spread(values) -> tuple[float, float | None]:
+    """Mean and standard deviation over runs (+inf stays +inf: a run with a failed solve)."""
+    v = np.array(values, float)
+    if np.isinf(v).any():
+        return math.inf, None
+    if np.isnan(v).all():
+        return math.nan, None
+    return float(np.nanmean(v)), (float(np.nanstd(v)) if len(v) > 1 else None)
+
+
 def _table(runs: list[tuple[dict, dict]]) -> list[dict]:
-    """Per model and reference: statistics per run, then mean and spread over runs."""
+    """Per model and reference: statistics per run (failed solves: +inf, counted), then mean and
+    spread over runs."""
     models = list(dict.fromkeys(r["model"] for res, _ in runs for r in res["rows"]))
     rows = []
     for model in models:
-        for ref in ("original", "guided"):
+        for ref in REFERENCES:
             per_run = []
             for _, err in runs:
                 key = f"{model}__vs_{ref}"
                 if key not in err:
                     continue
-                e = err[key]
-                s = summarize_errors(e[np.isfinite(e)], REPORT_THRESHOLDS)
+                s = summarize_with_failures(err[key], REPORT_THRESHOLDS)
                 tk = f"{model}__T_vs_{ref}"
-                eT = err[tk] if tk in err else np.array([np.nan])
-                s["T_mean_abs"] = float(np.mean(eT[np.isfinite(eT)])) if np.isfinite(eT).any() else float("nan")
+                eT = err[tk][~np.isnan(err[tk])] if tk in err else np.zeros(0)
+                s["T_mean_abs"] = float(np.mean(eT)) if eT.size else float("nan")
                 per_run.append(s)
             if not per_run or all(p["n"] == 0 for p in per_run):
                 continue  # e.g. baselines have no guided solves
-            row = {"model": model, "vs": ref, "runs": len(per_run), "n": per_run[0]["n"]}
+            row = {"model": model, "vs": ref, "runs": len(per_run), "n": per_run[0]["n"],
+                   "failed": int(sum(p["failed"] for p in per_run))}
             for col in ("mean", "mode", "frac_above_0.01", "frac_above_0.015", "median", "p95", "T_mean_abs"):
-                v = np.array([p[col] for p in per_run], float)
-                row[col] = (float(np.nanmean(v)), float(np.nanstd(v)) if len(v) > 1 else None)
+                row[col] = _spread([p[col] for p in per_run])
             rows.append(row)
     return rows
 
 
+def _feasibility_rows(runs: list[tuple[dict, dict]]) -> list[dict]:
+    """Per model: raw and repaired pass fractions per validator level, the repair's converged
+    fraction, median iterations and distance moved (mean, spread over runs) and the failing checks
+    by count (summed over runs)."""
+    models = list(dict.fromkeys(m for res, _ in runs for m in res.get("prediction_feasibility", {})))
+    out = []
+    for m in models:
+        raws = [res["prediction_feasibility"][m] for res, _ in runs if m in res.get("prediction_feasibility", {})]
+        reps = [res["repaired_feasibility"][m] for res, _ in runs if m in res.get("repaired_feasibility", {})]
+        row: dict = {"model": m, "runs": len(raws)}
+        for tag, entries in (("raw", raws), ("repaired", reps)):
+            levels = list(dict.fromkeys(lv for e in entries for lv in (e.get("levels") or {})))
+            if not levels and entries and entries[0].get("pass_fraction") is not None:
+                levels, entries = ["executable"], [{**e, "levels": {"executable": e["pass_fraction"]}} for e in entries]
+            row[tag] = {lv: _spread([e["levels"].get(lv) if e["levels"].get(lv) is not None else np.nan
+                                     for e in entries]) for lv in levels}
+            checks: dict = {}
+            for e in entries:
+                for k, v in (e.get("failed_checks") or {}).items():
+                    checks[k] = checks.get(k, 0) + int(v)
+            row[f"{tag}_failed_checks"] = dict(sorted(checks.items(), key=lambda kv: -kv[1]))
+        if reps:
+            row.update(repair_budget=sorted({int(e["budget"]) for e in reps}), repair_runs=len(reps),
+                       converged=_spread([e["converged_fraction"] for e in reps]),
+                       iterations_median=_spread([e["iterations_median"] for e in reps]),
+                       moved_median=_spread([e["moved_median"] for e in reps]))
+        out.append(row)
+    return out
+
+
 def _fmt(v: tuple[float, float | None], pct: bool = False) -> str:
     mean, sd = v
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return ""
     f = (lambda x: f"{100 * x:.1f}%") if pct else (lambda x: f"{x:.3g}")
     return f(mean) if sd is None else f"{f(mean)} ± {f(sd)}"
 
 
+VS_LABELS = {"original": "original", "guided": "guided",
+             "rho0_warm": "control: rho 0 from the prediction", "guided_cold": "control: rho from the cold guess"}
+
+
 def _markdown_table(rows: list[dict], unit: str) -> str:
-    head = ["model", "vs", "runs", "n", f"mean [{unit}]", f"mode [{unit}]", "> 0.01", "> 0.015",
+    head = ["model", "vs", "runs", "n", "failed", f"mean [{unit}]", f"mode [{unit}]", "> 0.01", "> 0.015",
             f"median [{unit}]", f"p95 [{unit}]", "error on T [s]"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["model"], r["vs"], str(r["runs"]), str(r["n"]), _fmt(r["mean"]), _fmt(r["mode"]),
-                 _fmt(r["frac_above_0.01"], True), _fmt(r["frac_above_0.015"], True), _fmt(r["median"]),
-                 _fmt(r["p95"]), _fmt(r["T_mean_abs"])]
+        cells = [r["model"], VS_LABELS.get(r["vs"], r["vs"]), str(r["runs"]), str(r["n"]), str(r.get("failed", "")),
+                 _fmt(r["mean"]), _fmt(r["mode"]), _fmt(r["frac_above_0.01"], True), _fmt(r["frac_above_0.015"], True),
+                 _fmt(r["median"]), _fmt(r["p95"]), _fmt(r["T_mean_abs"])]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def _checks_text(counts: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items()) or "none"
+
+
+def _markdown_feasibility(rows: list[dict], unit: str) -> str:
+    raw_levels = list(dict.fromkeys(lv for r in rows for lv in r["raw"]))
+    rep_levels = list(dict.fromkeys(lv for r in rows for lv in r["repaired"]))
+    head = (["model", "runs"] + [f"raw: {lv}" for lv in raw_levels] + [f"repaired: {lv}" for lv in rep_levels]
+            + (["repair converged", "repair iterations (median)", f"moved (median) [{unit}]"] if rep_levels else [])
+            + ["failing checks (raw)"] + (["failing checks (repaired)"] if rep_levels else []))
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    blank = (None, None)
+    for r in rows:
+        cells = [r["model"], str(r["runs"])]
+        cells += [_fmt(r["raw"].get(lv, blank), True) for lv in raw_levels]
+        cells += [_fmt(r["repaired"].get(lv, blank), True) for lv in rep_levels]
+        if rep_levels:
+            has = "converged" in r
+            cells += ([_fmt(r["converged"], True), _fmt(r["iterations_median"]), _fmt(r["moved_median"])] if has
+                      else ["", "", ""])
+        cells.append(_checks_text(r["raw_failed_checks"]))
+        if rep_levels:
+            cells.append(_checks_text(r["repaired_failed_checks"]) if "converged" in r else "")
         out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -202,6 +285,8 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     fig.savefig(out / "fig_training.png", dpi=110)
 
     # report.md
+    feas_rows = _feasibility_rows(runs)
+    budgets = sorted({b for r in feas_rows for b in r.get("repair_budget", [])})
     manifest = rd.load()
     wall = sum(float(v.get("wall_s", 0.0)) for v in manifest["iterations"].values())
     seeds = [(c.cfg.gtl.seed, c.cfg.training.seed) for c in ctxs]
@@ -212,13 +297,18 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
           f"- held-out test tasks: {result['n_test']} (seed {result.get('seed')}, central fraction "
           f"{result.get('central_fraction', 1.0)}); error: norm-inf over {', '.join(result['error_channels'])} [{unit}]",
           f"- wall time of the iterations (first run): {wall:.0f} s", "",
-          "## Table II analogue", "", _markdown_table(_table(runs), unit), "",
-          "Feasibility of the test predictions (fraction passing the problem's validator, per level: "
-          "'dynamic' = physically realisable within stated distances, 'executable' = every check at the strict "
-          "tolerances):", "",
-          *[f"- {m}: " + ", ".join(f"{lv} {frac if frac is None else f'{100 * frac:.1f}%'}"
-                                   for lv, frac in (v.get("levels") or {"executable": v["pass_fraction"]}).items())
-            for m, v in result.get("prediction_feasibility", {}).items()], "",
+          "## Table II analogue", "",
+          "Failed solves are errors of +inf (counted in `failed`; the mean is then +inf, medians and "
+          "fractions count them). The two controls separate what pulls the guided solution towards the "
+          "prediction: the start point alone (rho 0 from the prediction) and the penalty alone (rho from "
+          "the cold guess).", "", _markdown_table(_table(runs), unit), "",
+          "## Feasibility", "",
+          "Fraction of the test predictions passing the problem's validator, per level ('executable' = every "
+          "check at the strict tolerances; the problem's other levels, e.g. 'dynamic' = physically realisable "
+          "within stated distances), raw and after a repair of "
+          + (f"<= {', '.join(map(str, budgets))} iterations" if budgets else "(none: evaluation.repair_iterations = 0)")
+          + " of the original NLP from the prediction (the returned point validated like a prediction, converged "
+          "or not); failing checks by count.", "", _markdown_feasibility(feas_rows, unit), "",
           "## Figures", "",
           "![trajectories](fig_trajectories.png)", "",
           "![continuity](fig_continuity.png)", "",
@@ -227,5 +317,6 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
           "![errors](fig_errors.png)", "", "![training](fig_training.png)", ""]
     path = out / "report.md"
     atomic_write_bytes(path, "\n".join(md).encode())
-    atomic_write_bytes(out / "report.json", json.dumps({"table": _table(runs), "jumps": jumps}, default=float).encode())
+    atomic_write_bytes(out / "report.json", json.dumps({"table": _table(runs), "feasibility": feas_rows, "jumps": jumps},
+                                                       default=float).encode())
     return path

@@ -34,6 +34,21 @@ def test_report_of_two_seeds(tmp_path, tiny_config):
     data = json.loads((out / "report.json").read_text())
     rows = {(r["model"], r["vs"]): r for r in data["table"]}
     assert rows[("regression", "original")]["runs"] == 2
+    # the controls of "vs guided" (last model only) and failed solves counted in their own column
+    assert rows[("gtl0_iter1", "rho0_warm")]["runs"] == rows[("gtl0_iter1", "guided_cold")]["runs"] == 2
+    assert ("regression", "rho0_warm") not in rows and all("failed" in r for r in data["table"])
+    assert "control: rho 0 from the prediction" in md and "control: rho from the cold guess" in md
+    # feasibility: every validator level, raw and after the repair (evaluation.repair_iterations = 5)
+    assert "## Feasibility" in md and "failing checks (raw)" in md and "<= 5 iterations" in md
+    for level in ("executable", "dynamic"):
+        assert f"raw: {level}" in md and f"repaired: {level}" in md
+    feas = {r["model"]: r for r in data["feasibility"]}
+    assert set(feas) >= {"regression", "gtl0_iter1"}
+    for m in ("regression", "gtl0_iter1"):
+        assert feas[m]["runs"] == feas[m]["repair_runs"] == 2 and feas[m]["repair_budget"] == [5]
+        assert set(feas[m]["raw"]) == set(feas[m]["repaired"]) == {"executable", "dynamic"}
+        assert 0 <= feas[m]["converged"][0] <= 1 and feas[m]["iterations_median"][0] <= 5
+        assert sum(feas[m]["raw_failed_checks"].values()) >= 1  # the tiny networks' predictions fail checks
     assert set(data["jumps"]) >= {"original optima", "prediction regression", "prediction gtl0_iter1"}
     # the sweep's solves are stored once: a second report solves nothing new
     from storage import RunDir
