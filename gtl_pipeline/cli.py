@@ -370,19 +370,13 @@ def inspect(path, as_json):
         click.echo(format_summary(summary))
 
 
-@main.command()
-@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
-@click.option("--tau", "tau_items", multiple=True, help="name=value, one per task parameter.")
-@click.option("--out", type=click.Path(dir_okay=False), help="Write X [L_T, p] and T to this .npz.")
-@click.option("--allow-extrapolation", is_flag=True, help="Predict for a task outside the ranges trained on.")
-@click.option("--json", "as_json", is_flag=True)
-@_fail_cleanly
-def predict(checkpoint, tau_items, out, allow_extrapolation, as_json):
-    """Predict the trajectory of one task with a trained network."""
+def _parse_tau_items(tau_items) -> dict[str, float]:
+    """--tau name=value items -> {name: value}: each name once, each value a finite number (UserError);
+    `gtl predict` and `gtl plan` parse tau with it."""
     import math
 
     given = {}
-    for item in tau_items:  # parsed before the checkpoint is loaded: a typo fails fast
+    for item in tau_items:
         name, sep, value = item.partition("=")
         name = name.strip()
         if not sep or not name:
@@ -396,6 +390,19 @@ def predict(checkpoint, tau_items, out, allow_extrapolation, as_json):
         if not math.isfinite(v):
             raise UserError(f"--tau {name}: must be a finite number, got {value!r}")
         given[name] = v
+    return given
+
+
+@main.command()
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--tau", "tau_items", multiple=True, help="name=value, one per task parameter.")
+@click.option("--out", type=click.Path(dir_okay=False), help="Write X [L_T, p] and T to this .npz.")
+@click.option("--allow-extrapolation", is_flag=True, help="Predict for a task outside the ranges trained on.")
+@click.option("--json", "as_json", is_flag=True)
+@_fail_cleanly
+def predict(checkpoint, tau_items, out, allow_extrapolation, as_json):
+    """Predict the trajectory of one task with a trained network."""
+    given = _parse_tau_items(tau_items)  # parsed before the checkpoint is loaded: a typo fails fast
 
     from gtl_pipeline.training import load_checkpoint
     from storage.checkpoints import verify_checkpoint
@@ -432,6 +439,102 @@ def predict(checkpoint, tau_items, out, allow_extrapolation, as_json):
                                "tau": dict(zip(names, tau[0].tolist())), "in_training_range": in_range},
                               indent=1, allow_nan=False))
 
+
+@main.command()
+@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), help="A checkpoint file.")
+@click.option("--run-dir", type=click.Path(exists=True, file_okay=False),
+              help="A run directory: its latest recorded checkpoint (or --iteration's) and its config.")
+@click.option("--iteration", "k", type=click.IntRange(0, None), default=None, help="With --run-dir: plan with W^k.")
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="For a checkpoint outside any run: the config it was trained with (its problem section gives "
+                   "U, extras and --repair).")
+@click.option("--tau", "tau_items", multiple=True, help="name=value, one per task parameter.")
+@click.option("--repair", is_flag=True, help="Solve the original NLP from the prediction, with a bounded budget.")
+@click.option("--repair-iterations", type=click.IntRange(1, 100000), default=5, show_default=True,
+              help="Solver iterations the repair may use.")
+@click.option("--allow-extrapolation", is_flag=True, help="Plan for a task outside the task ranges.")
+@click.option("--out", type=click.Path(dir_okay=False), help="Write the step's arrays (X, T, U, extras) to this .npz.")
+@click.option("--json", "as_json", is_flag=True, help="Print the step as one JSON object.")
+@_fail_cleanly
+def plan(checkpoint, run_dir, k, config_path, tau_items, repair, repair_iterations, allow_extrapolation, out,
+         as_json):
+    """One executable step for a task: the network's prediction, its torques and extras, optionally
+    repaired by a few iterations of the original NLP (gtl_pipeline/planner.py)."""
+    if bool(checkpoint) == bool(run_dir):
+        raise UserError("give exactly one of --checkpoint or --run-dir")
+    if k is not None and not run_dir:
+        raise UserError("--iteration: only with --run-dir (a checkpoint file is one iteration)")
+    if config_path and run_dir:
+        raise UserError("--config: only with --checkpoint outside a run (a run directory's own config is used)")
+    given = _parse_tau_items(tau_items)  # before anything is loaded: a typo fails fast
+
+    from gtl_pipeline.planner import PlanInputError, Planner, PlannerError
+
+    try:
+        planner = Planner.load(run_dir or checkpoint, iteration=k, problem_config=config_path, torch_threads=1)
+        step = planner.plan(given, repair=repair, repair_iterations=repair_iterations,
+                            allow_extrapolation=allow_extrapolation)
+    except PlannerError as exc:  # PlanInputError messages start with "tau": the flag is --tau
+        raise UserError(("--" if isinstance(exc, PlanInputError) else "") + _one_line(exc)) from None
+    if out:
+        arrays = {"X": step.X, "T": step.T, "X_predicted": step.X_predicted, "T_predicted": step.T_predicted,
+                  "tau": np.array(list(step.tau.values())), "param_names": np.array(list(step.tau)),
+                  "state_names": np.array(step.state_names)}
+        if step.U is not None:
+            arrays.update(U=step.U, control_names=np.array(step.control_names))
+        arrays.update({f"extra_{name}": v for name, v in (step.extras or {}).items()})
+        np.savez(out, **arrays)
+    if as_json:
+        d = step.to_dict()
+        d.update(checkpoint=planner.source, iteration=planner.iteration, moved_unit=planner.metric_unit)
+        click.echo(json.dumps(d, indent=1, allow_nan=False))
+        return
+    click.echo(_plan_summary(step, planner) + (f"\nwrote {out}" if out else ""))
+
+
+def _plan_summary(step, planner) -> str:
+    """A few readable lines of a Step (the arrays are in --json or --out)."""
+    tau = ", ".join(f"{n}={v:g}" for n, v in step.tau.items())
+    lines = [f"{planner.source} (iteration {planner.iteration}): {tau}",
+             f"prediction: T = {step.T_predicted:.4g} s, X [{step.X.shape[0]}, {step.X.shape[1]}], "
+             f"{step.latency_s * 1e3:.3f} ms" + ("" if step.in_range in (None, True) else " (extrapolated)")]
+    if step.repair_budget is not None:
+        unit = f" {planner.metric_unit}" if planner.metric_unit else ""
+        lines.append(f"repair: {'converged' if step.converged else 'NOT converged'} ({step.status}) in "
+                     f"{step.repair_iterations}/{step.repair_budget} iterations, {step.repair_cpu_s * 1e3:.1f} ms CPU; "
+                     f"moved {step.moved:.3g}{unit}; T = {step.T:.4g} s" + ("" if step.repaired else
+                                                                             "; X is the prediction"))
+    if step.U is None:
+        lines.append("U, extras: none (no problem options: give the run directory or --config)")
+    else:
+        extras = ", ".join(f"{k} {list(v.shape)}" for k, v in (step.extras or {}).items())
+        lines.append(f"U [{step.U.shape[0]}, {step.U.shape[1]}] ({', '.join(step.control_names)})"
+                     + (f"; extras: {extras}" if extras else ""))
+    return "\n".join(lines)
+
+
+@main.command("export")
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder (created).")
+@click.option("--format", "fmt", type=click.Choice(["torchscript", "onnx", "all"]), default="all", show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print predictor.json's content.")
+@_fail_cleanly
+def export_cmd(checkpoint, out_dir, fmt, as_json):
+    """Export a checkpoint's predictor (tau -> X, T in physical units) as TorchScript and/or ONNX, each
+    checked against the network to 1e-6 (gtl_pipeline/export.py; the C-callable path is documented there)."""
+    from gtl_pipeline.export import FORMATS, ExportError, export_checkpoint
+
+    try:
+        summary = export_checkpoint(checkpoint, out_dir, FORMATS if fmt == "all" else (fmt,))
+    except ExportError as exc:
+        raise UserError(_one_line(exc)) from None
+    if as_json:
+        _echo_json(summary)
+        return
+    for name, info in summary["files"].items():
+        click.echo(f"{name}: {Path(out_dir) / info['file']} (max error vs the network {info['max_abs_err']:.2g} "
+                   f"absolute, {info['max_scaled_err']:.2g} scaled)")
+    click.echo(f"wrote {Path(out_dir) / 'predictor.json'}")
 
 @main.command()
 @click.option("--run-dir", type=click.Path(exists=True, file_okay=False), help="Figure of a run's evaluation.")
