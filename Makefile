@@ -6,7 +6,7 @@ CONFIG ?= configs/swingup.yaml
 RUN_DIR ?= runs/$(basename $(notdir $(CONFIG)))
 STAMP   = $(VENV)/.installed
 
-.PHONY: setup test iteration evaluate inspect bench clean-venv
+.PHONY: setup test test-fast iteration evaluate inspect bench clean-venv
 
 $(BIN)/python:
 	@test -n "$(PYTHON)" || { echo "need python3.11 (or PYTHON=...)"; exit 1; }
@@ -23,6 +23,10 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# the edit-test loop: everything but the end-to-end runs and the walking solves (tests marked slow)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 iteration: $(STAMP)
 	$(BIN)/gtl iteration --config $(CONFIG) --run-dir $(RUN_DIR)

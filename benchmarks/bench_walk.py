@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bench_walk.py [--n 1000] [--n-warm 200] [--workers 2]
         [--config configs/talos_walk.yaml] [--out /tmp/bench_walk] [--set key=value ...]
+    .venv/bin/python benchmarks/bench_walk.py --levers --n 20   # every solver lever on the same tasks
+    .venv/bin/python benchmarks/bench_walk.py --build-times     # NLP build: SX, compiled, from the cache
 
 Each worker process builds the NLP once, then for every task: a cold solve (problem.initial_guess)
 and its Pinocchio validation (the bundle's validator, tolerances from the config); for the first
@@ -300,6 +302,30 @@ def elimination_counts(section: dict) -> dict:
     return out
 
 
+def build_times(section: dict) -> None:
+    """ProblemSolver build, wall and CPU s of the process (gcc runs in subprocesses: wall counts it),
+    from an empty and then a filled compiled-code cache, at -O1 and -O0, and the SX NLP."""
+    import tempfile
+
+    from gtl_pipeline.problems.registry import make_problem
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    runs = [("SX interpreter", {"codegen": "off"}, None)]
+    for flags in ("-O1", "-O0"):
+        cache = tempfile.mkdtemp(prefix="gtl-codegen-")
+        runs += [(f"compiled {flags}, empty cache", {"codegen": "on", "codegen_flags": [flags]}, cache),
+                 (f"compiled {flags}, from the cache", {"codegen": "on", "codegen_flags": [flags]}, cache)]
+    for name, solver, cache in runs:
+        if cache is not None:
+            os.environ["GTL_CODEGEN_CACHE"] = cache
+        os.environ.pop("GTL_CODEGEN_FLAGS", None)
+        pb = make_problem({**section, "solver": {**(section.get("solver") or {}), **solver}})
+        c0, t0 = time.process_time(), time.perf_counter()
+        pb.build()
+        print(f"{name:32s} build {time.perf_counter() - t0:6.1f} s wall, {time.process_time() - c0:6.1f} CPU s of the process",
+              flush=True)
+
+
 def levers(section: dict, n: int, seed: int) -> None:
     """Every lever on the same n tasks (and the same neighbours), one process, one after the other:
     ratios of median CPU s against the baseline measured in this run."""
@@ -370,6 +396,7 @@ def main():
     ap.add_argument("--set", nargs="*", default=[], help="problem option overrides key=value (YAML values)")
     ap.add_argument("--summary-only", action="store_true")
     ap.add_argument("--levers", action="store_true", help="the levers table on --n tasks (one process)")
+    ap.add_argument("--build-times", action="store_true", help="NLP build: SX, compiled from an empty / filled cache")
     a = ap.parse_args()
     from gtl_pipeline.config import load_config
 
@@ -377,6 +404,9 @@ def main():
     section = cfg.problem
     if a.levers:
         levers(dict(section), a.n, a.seed)
+        return
+    if a.build_times:
+        build_times(dict(section))
         return
     ts = cfg.make_problem().task_space
     os.makedirs(a.out, exist_ok=True)

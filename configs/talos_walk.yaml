@@ -42,14 +42,15 @@ problem:
   accel_weight: 0.0
   cost_scale: 100.0              # J0 [J], nominal cost (median J)
   T_scale: 0.1
-  solver:                        # problems/backends.py
-    backend: ipopt
-    codegen: auto                # per-block C, compiled once and cached (~/.cache/gtl-pipeline/codegen)
+  solver:                        # problems/backends.py; the levers: benchmarks/bench_walk.py --levers
+    backend: ipopt               # sqpmethod + osqp crashed, fatrop cannot detect stages in this NLP (README)
+    codegen: auto                # per-block C (-O1), compiled once and cached: 2.1x the SX interpreter
+    warm_mu_init: 1.0e-3         # guided solves from a trajectory: 20 instead of 30 iterations (20/20 validated)
     options:
-        mumps_pivot_order: 5         # METIS ordering: 2-4x faster per iteration than the default
-        tol: 1.0e-6
-        acceptable_tol: 1.0e-4
-        max_iter: 500
+      mumps_pivot_order: 5       # METIS ordering: 2-4x faster per iteration than the default
+      tol: 1.0e-6                # 1e-4 moves the returned optimum by 0.035 rad (median): above the 0.01 rad target
+      acceptable_tol: 1.0e-4
+      max_iter: 500
 gtl:
   method: gtl0
   n_tasks: 200           # ~1 CPU s per cold solve (docs/walking.md): 200 tasks take ~2 min on 2 cores

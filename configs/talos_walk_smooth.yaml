@@ -19,10 +19,10 @@ problem:
     backend: ipopt
     codegen: auto                # per-block C, compiled once and cached (~/.cache/gtl-pipeline/codegen)
     options:
-        mumps_pivot_order: 5
-        tol: 1.0e-6
-        acceptable_tol: 1.0e-4
-        max_iter: 500
+      mumps_pivot_order: 5
+      tol: 1.0e-6
+      acceptable_tol: 1.0e-4
+      max_iter: 500
 gtl:
   method: gtl0
   n_tasks: 200           # ~1 CPU s per cold solve (docs/walking.md): 200 tasks take ~2 min on 2 cores

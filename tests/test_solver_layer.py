@@ -121,6 +121,7 @@ def walking_pair():
     return compiled, sx
 
 
+@pytest.mark.slow
 def test_compiled_walking_nlp_reaches_the_sx_optimum(walking_pair):
     compiled, sx = walking_pair
     assert compiled.mode == "compiled" and sx.mode == "sx"
@@ -137,6 +138,7 @@ def test_compiled_walking_nlp_reaches_the_sx_optimum(walking_pair):
     assert 0 < ga.guide_distance < a.guide_distance if not np.isnan(a.guide_distance) else True
 
 
+@pytest.mark.slow
 def test_primal_lift_gives_the_stance_wrench_of_the_joints(walking_pair):
     """guess_from_trajectory of an optimum's samples carries the optimum's base motion and wrench."""
     compiled, _ = walking_pair
@@ -149,6 +151,7 @@ def test_primal_lift_gives_the_stance_wrench_of_the_joints(walking_pair):
         assert np.abs(G[key] - V[key]).max() < 0.3 * np.abs(S[key] - V[key]).max(), key
 
 
+@pytest.mark.slow
 def test_no_compiler_falls_back_to_the_interpreter_with_one_line(monkeypatch, capsys):
     from gtl_pipeline.problems.talos_walk import TalosWalkProblem
 

@@ -13,6 +13,8 @@ from gtl_pipeline.robots import (
 )
 from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
 
+pytestmark = pytest.mark.slow  # walking solves (make test-fast leaves them out)
+
 CONFIG = {"name": "talos_walk", "knots": 8, "L_T": 50}
 SMOOTH = {**CONFIG, "variant": "smooth"}
 # The 'linear_acceleration' scheme's samples are its interpolant (a linear, v quadratic, q cubic):
