@@ -12,10 +12,11 @@ BUNDLE = ProblemBundle(
     report_channels=("leg_left_5_joint", "leg_right_5_joint"),  # the ankle pitch joints (the paper's Fig. 3)
     sweep_parameter="step_length",
     smoke_options={"knots": 8, "L_T": 50, "interior_wrench": True},  # 8 knots: the wrench between knots too
-    # Ipopt on the compiled blocks (the default) and on the inlined SX graph; the trapezoidal scheme.
-    # sqpmethod (osqp crashes the process, qrqp does not finish) and fatrop (the NLP is not in stage
-    # order) are not compatible: benchmarks/bench_walk.py --levers records them.
-    solver_variants=({}, {"solver": {"codegen": "off"}}, {"scheme": "trapezoidal", "interior_wrench": False}),
+    # Ipopt on the compiled blocks (the default), with either scheme. The inlined SX graph (codegen
+    # off) is checked against the compiled blocks in tests/test_solver_layer.py. sqpmethod (osqp crashes
+    # the process, qrqp does not finish) and fatrop (the NLP is not in stage order) are not
+    # compatible: benchmarks/bench_walk.py --levers records them.
+    solver_variants=({}, {"scheme": "trapezoidal", "interior_wrench": False}),
     doc=__doc__,
 )
 
