@@ -4,6 +4,7 @@
         [--config configs/talos_walk.yaml] [--out /tmp/bench_walk] [--set key=value ...]
     .venv/bin/python benchmarks/bench_walk.py --levers --n 20   # every solver lever on the same tasks
     .venv/bin/python benchmarks/bench_walk.py --build-times     # NLP build: SX, compiled, from the cache
+    .venv/bin/python benchmarks/bench_walk.py --counters --n 6  # Ipopt's function-evaluation timers
 
 Each worker process builds the NLP once, then for every task: a cold solve (problem.initial_guess)
 and its Pinocchio validation (the bundle's validator, tolerances from the config); for the first
@@ -326,6 +327,27 @@ def build_times(section: dict) -> None:
               flush=True)
 
 
+def counters(section: dict, n: int, seed: int) -> None:
+    """Ipopt's own timers (CasADi's t_proc_nlp_*) summed over n cold solves, SX against compiled:
+    how much of a solve is function evaluation (the rest is Ipopt and the linear solver)."""
+    from gtl_pipeline.problems.registry import make_problem
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    for mode in ("off", "on"):
+        pb = make_problem({**section, "solver": {**(section.get("solver") or {}), "codegen": mode}})
+        S = pb.build()
+        tot, cpu = defaultdict(float), 0.0
+        for tau in pb.task_space.sample(n, seed):
+            r = S.solve(tau)
+            cpu += r.solve_time_s
+            for k, v in S._solver(False, None).stats().items():
+                if k.startswith("t_proc_nlp"):
+                    tot[k[7:]] += v
+        fe = sum(tot.values())
+        print(f"codegen {mode:3s}: {cpu / n:.3f} CPU s per solve, function evaluations {fe / n:.3f} s "
+              f"({100 * fe / cpu:.0f}%: " + ", ".join(f"{k} {v / n:.3f}" for k, v in sorted(tot.items())) + ")")
+
+
 def levers(section: dict, n: int, seed: int) -> None:
     """Every lever on the same n tasks (and the same neighbours), one process, one after the other:
     ratios of median CPU s against the baseline measured in this run."""
@@ -397,6 +419,7 @@ def main():
     ap.add_argument("--summary-only", action="store_true")
     ap.add_argument("--levers", action="store_true", help="the levers table on --n tasks (one process)")
     ap.add_argument("--build-times", action="store_true", help="NLP build: SX, compiled from an empty / filled cache")
+    ap.add_argument("--counters", action="store_true", help="Ipopt's function-evaluation timers, SX vs compiled (--n tasks)")
     a = ap.parse_args()
     from gtl_pipeline.config import load_config
 
@@ -407,6 +430,9 @@ def main():
         return
     if a.build_times:
         build_times(dict(section))
+        return
+    if a.counters:
+        counters(dict(section), a.n, a.seed)
         return
     ts = cfg.make_problem().task_space
     os.makedirs(a.out, exist_ok=True)
