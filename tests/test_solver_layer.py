@@ -135,7 +135,9 @@ def test_compiled_walking_nlp_reaches_the_sx_optimum(walking_pair):
     ga = compiled.solve(tau, Z_X=Z, Z_T=a.T, rho=1.0, x0=pb.guess_from_trajectory(tau, Z, a.T))
     gb = sx.solve(tau, Z_X=Z, Z_T=a.T, rho=1.0, x0=pb.guess_from_trajectory(tau, Z, a.T))
     assert ga.success and np.abs(ga.X - gb.X).max() < 1e-7 and ga.guide_distance == pytest.approx(gb.guide_distance, rel=1e-6)
-    assert 0 < ga.guide_distance < a.guide_distance if not np.isnan(a.guide_distance) else True
+    # the pull is real: the guided solution is closer to the targets (in the penalty's norm) than the optimum
+    D_opt = float(compiled._outputs(a.w, compiled.parameters(tau, Z_X=Z, Z_T=a.T, rho=1.0))[4])
+    assert 0 < ga.guide_distance < D_opt
 
 
 @pytest.mark.slow

@@ -16,7 +16,9 @@ from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
 pytestmark = pytest.mark.slow  # walking solves (make test-fast leaves them out)
 
 CONFIG = {"name": "talos_walk", "knots": 8, "L_T": 50}
-SMOOTH = {**CONFIG, "variant": "smooth"}
+# the smooth variant on the SX graph: its blocks (T a variable) would be one more compile for the suite;
+# compiled and SX evaluate the same NLP (tests/test_solver_layer.py)
+SMOOTH = {**CONFIG, "variant": "smooth", "solver": {"codegen": "off"}}
 # The 'linear_acceleration' scheme's samples are its interpolant (a linear, v quadratic, q cubic):
 # the default tolerances hold at 8 knots too (the 'smooth' variant's trapezoidal samples need more).
 TOL8 = {}

@@ -12,11 +12,12 @@ BUNDLE = ProblemBundle(
     report_channels=("leg_left_5_joint", "leg_right_5_joint"),  # the ankle pitch joints (the paper's Fig. 3)
     sweep_parameter="step_length",
     smoke_options={"knots": 8, "L_T": 50, "interior_wrench": True},  # 8 knots: the wrench between knots too
-    # Ipopt on the compiled blocks (the default), with either scheme. The inlined SX graph (codegen
-    # off) is checked against the compiled blocks in tests/test_solver_layer.py. sqpmethod (osqp crashes
+    # Ipopt on the compiled blocks (the default) with the linear-acceleration scheme, and on the SX
+    # graph with the trapezoidal one (the SX path is also checked against the compiled blocks in
+    # tests/test_solver_layer.py; SX here spares the suite one more compile). sqpmethod (osqp crashes
     # the process, qrqp does not finish) and fatrop (the NLP is not in stage order) are not
     # compatible: benchmarks/bench_walk.py --levers records them.
-    solver_variants=({}, {"scheme": "trapezoidal", "interior_wrench": False}),
+    solver_variants=({}, {"scheme": "trapezoidal", "interior_wrench": False, "solver": {"codegen": "off"}}),
     doc=__doc__,
 )
 
