@@ -352,7 +352,6 @@ def levers(section: dict, n: int, seed: int) -> None:
     """Every lever on the same n tasks (and the same neighbours), one process, one after the other:
     ratios of median CPU s against the baseline measured in this run."""
     from gtl_pipeline.problems.registry import make_problem
-    from gtl_pipeline.problems.talos_walk import transcription  # noqa: F401 (the walking blocks)
 
     ts = make_problem(section).task_space
     taus = ts.sample(n, seed)

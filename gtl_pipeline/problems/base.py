@@ -16,7 +16,6 @@ every problem: rho * D / (J / J0) is how hard the guidance pulls relative to opt
 from __future__ import annotations
 
 import math
-import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Callable, ClassVar
@@ -24,14 +23,6 @@ from typing import Callable, ClassVar
 import numpy as np
 
 from gtl_pipeline.checks import ConfigError, check, check_float, is_number
-
-def outcome_of(status: str) -> str:
-    if status == "Solve_Succeeded":
-        return "solved"
-    if status == "Solved_To_Acceptable_Level":
-        return "acceptable"
-    return "failed"
-
 
 # Keys every problem section accepts, whatever the problem (merge_options adds them to its defaults).
 # solve_time_limit_s: the backend's time limit for one solve (Ipopt's max_wall_time); a solve that runs

@@ -286,7 +286,7 @@ class BlockNLP:
         R, C, G, S, W = [], [], [], [], []
         for gi, sp in parts:
             grp = self.groups[gi]
-            nc, n, nnz = grp.kind.nc, grp.n, sp.nnz()
+            nc, nnz = grp.kind.nc, sp.nnz()
             rl, cl = (np.asarray(v) for v in sp.get_triplet())
             by_row: dict[int, np.ndarray] = {}
             for r in np.unique(rl):

@@ -17,7 +17,9 @@ Variants (option ``variant``; every option can still be overridden, see ``VARIAN
 * ``smooth`` (``configs/talos_walk_smooth.yaml``): the earlier 8-parameter problem (step length /
   width, clearance, T_min, T_max, thigh / shank scale, payload), torque^2 + posture regulariser.
 
-Transcription: trapezoidal collocation on ``knots`` intervals (N).  Inverse-dynamics form: per
+Transcription (``transcription.py``, as knot / interval / impact blocks that can be compiled):
+collocation on ``knots`` intervals (N) with the ``scheme`` of problems/schemes.py (linear
+acceleration for the energy variant, trapezoidal for smooth).  Inverse-dynamics form: per
 knot the joint positions q, velocities v and accelerations a (12 each), the base twist and spatial
 acceleration (6 + 6) and the stance wrench (6); the base pose is the inverse of the left-leg
 forward kinematics, the joint torques are the joint rows of the RNEA (explicit).  Impact:
@@ -461,7 +463,6 @@ class TalosWalkProblem(Problem):
 
     def guess_from_trajectory(self, tau, X, T) -> np.ndarray:
         """Resample an L_T-sample trajectory on the knots (accelerations by differentiation)."""
-        import casadi as ca
         t = self.task_space.as_dict(tau)
         T = float(np.clip(T, *self.duration_bounds(t)))
         X = np.asarray(X, float)
