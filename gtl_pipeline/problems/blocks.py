@@ -170,16 +170,17 @@ class BlockNLP:
         r, o, w = (list(t) for t in zip(*e))
         return ca.DM.triplet(r, o, w, self.n_g, grp.kind.nc * grp.n)
 
-    def _offset(self, p) -> ca.SX:
+    def _offset(self) -> ca.SX:
+        """b(p): the rows' offsets, SX of the NLP parameters."""
         b = ca.SX.zeros(self.n_g)
         for r, expr in self._offsets.items():
             b[r] = expr
-        return ca.substitute(b, self.p, p) if p is not self.p else b
+        return b
 
     # ---------------------------------------------------------------- SX evaluation
     def sx(self, w: ca.SX) -> tuple[ca.SX, ca.SX]:
         """(f, g) with every block inlined: one SX graph (the reference evaluation)."""
-        f, g = 0, self._offset(self.p)
+        f, g = 0, self._offset()
         for gi, grp in enumerate(self.groups):
             cs = []
             for i in range(grp.n):
@@ -232,7 +233,7 @@ class BlockNLP:
         P_all = ext["block_params"](p)
         P_all = [P_all] if isinstance(P_all, ca.MX) else list(P_all)
         f_tot = 0
-        g_tot = ca.Function("offsets", [self.p], [self._offset(self.p)])(p)
+        g_tot = ca.Function("offsets", [self.p], [self._offset()])(p)
         grad_tot = ca.MX(self.n_w, 1)
         jac_vals, hess_vals = [], []
         for gi, grp in enumerate(self.groups):
