@@ -94,7 +94,7 @@ def test_swingup(tmp_path, traj):
 @pytest.fixture(scope="module")
 def step():
     from gtl_pipeline.robots.legs_model import ModelCache
-    from gtl_pipeline.problems.talos_walk.synthetic import walking_reference
+    from tests.walking_reference import walking_reference
 
     cache = ModelCache()
     return cache, walking_reference(cache.get(), L_T=21, T=0.8)

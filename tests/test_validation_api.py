@@ -9,7 +9,7 @@ import pytest
 
 from gtl_pipeline.problems.registry import get_bundle
 from gtl_pipeline.problems.swingup.validator import SwingupTolerances, simulate_cartpole
-from gtl_pipeline.problems.talos_walk.synthetic import walking_reference
+from tests.walking_reference import walking_reference
 from gtl_pipeline.problems.talos_walk.validator import WalkingTolerances
 from gtl_pipeline.validation import validate_arrays, validate_batch
 from orchestrator.validate import find_run_config, validate_shard

@@ -10,7 +10,7 @@ import pytest
 from gtl_pipeline.robots import load_talos_legs, mirror_joints
 from gtl_pipeline.problems.talos_walk.validator import WalkingTolerances, morphology, stance_dynamics, validate_walking_trajectory
 from gtl_pipeline.robots.legs_model import ModelCache
-from gtl_pipeline.problems.talos_walk.synthetic import walking_reference
+from tests.walking_reference import walking_reference
 from gtl_pipeline.problems.talos_walk.validator import plastic_impact
 
 # The synthetic step is not periodic (its COM stays over the stance foot): periodicity is tested apart.

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 from gtl_pipeline.robots import LEG_JOINT_NAMES, SOLE_HALF_LENGTH
 from gtl_pipeline.robots.legs_model import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
 
-from .validator import morphology
+from .morphology import morphology
 
 
 def _short(name: str) -> str:

@@ -42,11 +42,10 @@ from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transc
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS
 
+from .ik import stance_ik
+from .morphology import F_SCALE, NJ, morphology
 from .profile import swing_profile
 
-NJ = 12
-F_SCALE = 100.0  # stance wrench variables are in units of 100 N (N m)
-L_SCALE = 10.0  # impact impulse variables are in units of 10 N s
 SQRT2 = math.sqrt(2.0)
 
 TP = TaskParameter
@@ -94,8 +93,6 @@ LEGACY8_RANGES = {
     "payload_mass": [0.0, 10.0],
 }
 TASK_SETS = {"gait16": (GAIT16_TASK_SPACE, GAIT16_RANGES), "legacy8": (LEGACY8_TASK_SPACE, LEGACY8_RANGES)}
-# kept for importers of the earlier module
-DEFAULT_TASK_SPACE, DEFAULT_RANGES = GAIT16_TASK_SPACE, GAIT16_RANGES
 
 OPTIONS = {
     "name": "talos_walk",
@@ -434,9 +431,6 @@ class TalosWalkProblem(Problem):
 
         from gtl_pipeline.robots.legs_model import ModelCache
 
-        from .synthetic import _ik
-        from .validator import morphology
-
         if getattr(self, "_ik_cache", None) is None:
             self._ik_cache = ModelCache(maxsize=4)
         wm = self._ik_cache.get(**morphology(t))
@@ -452,7 +446,7 @@ class TalosWalkProblem(Problem):
             b = 3 * s ** 2 - 2 * s ** 3
             target = pin.SE3(np.eye(3), np.array([-L + 2 * L * b, -W, float(req) + 0.005 * (0 < s < 1)]))
             try:
-                q = _ik(wm, q, target, base_z, np.array([-L / 2 + L * s, -sway * W]), iters=30, tol=1e-8)
+                q = stance_ik(wm, q, target, base_z, np.array([-L / 2 + L * s, -sway * W]), iters=30, tol=1e-8)
             except (RuntimeError, np.linalg.LinAlgError):
                 return None
             out[:, k] = q[wm.idx_q]

@@ -42,7 +42,7 @@ def _segments(parts: list[tuple[str, ca.SX]]) -> tuple[ca.SX, dict[str, slice]]:
 
 
 def transcribe(pb) -> Transcription:
-    from .problem import F_SCALE, L_SCALE
+    from .morphology import F_SCALE, L_SCALE
 
     o, N = pb.opts, pb.N
     scheme = get_scheme(o["scheme"])
@@ -274,7 +274,7 @@ def _outputs(pb, w, tau, tq, fns, scheme) -> dict:
     tn, morph, grav = tq["tn"], tq["morph"], tq["gravity"]
     T = V["T"]
     h = (tn["duration"] if pb.gait16 else T) / N
-    from .problem import F_SCALE, L_SCALE
+    from .morphology import F_SCALE, L_SCALE
     c_e, tr2 = float(o["effort_coefficient"]), float(o["torque_ref"]) ** 2
     q_ref = ca.DM(pb.q_reference())
     Q, Vv, A = V["q"], V["v"], V["a"]

@@ -45,11 +45,12 @@ import numpy as np
 import pinocchio as pin
 
 from gtl_pipeline.robots import GRAVITY, SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, mirror_joints
-from gtl_pipeline.robots.talos import ANKLE_HEIGHT, HIP_OFFSET, SHANK_LENGTH, THIGH_LENGTH, patient_morphology
+from gtl_pipeline.robots.talos import ANKLE_HEIGHT, HIP_OFFSET, SHANK_LENGTH, THIGH_LENGTH
 from gtl_pipeline.robots.legs_model import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
 from gtl_pipeline.validation.base import Validator
 from gtl_pipeline.validation.report import Tolerances, ValidationReport
 
+from .morphology import morphology
 from .profile import swing_profile
 
 
@@ -276,19 +277,6 @@ def impact_checks(wm: WalkingModel, sd: StanceDynamics, tol: WalkingTolerances, 
 
 def _rot_angle(R: np.ndarray) -> float:
     return float(np.linalg.norm(pin.log3(R)))
-
-
-# Task parameters (names of the problem's task space) -> keyword of talos.load_talos_legs.
-MORPHOLOGY_PARAMS = {"thigh_scale": "thigh_scale", "shank_scale": "shank_scale", "payload_mass": "payload_kg"}
-PATIENT_PARAMS = ("height", "weight", "thigh_length", "shank_length")
-
-
-def morphology(tau: Mapping[str, float]) -> dict:
-    """The morphology of a task (keywords of `talos.load_talos_legs`), read by the task space's own
-    parameter names: the patient parameters (height, weight, thigh / shank lengths) or the scales."""
-    if all(n in tau for n in PATIENT_PARAMS):
-        return patient_morphology(*(float(tau[n]) for n in PATIENT_PARAMS))
-    return {kw: float(tau[name]) for name, kw in MORPHOLOGY_PARAMS.items() if name in tau}
 
 
 def _task_value(tau: Mapping, name: str):
