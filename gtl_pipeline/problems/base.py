@@ -23,6 +23,7 @@ from typing import Callable, ClassVar
 import numpy as np
 
 from gtl_pipeline.checks import ConfigError, check, check_float, is_number
+from gtl_pipeline.problems.results import SolveResult  # noqa: F401 (part of the problem interface)
 
 # Keys every problem section accepts, whatever the problem (merge_options adds them to its defaults).
 # solve_time_limit_s: the backend's time limit for one solve (Ipopt's max_wall_time); a solve that runs
@@ -136,32 +137,6 @@ class Transcription:
     constraint_groups: list = field(default_factory=list)
     bound_groups: dict = field(default_factory=dict)
     cost_terms_fn: "ca.Function | None" = None  # (w, tau) -> the problem's cost split
-
-
-@dataclass
-class SolveResult:
-    """One solve, numpy only: small enough to send back from a worker process."""
-
-    X: np.ndarray
-    T: float
-    U: np.ndarray
-    status: str
-    outcome: str
-    iterations: int
-    solve_time_s: float  # CPU seconds of the solving process
-    wall_time_s: float
-    cost: float  # J, un-normalised
-    guide_distance: float  # D (NaN when unguided)
-    start: str = "cold"
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
-    scalars: dict[str, float] = field(default_factory=dict)
-    w: np.ndarray | None = None
-    lam_g: np.ndarray | None = None
-    lam_x: np.ndarray | None = None
-
-    @property
-    def success(self) -> bool:
-        return self.outcome != "failed"
 
 
 class Problem(ABC):

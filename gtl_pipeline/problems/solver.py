@@ -22,14 +22,17 @@ from __future__ import annotations
 import math
 import os
 import time
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import casadi as ca
 import numpy as np
 
 from gtl_pipeline.problems.backends import get_backend
-from gtl_pipeline.problems.base import Problem, SolveResult
 from gtl_pipeline.problems.blocks import CompileUnavailable, warn
+from gtl_pipeline.problems.results import SolveResult
+
+if TYPE_CHECKING:  # annotations only: base.py builds this solver (Problem.build), it is not imported back
+    from gtl_pipeline.problems.base import Problem
 
 
 def codegen_flags(spec: dict) -> tuple[str, ...]:
