@@ -1,4 +1,5 @@
-"""CasADi translation of the Talos legs model vs Pinocchio (default and scaled morphology)."""
+"""CasADi translation of the Talos legs model vs Pinocchio (default and scaled morphology, and the
+coupled patient-exoskeleton model at both ends of the height and weight ranges)."""
 import casadi as ca
 import numpy as np
 import pinocchio as pin
@@ -12,13 +13,20 @@ from gtl_pipeline.robots.casadi_dynamics import SymbolicModel
 
 TOL = 1e-9
 MORPHS = [(1.0, 1.0, 0.0), (1.12, 0.88, 7.5), (0.9, 1.1, 15.0)]
+# (height, weight, thigh_length, shank_length): the ends of the declared task space (problem.py)
+PATIENTS = [(1.50, 45.0, 0.32, 0.27), (1.95, 100.0, 0.44, 0.38), (1.50, 100.0, 0.44, 0.27), (1.95, 45.0, 0.32, 0.38)]
 
 
-@pytest.fixture(scope="module")
-def sym():
+def _patient(H, W, tl, sl):
+    """(keywords of load_talos_legs, the 11-entry CasADi morphology) of a patient."""
+    kw = talos.patient_morphology(H, W, tl, sl)
+    return kw, (kw["thigh_scale"], kw["shank_scale"], 0.0, *kw["upper_body"], H, W)
+
+
+def _functions(n):
     sm = SymbolicModel()
     q, v, a = ca.SX.sym("q", 19), ca.SX.sym("v", 18), ca.SX.sym("a", 18)
-    mo, wl, wr = ca.SX.sym("m", 3), ca.SX.sym("wl", 6), ca.SX.sym("wr", 6)
+    mo, wl, wr = ca.SX.sym("m", n), ca.SX.sym("wl", 6), ca.SX.sym("wr", 6)
     tau = sm.rnea(q, v, a, mo, fext={LEFT_SOLE_FRAME: wl, RIGHT_SOLE_FRAME: wr})
     out = [tau]
     for fr in (LEFT_SOLE_FRAME, RIGHT_SOLE_FRAME, "leg_left_4_joint"):
@@ -28,6 +36,16 @@ def sym():
     fp = sm.forward_pass(q, v, a, mo, gravity=False)
     out += list(sm.frame_motion(fp, LEFT_SOLE_FRAME))
     return sm, ca.Function("all", [q, v, a, mo, wl, wr], out)
+
+
+@pytest.fixture(scope="module")
+def sym():
+    return _functions(3)
+
+
+@pytest.fixture(scope="module")
+def sym_patient():
+    return _functions(11)
 
 
 def _random_state(model, rng):
@@ -50,10 +68,51 @@ def test_model_structure():
 
 @pytest.mark.parametrize("morph", MORPHS)
 def test_against_pinocchio(sym, morph):
-    sm, F = sym
-    model = load_talos_legs(*morph)
+    _compare(sym[1], load_talos_legs(*morph), morph, np.random.default_rng(int(morph[2] * 10)))
+
+
+@pytest.mark.parametrize("patient", PATIENTS)
+def test_patient_model_against_pinocchio(sym_patient, patient):
+    """The coupled model (stretched links, the patient's HAT and legs) at the corners of the ranges."""
+    kw, m11 = _patient(*patient)
+    model = load_talos_legs(**kw)
+    _compare(sym_patient[1], model, m11, np.random.default_rng(7))
+    mass = np.asarray(sym_patient[0].total_mass(ca.DM(m11))).item()
+    assert mass == pytest.approx(sum(I.mass for I in model.inertias), abs=1e-9)
+
+
+def test_patient_model_is_the_whole_patient():
+    """Whole patient mass (Winter's fractions sum to 1: HAT 0.678 + 2 x (0.100 + 0.0465 + 0.0145)),
+    exoskeleton links heavier with longer segments, the patient's legs mirror-symmetric."""
+    H, W = 1.75, 80.0
+    for tl, sl in ((0.32, 0.27), (0.44, 0.38)):
+        kw, _ = _patient(H, W, tl, sl)
+        model = load_talos_legs(**kw)
+        kw.pop("patient_legs")
+        hat_only = load_talos_legs(**kw)
+        added = sum(I.mass for I in model.inertias) - sum(I.mass for I in hat_only.inertias)
+        exo_stretch = sum(hat_only.inertias[hat_only.getJointId(n)].mass * (s - 1)
+                          for names, s in ((talos.THIGH_BODIES, kw["thigh_scale"]), (talos.SHANK_BODIES, kw["shank_scale"]))
+                          for n in names)
+        assert added == pytest.approx(2 * 0.161 * W + exo_stretch, abs=1e-9)
+        assert kw["upper_body"][0] + 2 * 0.161 * W == pytest.approx(W)
+    short, tall = (load_talos_legs(**_patient(H, W, tl, sl)[0]) for tl, sl in ((0.32, 0.27), (0.44, 0.38)))
+    j = short.getJointId("leg_left_3_joint")
+    assert tall.inertias[j].mass > short.inertias[j].mass and tall.inertias[j].inertia[0, 0] > short.inertias[j].inertia[0, 0]
+    for n in ("3", "4"):  # thigh, shank: mirror images (the URDF feet are not quite: COM y -0.2 mm on both)
+        Il, Ir = (short.inertias[short.getJointId(f"leg_{side}_{n}_joint")] for side in ("left", "right"))
+        assert Il.mass == pytest.approx(Ir.mass) and Il.lever[1] == pytest.approx(-Ir.lever[1], abs=1e-12)
+
+
+def test_motor_constants_from_effort_limits():
+    K = talos.motor_constants()
+    lim = talos.joint_limits()["tau_max"]
+    np.testing.assert_allclose(K / lim, 10.0 / 160.0)
+    assert K[3] == pytest.approx(18.75) and K[0] == pytest.approx(6.25)
+
+
+def _compare(F, model, morph, rng):
     data = model.createData()
-    rng = np.random.default_rng(int(morph[2] * 10))
     for _ in range(5):
         q, v, a = _random_state(model, rng)
         wl, wr = rng.normal(size=6) * 100, rng.normal(size=6) * 100

@@ -8,7 +8,10 @@ symbolically (see robots/talos.py for its meaning), so an NLP built once can be 
 morphology: ``morph = (thigh_scale, shank_scale, payload_kg)`` keeps the robot's aggregated upper
 body; the 9-vector ``(thigh_scale, shank_scale, payload_kg, m, c_x, c_z, I_xx, I_yy, I_zz)``
 replaces it by the (symmetrised) pelvis link plus a body of mass m, COM (c_x, 0, c_z) and principal
-inertia diag(I) (`talos.load_talos_legs(..., upper_body=...)`).  ``gravity`` may be a 3-vector
+inertia diag(I) (`talos.load_talos_legs(..., upper_body=...)`); the 11-vector ``(..., H, W)`` is the
+coupled patient-exoskeleton model: the same plus the thigh and shank links stretched with their
+scales and the patient's legs of height H and weight W on the leg links
+(`talos.load_talos_legs(..., patient_legs=(H, W))`).  ``gravity`` may be a 3-vector
 (the gravity acceleration in the world frame, e.g. on a slope) instead of True / False.
 
 Conventions are Pinocchio's: q = [base xyz, quaternion xyzw, 12 joints], v/a = [base linear, base
@@ -140,6 +143,7 @@ class _Joint:
     Ic: np.ndarray
     com_scale: int
     idx_v: int
+    foot: bool = False
 
 
 class SymbolicModel:
@@ -167,6 +171,7 @@ class SymbolicModel:
                     Ic=I.inertia.copy(),
                     com_scale=1 if names[i] in talos.THIGH_BODIES else 2 if names[i] in talos.SHANK_BODIES else 0,
                     idx_v=int(jm.idx_v),
+                    foot=names[i] in talos.FOOT_BODIES,
                 )
             )
             if short not in _AXES and short != "JointModelFreeFlyer":
@@ -194,22 +199,35 @@ class SymbolicModel:
         return morph[0], morph[1], morph[2]
 
     @staticmethod
-    def _upper_body(morph):
-        """(m, c_x, c_z, Ixx, Iyy, Izz) of a 9-entry morphology, None for the robot's own upper body."""
+    def _size(morph):
         if morph is None:
-            return None
+            return 3
         n = morph.numel() if hasattr(morph, "numel") else len(morph)
-        if n == 3:
+        if n not in (3, 9, 11):
+            raise ValueError(f"morph must have 3, 9 or 11 entries, got {n}")
+        return n
+
+    @classmethod
+    def _upper_body(cls, morph):
+        """(m, c_x, c_z, Ixx, Iyy, Izz) of a 9- or 11-entry morphology, None for the robot's own upper body."""
+        return None if cls._size(morph) == 3 else tuple(morph[i] for i in range(3, 9))
+
+    @classmethod
+    def _patient_legs(cls, morph):
+        """The patient's leg segments (`talos.patient_leg_segments`) of an 11-entry morphology, else None."""
+        if cls._size(morph) != 11:
             return None
-        if n != 9:
-            raise ValueError(f"morph must have 3 or 9 entries, got {n}")
-        return tuple(morph[i] for i in range(3, 9))
+        st, ss = morph[0], morph[1]
+        return talos.patient_leg_segments(morph[9], morph[10], talos.THIGH_LENGTH * st, talos.SHANK_LENGTH * ss)
 
     def total_mass(self, morph=None):
-        ub = self._upper_body(morph)
-        if ub is None:
-            return self.total_mass_default + self._morph(morph)[2]
-        return self.legs_mass + self._pelvis[0] + self._morph(morph)[2] + ub[0]
+        """Sum of the body masses of the morphology (symbolic where it is)."""
+        legs = self._patient_legs(morph)
+        tot = 0
+        for i in range(1, self.njoints):
+            for m, _, _ in self._inertias(i, morph, legs):
+                tot = tot + m
+        return tot
 
     def _placement(self, i, morph):
         J = self._joints[i]
@@ -218,10 +236,25 @@ class SymbolicModel:
         p = ca.vertcat(*[float(x) * s if float(x) != 0.0 else 0.0 for x in J.p])
         return (ca.DM(J.R) if not np.allclose(J.R, np.eye(3)) else ca.DM.eye(3), p)
 
-    def _inertias(self, i, morph):
+    def _inertias(self, i, morph, legs=None):
+        """[(mass, COM, rotational inertia about the COM)] of the bodies rigidly attached to joint i.
+        ``legs``: `_patient_legs(morph)` (computed once per call of the caller)."""
         J = self._joints[i]
         st, ss, mp = self._morph(morph)
         s = 1.0 if J.com_scale == 0 else (st if J.com_scale == 1 else ss)
+        if legs is None and self._size(morph) == 11:
+            legs = self._patient_legs(morph)
+        if J.kind != "ff" and legs is not None:  # the coupled model: stretched links + the patient's segments
+            seg = "foot" if J.foot else {1: "thigh", 2: "shank"}.get(J.com_scale)
+            if J.com_scale:
+                m, c, Ic = talos.stretch_inertia(J.mass, J.com, J.Ic, s, xp=ca)
+                terms = [(m, c, Ic)]
+            else:
+                terms = [(J.mass, ca.DM(J.com), ca.DM(J.Ic))]
+            if seg is not None:
+                pm, cx, cz, ixx, iyy, izz = legs[seg]
+                terms.append((pm, ca.vertcat(cx, 0.0, cz), ca.diag(ca.vertcat(ixx, iyy, izz))))
+            return terms
         c = ca.vertcat(float(J.com[0]), float(J.com[1]), float(J.com[2]) * s)
         if J.kind != "ff":
             return [(J.mass, c, ca.DM(J.Ic))]
@@ -281,8 +314,9 @@ class SymbolicModel:
     def com(self, q, morph=None, base=None):
         oM = self.forward_kinematics(q, morph, base)
         tot, acc = 0, 0
+        legs = self._patient_legs(morph)
         for i in range(1, self.njoints):
-            for m, c, _ in self._inertias(i, morph):
+            for m, c, _ in self._inertias(i, morph, legs):
                 acc = acc + m * (oM[i][1] + mv(oM[i][0], c))
                 tot = tot + m
         return acc / tot
@@ -366,9 +400,10 @@ class SymbolicModel:
         fp = fp if fp is not None else self.forward_pass(q, v, a, morph, base, gravity)
         oM, liM, vel, acc = fp
         f = [None] * self.njoints
+        legs = self._patient_legs(morph)
         for i in range(1, self.njoints):
             fi = None
-            for m, c, Ic in self._inertias(i, morph):
+            for m, c, Ic in self._inertias(i, morph, legs):
                 Ia = inertia_apply(m, c, Ic, acc[i])
                 Iv = inertia_apply(m, c, Ic, vel[i])
                 vx = motion_cross_force(vel[i], Iv)

@@ -69,20 +69,23 @@ class ModelCache:
     @staticmethod
     def key(morph: dict) -> tuple:
         k = tuple(round(float(morph[k]), 9) for k in ("thigh_scale", "shank_scale", "payload_kg"))
-        ub = morph.get("upper_body")
-        return k if ub is None else k + tuple(round(float(x), 9) for x in ub)
+        ub, legs = morph.get("upper_body"), morph.get("patient_legs")
+        k = k if ub is None else k + tuple(round(float(x), 9) for x in ub)
+        return k if legs is None else k + ("patient_legs",) + tuple(round(float(x), 9) for x in legs)
 
     def get(self, thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0,
-            upper_body: tuple | None = None) -> "WalkingModel":
+            upper_body: tuple | None = None, patient_legs: tuple | None = None) -> "WalkingModel":
         """The model of one morphology (the arguments of `talos.load_talos_legs`)."""
         k = self.key({"thigh_scale": thigh_scale, "shank_scale": shank_scale, "payload_kg": payload_kg,
-                      "upper_body": upper_body})
+                      "upper_body": upper_body, "patient_legs": patient_legs})
         if k not in self._models:
             if len(self._models) >= self.maxsize:
                 self._models.pop(next(iter(self._models)))
             kw = {"thigh_scale": k[0], "shank_scale": k[1], "payload_kg": k[2]}
-            if len(k) > 3:
-                kw["upper_body"] = k[3:]
+            if upper_body is not None:
+                kw["upper_body"] = k[3:9]
+            if patient_legs is not None:
+                kw["patient_legs"] = k[-2:]
             self._models[k] = WalkingModel(self.loader(**kw))
         return self._models[k]
 

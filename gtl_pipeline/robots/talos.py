@@ -12,6 +12,11 @@ Morphology (see docs/walking.md):
   placement and the shank link.  Link masses and rotational inertias about their COM are kept.
 - ``payload_kg`` is a point mass rigidly attached to the pelvis (base) at ``PAYLOAD_OFFSET`` in the
   base frame (on the torso, in the sagittal plane: left/right symmetry is kept).
+- ``patient_legs = (height, weight)`` (the coupled patient-exoskeleton model, `patient_morphology`):
+  the exoskeleton's thigh and shank links are stretched along the leg by their scale (constant
+  density: mass x s, COM z x s, second moments along the leg x s^3, see `stretch_inertia`), and the
+  patient's thigh, shank and foot (Winter's tables, `patient_leg_segments`) are rigidly attached to
+  the thigh, shank and foot links of both legs.
 """
 from __future__ import annotations
 
@@ -48,6 +53,7 @@ THIGH_SCALED_JOINTS = ("leg_left_4_joint", "leg_right_4_joint")  # placement: hi
 SHANK_SCALED_JOINTS = ("leg_left_5_joint", "leg_right_5_joint")  # placement: knee -> ankle
 THIGH_BODIES = ("leg_left_3_joint", "leg_right_3_joint")  # bodies carried by these joints
 SHANK_BODIES = ("leg_left_4_joint", "leg_right_4_joint")
+FOOT_BODIES = ("leg_left_6_joint", "leg_right_6_joint")  # ankle roll: the foot link (sole frame below it)
 
 PAYLOAD_OFFSET = np.array([0.0, 0.0, 0.20])  # payload COM in the base (pelvis) frame [m]
 
@@ -67,6 +73,22 @@ HIP_OFFSET = np.array([-0.02, 0.085, -0.27105])  # left hip (leg_left_1_joint) i
 # radius ~0.35 L, an assumption stated in docs/walking.md).
 WINTER_HAT = {"mass_fraction": 0.678, "length_fraction": 0.288, "com_fraction": 0.626,
               "gyration_transverse": 0.496, "gyration_vertical": 0.25}
+# The patient's legs, same source (Table 4.1, per leg): thigh (greater trochanter -> femoral
+# condyles) 0.100 W, COM 0.433 of the length from the proximal end, radius of gyration about the COM
+# 0.323 L; leg / shank (femoral condyles -> medial malleolus) 0.0465 W, 0.433, 0.302 L; foot
+# (lateral malleolus -> head of metatarsal II) 0.0145 W, COM 0.50, 0.475 L.  The segment lengths of
+# the thigh and shank are the task's (the exoskeleton is adjusted to the patient).  The foot segment
+# runs from the malleolus, 0.039 H above the sole (Fig. 4.1), to the head of metatarsal II on the
+# sole, FOOT_REACH = 0.5 of the foot length 0.152 H (Fig. 4.1) ahead of the ankle (an assumption:
+# Winter gives the foot length, not this point).  The table has no radius of gyration about the long
+# axis of a segment: we take 0.15 L (thigh) and 0.10 L (shank), cylinders of radius 0.21 L and 0.14 L
+# (assumed, docs/walking.md); the foot's 0.475 L is used about all three axes (assumed).
+WINTER_LEGS = {
+    "thigh": {"mass_fraction": 0.100, "com_fraction": 0.433, "gyration_transverse": 0.323, "gyration_axial": 0.15},
+    "shank": {"mass_fraction": 0.0465, "com_fraction": 0.433, "gyration_transverse": 0.302, "gyration_axial": 0.10},
+    "foot": {"mass_fraction": 0.0145, "com_fraction": 0.50, "gyration": 0.475, "length_fraction": 0.152,
+             "ankle_height_fraction": 0.039, "reach_fraction": 0.5},
+}
 
 
 def robots_dir() -> Path:
@@ -166,24 +188,77 @@ def upper_body_from_anthropometry(height, weight):
     return (m, float(HIP_OFFSET[0]), cz, it, it, iz)
 
 
+def patient_leg_segments(height, weight, thigh_length, shank_length) -> dict:
+    """The patient's thigh, shank and foot of ONE leg (Winter's tables, `WINTER_LEGS`), each as
+    ``(mass, c_x, c_z, Ixx, Iyy, Izz)`` in the frame of the exoskeleton link that carries it (thigh:
+    the hip pitch link, origin at the hip; shank: the knee link; foot: the ankle roll link, origin at
+    the ankle, sole ANKLE_HEIGHT below).  COM at c_y = 0 (on the leg axis: left/right symmetric),
+    principal axes along the link axes.  Plain arithmetic: floats or CasADi symbols."""
+    out = {}
+    for seg, L in (("thigh", thigh_length), ("shank", shank_length)):
+        w = WINTER_LEGS[seg]
+        m = w["mass_fraction"] * weight
+        it, ia = m * (w["gyration_transverse"] * L) ** 2, m * (w["gyration_axial"] * L) ** 2
+        out[seg] = (m, 0.0, -w["com_fraction"] * L, it, it, ia)
+    w = WINTER_LEGS["foot"]
+    reach = w["reach_fraction"] * w["length_fraction"] * height  # ankle -> head of metatarsal II (forward)
+    rise = w["ankle_height_fraction"] * height  # malleolus above the sole
+    length = (reach ** 2 + rise ** 2) ** 0.5
+    m = w["mass_fraction"] * weight
+    i = m * (w["gyration"] * length) ** 2
+    out["foot"] = (m, w["com_fraction"] * reach, -ANKLE_HEIGHT + (1 - w["com_fraction"]) * rise, i, i, i)
+    return out
+
+
+def stretch_inertia(mass: float, com: np.ndarray, Ic: np.ndarray, s, xp=None):
+    """A link of constant density stretched by ``s`` along its z axis (the leg): mass s m, COM
+    (c_x, c_y, s c_z), second moments S Sigma S s with S = diag(1, 1, s) (Sigma = tr(Ic)/2 I - Ic, about
+    the COM), rotational inertia tr(Sigma') I - Sigma'.  ``s`` may be a CasADi symbol: then ``xp`` is
+    casadi and the inertia comes back as an SX matrix."""
+    Sig = 0.5 * np.trace(Ic) * np.eye(3) - np.asarray(Ic, float)
+    S = [1.0, 1.0, s]
+    sig = [[s * S[i] * S[j] * float(Sig[i, j]) for j in range(3)] for i in range(3)]
+    tr = sig[0][0] + sig[1][1] + sig[2][2]
+    rows = [[(tr if i == j else 0.0) - sig[i][j] for j in range(3)] for i in range(3)]
+    c = [float(com[0]), float(com[1]), float(com[2]) * s]
+    if xp is None:
+        return float(mass) * s, np.array(c, float), np.array(rows, float)
+    return float(mass) * s, xp.vertcat(*c), xp.vertcat(*[xp.horzcat(*r) for r in rows])
+
+
 def patient_morphology(height: float, weight: float, thigh_length: float, shank_length: float) -> dict:
-    """Keywords of `load_talos_legs` for a patient (robot legs scaled to the patient's segments,
-    the robot's upper body replaced by the patient's HAT on the robot's pelvis)."""
+    """Keywords of `load_talos_legs` for a patient in the exoskeleton (the coupled model): robot legs
+    scaled to the patient's segments (link masses and inertias stretched with them), the robot's upper
+    body replaced by the patient's HAT on the robot's pelvis, the patient's legs on the leg links."""
     ub = tuple(float(x) for x in upper_body_from_anthropometry(float(height), float(weight)))
     return {"thigh_scale": float(thigh_length) / THIGH_LENGTH, "shank_scale": float(shank_length) / SHANK_LENGTH,
-            "payload_kg": 0.0, "upper_body": ub}
+            "payload_kg": 0.0, "upper_body": ub, "patient_legs": (float(height), float(weight))}
 
 
 def apply_morphology(
     model: pin.Model, thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0,
-    upper_body: tuple | None = None,
+    upper_body: tuple | None = None, patient_legs: tuple | None = None,
 ) -> pin.Model:
     """Return a copy of the (default-morphology) reduced model with the morphology applied.
 
     ``upper_body = (mass, com_x, com_z, Ixx, Iyy, Izz)`` replaces the robot's aggregated upper body:
     the base body becomes the (symmetrised) pelvis link plus this body (see
-    `upper_body_from_anthropometry`)."""
+    `upper_body_from_anthropometry`).  ``patient_legs = (height, weight)``: the thigh and shank links
+    stretched (`stretch_inertia`) and the patient's leg segments added (`patient_leg_segments`)."""
     m = model.copy()
+    if patient_legs is not None:
+        H, W = (float(x) for x in patient_legs)
+        segs = patient_leg_segments(H, W, THIGH_LENGTH * thigh_scale, SHANK_LENGTH * shank_scale)
+        for names, s, seg in ((THIGH_BODIES, thigh_scale, "thigh"), (SHANK_BODIES, shank_scale, "shank"),
+                              (FOOT_BODIES, 1.0, "foot")):
+            for n in names:
+                j = m.getJointId(n)
+                I = m.inertias[j]
+                if seg != "foot":
+                    ms, cs, Is = stretch_inertia(I.mass, I.lever, I.inertia, float(s))
+                    I = pin.Inertia(ms, cs, Is)
+                pm, cx, cz, ixx, iyy, izz = segs[seg]
+                m.inertias[j] = I + pin.Inertia(pm, np.array([cx, 0.0, cz]), np.diag([ixx, iyy, izz]))
     if upper_body is not None:
         mass, cx, cz, ixx, iyy, izz = (float(x) for x in upper_body)
         m.inertias[m.getJointId(BASE_JOINT_NAME)] = pelvis_inertia() + pin.Inertia(
@@ -194,6 +269,8 @@ def apply_morphology(
             M = m.jointPlacements[j]
             m.jointPlacements[j] = pin.SE3(M.rotation, M.translation * s)
     for names, s in ((THIGH_BODIES, thigh_scale), (SHANK_BODIES, shank_scale)):
+        if patient_legs is not None:
+            break  # stretched above
         for n in names:
             j = m.getJointId(n)
             I = m.inertias[j]
@@ -209,13 +286,30 @@ def apply_morphology(
 
 
 def load_talos_legs(thigh_scale: float = 1.0, shank_scale: float = 1.0, payload_kg: float = 0.0,
-                    upper_body: tuple | None = None) -> pin.Model:
+                    upper_body: tuple | None = None, patient_legs: tuple | None = None) -> pin.Model:
     """Free-flyer Talos reduced to its 12 leg joints (nq 19, nv 18), morphology applied."""
     if not (thigh_scale > 0 and shank_scale > 0 and payload_kg >= 0):
         raise ValueError("thigh_scale, shank_scale must be > 0 and payload_kg >= 0")
     if upper_body is not None and (len(upper_body) != 6 or not float(upper_body[0]) > 0):
         raise ValueError("upper_body must be (mass > 0, com_x, com_z, Ixx, Iyy, Izz)")
-    return apply_morphology(_reduced_base()[0], thigh_scale, shank_scale, payload_kg, upper_body)
+    if patient_legs is not None and (len(patient_legs) != 2 or not min(float(x) for x in patient_legs) > 0):
+        raise ValueError("patient_legs must be (height > 0, weight > 0)")
+    return apply_morphology(_reduced_base()[0], thigh_scale, shank_scale, payload_kg, upper_body, patient_legs)
+
+
+# Per-joint motor constants K_j [N m / sqrt(W)] at the joint (Joule losses u_j^2 / K_j^2).  The URDF
+# gives each joint's effort limit (leg_*_1/6: 100 N m, 2/3/5: 160, 4: 300), not its motor: we assume
+# one motor type behind gear ratios that set the peak torques, so K_j is proportional to the
+# effort limit (K = n K_motor, tau_max = n tau_motor: the Joule power at the peak torque, tau_max^2 /
+# K^2, is the same for every joint).  Normalised to K = 10 N m/sqrt(W) at 160 N m (the earlier
+# uniform 0.01 W/(N m)^2 at the hip roll / pitch and ankle pitch): K = 6.25 (100 N m), 18.75 (300).
+MOTOR_CONSTANT_REF = (10.0, 160.0)  # (K [N m/sqrt(W)], at this effort limit [N m])
+
+
+def motor_constants(model: pin.Model | None = None) -> np.ndarray:
+    """K_j [N m / sqrt(W)] of the 12 leg joints (LEG_JOINT_NAMES order), from the effort limits."""
+    K0, t0 = MOTOR_CONSTANT_REF
+    return K0 * joint_limits(model)["tau_max"] / t0
 
 
 def sole_patch_from_mesh(tol: float = 0.005) -> dict[str, float]:
