@@ -22,6 +22,18 @@ _REGISTRY: dict[str, str] = dict(BUILTIN)
 # Keys the orchestrator adds to the options a factory receives (a user may not set them).
 CONTEXT_KEYS = ("run_dir",)
 
+# Set in every worker of every backend (and in the plain array script): the solvers own the cores,
+# BLAS/torch threads inside a one-solver worker would only oversubscribe them.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def settle(fn, *args) -> None:
+    """Set a future's state unless another thread (a poller, a callback, shutdown) already did."""
+    try:
+        fn(*args)
+    except RuntimeError:  # InvalidStateError is a RuntimeError: already done or cancelled
+        pass
+
 
 @dataclass(frozen=True)
 class BackendSpec:

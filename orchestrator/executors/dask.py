@@ -26,7 +26,7 @@ from concurrent.futures import CancelledError, Executor, Future
 
 from gtl_pipeline.checks import ConfigError, check, check_float, check_int, check_mapping
 
-from .base import BackendSpec
+from .base import WORKER_ENV, BackendSpec, settle
 
 OPTIONS = {
     "scheduler": "address of a running Dask scheduler (tcp://host:8786); also `gtl run --scheduler`",
@@ -42,7 +42,6 @@ OPTIONS = {
 }
 JOBQUEUE_KINDS = {"slurm": "SLURMCluster", "pbs": "PBSCluster", "sge": "SGECluster", "lsf": "LSFCluster",
                   "oar": "OARCluster", "htcondor": "HTCondorCluster", "moab": "MoabCluster"}
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def _killed_worker_type() -> tuple[type[BaseException], ...]:
@@ -234,7 +233,7 @@ class DaskExecutor(Executor):
         with self._lock:
             entry = self._pending.get(key)
         if entry is not None and not entry[0].done():
-            _settle(entry[0].set_running_or_notify_cancel)
+            settle(entry[0].set_running_or_notify_cancel)
 
     def _land(self, dfut, cf: Future) -> None:
         with self._lock:
@@ -243,13 +242,13 @@ class DaskExecutor(Executor):
             result = dfut.result()
         except CancelledError:
             if not cf.cancel():
-                _settle(cf.set_exception, CancelledError(f"task {dfut.key} was cancelled"))
+                settle(cf.set_exception, CancelledError(f"task {dfut.key} was cancelled"))
             else:
-                _settle(cf.set_running_or_notify_cancel)
+                settle(cf.set_running_or_notify_cancel)
         except BaseException as exc:  # noqa: BLE001 - delivered through the future
-            _settle(cf.set_exception, exc)
+            settle(cf.set_exception, exc)
         else:
-            _settle(cf.set_result, result)
+            settle(cf.set_result, result)
 
     def _workers_of(self, keys) -> list[str]:
         keys = set(keys)
@@ -284,14 +283,6 @@ class DaskExecutor(Executor):
             self.client.close()
             if self.cluster is not None:
                 self.cluster.close()
-
-
-def _settle(fn, *args) -> None:
-    """Set a future's state unless another thread already did."""
-    try:
-        fn(*args)
-    except RuntimeError:  # InvalidStateError is a RuntimeError: already done or cancelled
-        pass
 
 
 def _connect(address=None, scheduler_file=None, timeout=10.0):

@@ -19,7 +19,7 @@ import threading
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
-from .base import BackendSpec
+from .base import WORKER_ENV, BackendSpec
 
 PARENT_POLL_S = 0.5
 _PR_SET_PDEATHSIG = 1
@@ -48,9 +48,7 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _init_worker(parent_pid: int | None = None) -> None:
-    # Solvers own the cores; BLAS/torch threads inside workers would only oversubscribe them.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
+    os.environ.update(WORKER_ENV)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
 

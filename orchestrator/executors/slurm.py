@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 import threading
 import time
 from concurrent.futures import Executor, Future
@@ -25,7 +26,8 @@ from pathlib import Path
 
 from gtl_pipeline.checks import ConfigError, check, check_choice, check_float, check_int, check_mapping, short_repr
 
-from .base import BackendSpec
+from .base import WORKER_ENV, BackendSpec, settle
+from .slurm_state import accounting_off, queue_watcher
 
 OPTIONS = {
     "cluster": "'slurm' (default) or 'local' (the same jobs as local processes: tests, laptops)",
@@ -44,7 +46,6 @@ OPTIONS = {
     "job_name": "Slurm job name (default 'gtl')",
 }
 DEFAULT_TIME_MIN = 60
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class SlurmJobLost(RuntimeError):
@@ -124,7 +125,6 @@ def folder_of(options: dict) -> Path:
 def sbatch_script(options: dict, n_shards: int, python: str | None = None) -> str:
     """The sbatch script submitit submits for an array of `n_shards` shard jobs (no Slurm needed)."""
     import shlex
-    import sys
 
     from submitit.slurm.slurm import _make_sbatch_string
 
@@ -156,8 +156,9 @@ class SubmititExecutor(Executor):
     """A `concurrent.futures.Executor` over a submitit executor: each submission a job, `submit_many`
     one job array; a thread polls the jobs and settles the futures (running once the job runs)."""
 
-    def __init__(self, executor, poll_s: float = 2.0):
+    def __init__(self, executor, poll_s: float = 2.0, watcher=None):
         self.executor, self.poll_s = executor, poll_s
+        self.watcher = watcher  # job states from squeue where sacct cannot answer (slurm_state.py)
         self._jobs: list[tuple[object, Future]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -178,6 +179,10 @@ class SubmititExecutor(Executor):
             with self.executor.batch():
                 delayed = [self.executor.submit(call, *a, **kw) for a, kw in calls]
             jobs = [d.job if hasattr(d, "job") else d for d in delayed]
+        if self.watcher is not None:
+            for job in jobs:
+                job.watcher = self.watcher
+                self.watcher.register_job(job.job_id)
         futures = [Future() for _ in jobs]
         with self._lock:
             self._jobs.extend(zip(jobs, futures))
@@ -207,21 +212,23 @@ class SubmititExecutor(Executor):
             done = job.done()
             if not done:
                 if not fut.running() and job.state in ("RUNNING", "COMPLETING"):
-                    _settle(fut.set_running_or_notify_cancel)
+                    settle(fut.set_running_or_notify_cancel)
                 return
             result = job.result()
         except Exception as exc:  # noqa: BLE001 - delivered through the future
             from submitit.core.utils import FailedJobError, UncompletedJobError
 
-            if isinstance(exc, FailedJobError):
-                _settle(fut.set_exception, ShardJobFailed(_last_error(str(exc), job)))
-            elif isinstance(exc, UncompletedJobError):
-                _settle(fut.set_exception, SlurmJobLost(f"job {job.job_id} ended without a result "
-                                                        f"(state {job.state}); logs: {job.paths.stderr}"))
+            if isinstance(exc, FailedJobError) and "Job not requeued because" not in str(exc):
+                settle(fut.set_exception, ShardJobFailed(_last_error(str(exc), job)))
+            elif isinstance(exc, (UncompletedJobError, FailedJobError)):  # no result, or out of requeues
+                lost = SlurmJobLost(f"job {job.job_id} ended without a result (state {job.state}); "
+                                    f"logs: {job.paths.stdout}, {job.paths.stderr}")
+                print(f"slurm: {lost}: a worker loss, resent (execution.max_resends)", file=sys.stderr, flush=True)
+                settle(fut.set_exception, lost)
             else:
-                _settle(fut.set_exception, exc)
+                settle(fut.set_exception, exc)
             return
-        _settle(fut.set_result, result)
+        settle(fut.set_result, result)
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         if self._closed:
@@ -236,9 +243,9 @@ class SubmititExecutor(Executor):
                 except Exception:  # noqa: BLE001 - best effort (scancel unavailable, job gone)
                     pass
                 if not fut.cancel():
-                    _settle(fut.set_exception, SlurmJobLost(f"job {job.job_id} was cancelled"))
+                    settle(fut.set_exception, SlurmJobLost(f"job {job.job_id} was cancelled"))
                 else:
-                    _settle(fut.set_running_or_notify_cancel)
+                    settle(fut.set_running_or_notify_cancel)
         self._stop.set()
         if wait and self._thread is not None:
             self._thread.join()
@@ -249,13 +256,6 @@ def _last_error(message: str, job) -> str:
     lines = [ln for ln in message.splitlines() if ln.strip() and not ln.startswith("-")]
     exc_lines = [ln for ln in lines if not ln.startswith((" ", "Traceback", "Job (task", "You can check", "or at"))]
     return f"{exc_lines[-1] if exc_lines else lines[-1]} (job {job.job_id}; log {job.paths.stderr})"
-
-
-def _settle(fn, *args) -> None:
-    try:
-        fn(*args)
-    except RuntimeError:  # already settled by another path
-        pass
 
 
 def create(workers: int, options: dict) -> Executor:
@@ -273,6 +273,8 @@ def create(workers: int, options: dict) -> Executor:
         except RuntimeError as exc:
             raise ConfigError(f"execution.options.cluster: {exc}") from None
         ex.update_parameters(**sbatch_parameters(options))
+        if accounting_off():  # sacct fails on every poll there: states from squeue instead
+            return SubmititExecutor(ex, poll_s=float(options.get("poll_s", 2.0)), watcher=queue_watcher())
     return SubmititExecutor(ex, poll_s=float(options.get("poll_s", 2.0)))
 
 
