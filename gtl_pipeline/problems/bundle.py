@@ -7,24 +7,12 @@ bundle up) imports no solver, no Pinocchio model and no matplotlib.
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
-
-def resolve(ref: str | Callable | type) -> Any:
-    """A "package.module:attribute" reference, imported; anything else is returned as is."""
-    if not isinstance(ref, str):
-        return ref
-    module, sep, attr = ref.partition(":")
-    if not sep:
-        raise ValueError(f"{ref!r}: expected 'package.module:attribute'")
-    obj = importlib.import_module(module)
-    for part in attr.split("."):
-        obj = getattr(obj, part)
-    return obj
+from gtl_pipeline.registry import resolve
 
 
 @dataclass(frozen=True)
