@@ -1,13 +1,13 @@
 """The backend interface and registry (see the package docstring)."""
 from __future__ import annotations
 
-import importlib
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from gtl_pipeline.checks import ConfigError
+from gtl_pipeline.registry import Registry
 
 # name -> module defining BACKEND_SPEC (imported on first use: a cluster library is only needed if used)
 BUILTIN = {
@@ -17,7 +17,10 @@ BUILTIN = {
     "dask": "orchestrator.executors.dask",
     "slurm": "orchestrator.executors.slurm",
 }
-_REGISTRY: dict[str, str] = dict(BUILTIN)
+# the registry problems and methods use too (gtl_pipeline/registry.py): plugin backends install as an
+# entry point in the group `gtl_pipeline.executors` ("name = package.module:BACKEND_SPEC")
+BACKENDS = Registry("executor", "execution.executor", {n: f"{m}:BACKEND_SPEC" for n, m in BUILTIN.items()},
+                    group="gtl_pipeline.executors")
 
 # Keys the orchestrator adds to the options a factory receives (a user may not set them).
 CONTEXT_KEYS = ("run_dir",)
@@ -107,17 +110,16 @@ class Backend:
 
 
 def register(name: str, module: str) -> None:
-    _REGISTRY[name] = module
+    """A backend module defining BACKEND_SPEC (or a "module:attr" reference to a BackendSpec)."""
+    BACKENDS.register(name, module if ":" in module else f"{module}:BACKEND_SPEC")
 
 
 def names() -> list[str]:
-    return sorted(_REGISTRY)
+    return BACKENDS.names()
 
 
 def get_backend(name: str) -> BackendSpec:
-    if name not in _REGISTRY:
-        raise ConfigError(f"execution.executor: unknown executor {name!r} (known: {', '.join(names())})")
-    return importlib.import_module(_REGISTRY[name]).BACKEND_SPEC
+    return BACKENDS.get(name)
 
 
 def check_execution(execution) -> BackendSpec:
