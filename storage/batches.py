@@ -14,7 +14,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 FORMAT_VERSION = 1
-OUTCOMES = ("solved", "acceptable", "failed")
+# infeasible: every start of a multi-start ended in the solver's local infeasibility (the task is kept,
+# X NaN; problems/multistart.py). Readers that want usable optima take CONVERGED, not "!= 'failed'".
+OUTCOMES = ("solved", "acceptable", "failed", "infeasible")
+CONVERGED = ("solved", "acceptable")
 # warm_iterate: from a stored primal-dual iterate; repair: the original NLP from Z on a bounded budget
 STARTS = ("cold", "warm", "cold_fallback", "warm_iterate", "repair")
 
@@ -291,6 +294,11 @@ class TrajectoryBatch(_Batch):
             bad = sorted(set(getattr(self, name).tolist()) - set(allowed))
             if bad:
                 raise ValueError(f"TrajectoryBatch.{name}: unknown values {bad}, expected one of {allowed}")
+
+    @property
+    def converged(self) -> np.ndarray:
+        """Rows whose solve converged (outcome in CONVERGED): neither 'failed' nor 'infeasible'."""
+        return np.isin(self.outcome, CONVERGED)
 
     def validate(self, meta: ShardMeta) -> "TrajectoryBatch":
         """Raise ValueError naming the field whose shape disagrees with meta."""
