@@ -5,25 +5,30 @@ problem:
   variant: energy        # 16 task parameters, energy cost (configs/talos_walk_smooth.yaml: the earlier 8-parameter one)
   knots: 20              # collocation intervals (21 knot points), 'linear_acceleration' scheme
   L_T: 200               # samples per trajectory (what the network outputs)
-  task_space:            # [low, high]; uniform sampling. All are NLP parameters (the NLP is built once).
-    height: [1.6, 1.9]           # m, patient: HAT COM height and inertia (Winter's tables)
-    weight: [55.0, 90.0]         # kg, patient: HAT mass 0.678 W
-    thigh_length: [0.35, 0.41]   # m, hip-knee
-    shank_length: [0.30, 0.35]   # m, knee-ankle
-    step_length: [0.08, 0.16]    # m, swing sole from x = -step_length to +step_length
-    step_width: [0.18, 0.22]     # m, lateral distance between the sole centres
-    duration: [0.7, 1.0]         # s, step duration (shorter steps with little sway: violent optima, docs)
-    clearance: [0.03, 0.07]      # m, swing sole above the terrain line at the apex
-    step_height: [0.0, 0.06]     # m, stairs: landing sole at +h, trailing one at -h
-    apex_timing: [0.4, 0.6]      # fraction of the step at the clearance apex
-    ground_slope: [-0.05, 0.05]  # rad, uphill > 0
-    pelvis_height: [0.91, 0.95]  # mean pelvis height / straight-leg pelvis height
-    trunk_pitch: [0.0, 0.08]     # rad, mean forward lean of the pelvis (upper body)
-    pelvis_sway: [0.20, 0.35]    # mean lateral pelvis shift towards the swing foot / step_width
-    pelvic_rotation: [0.0, 0.06] # rad, pelvis yaw at touchdown
-    touchdown_speed: [0.02, 0.10] # m/s, sole speed along the ground normal at touchdown
+  task_space:            # [low, high]: the DECLARED ranges in full (problem.py), uniform sampling. All are NLP
+                         # parameters (the NLP is built once). Tasks where the step cannot be done are kept
+                         # with outcome 'infeasible' (multistart below), never sampled around (docs/walking.md).
+    height: [1.50, 1.95]         # m, patient: HAT and foot geometry (Winter's tables)
+    weight: [45.0, 100.0]        # kg, patient: HAT 0.678 W, each leg 0.161 W (thigh, shank, foot)
+    thigh_length: [0.32, 0.44]   # m, hip-knee (exoskeleton and patient)
+    shank_length: [0.27, 0.38]   # m, knee-ankle
+    step_length: [0.04, 0.24]    # m, swing sole from x = -step_length to +step_length
+    step_width: [0.16, 0.26]     # m, lateral distance between the sole centres
+    duration: [0.45, 1.4]        # s, step duration
+    clearance: [0.01, 0.10]      # m, swing sole above the terrain line at the apex
+    step_height: [-0.05, 0.12]   # m, stairs: landing sole at +h, trailing one at -h
+    apex_timing: [0.3, 0.7]      # fraction of the step at the clearance apex
+    ground_slope: [-0.15, 0.15]  # rad, uphill > 0
+    pelvis_height: [0.85, 0.985] # mean pelvis height / straight-leg pelvis height
+    trunk_pitch: [-0.1, 0.2]     # rad, mean forward lean of the pelvis (upper body)
+    pelvis_sway: [0.0, 0.5]      # mean lateral pelvis shift towards the swing foot / step_width
+    pelvic_rotation: [-0.1, 0.2] # rad, pelvis yaw at touchdown
+    touchdown_speed: [0.0, 0.3]  # m/s, the LARGEST sole speed along the ground normal at touchdown (a bound)
   # Everything below repeats the 'energy' preset (problem.py VARIANTS) so that the config says it.
-  effort_coefficient: 0.01       # W/(N m)^2: Joule losses = 0.01 * integral ||u||^2 dt (joint-level K_m = 10 N m/sqrt(W))
+  effort_coefficient: 0.01       # W/(N m)^2 = 1/K^2 at a 160 N m joint: Joule losses = 0.01 * integral sum_j (w_j u_j)^2 dt
+  motor_constants: effort_limit  # K_j proportional to the URDF effort limit (w_j = 160 / tau_max_j; robots/talos.py)
+  touchdown: bound               # landing normal speed <= touchdown_speed: the impact loss decides the landing
+  multistart: {k: 3}             # original solves: best of 3 starts (half-sitting, IK, nearest solved neighbour)
   impact_weight: 1.0             # impact loss 1/2 dv^T M dv [J]
   friction_mu: 0.6               # inscribed pyramid |f_x|, |f_y| <= mu f_z / sqrt 2 (wrench and impulse)
   yaw_torque_mu: 0.02            # m, |t_z| <= 0.02 f_z (and for the impulse)

@@ -12,6 +12,12 @@ start='warm_iterate'), then the targets Z (guided tasks, start='warm'), then the
 its solves' iterates beside its output (storage/iterates.py) for the next iteration. A task shard
 with `repair_iterations` (the evaluation's repairs and its rho = 0 control) skips the ladder: one
 solve of the original NLP from Z, on that budget (start='repair'; -1: the solver's own, start='warm').
+
+A problem with ``problem.multistart`` (problems/multistart.py) solves each task of an ORIGINAL
+shard (no targets, no stored iterate, no repair) from k diverse starts, the earlier optima of this
+shard as its neighbour starts, and keeps the best-cost optimum; the spread is in the scalars
+``ms_*`` (NaN on rows solved otherwise), and a task that every start finds infeasible is kept with
+outcome 'infeasible'.
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gtl_pipeline.problems import multistart
 from gtl_pipeline.problems.base import Problem, SolveResult
 from gtl_pipeline.problems.registry import make_problem
 from gtl_pipeline.problems.solver import Iterate, ProblemSolver
@@ -131,22 +138,33 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
         raise ShardError(task_shard, f"task parameters {tmeta.param_names} do not match problem "
                                      f"{problem.name}'s {problem.task_space.names}")
     validate_task_batch(tmeta, tasks, problem.task_space.low, problem.task_space.high, task_shard)
-    rows, results = [], []
+    ms_spec = multistart.parse((getattr(problem, "opts", None) or {}).get("multistart"))
+    ms_names = multistart.scalar_names(ms_spec["k"]) if ms_spec else []
+    rows, results, solved = [], [], []
     for i, task_id in enumerate(tasks.task_id):
         pick = lambda a: None if a is None else a[i]  # noqa: E731
         Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
+        iterate = _iterate_of(tasks, i, solver)
         if tmeta.repair_iterations and Z_X is not None:  # the original NLP once from Z (evaluation's repairs)
             budget = tmeta.repair_iterations if tmeta.repair_iterations > 0 else None
             res = solver.solve(tasks.tau[i], x0=problem.guess_from_trajectory(tasks.tau[i], Z_X, Z_T),
                                max_iter=budget, start="repair" if budget else "warm")
+        elif ms_spec and not (Z_X is not None and tmeta.rho > 0) and iterate is None:
+            res, _ = multistart.solve_multistart(solver, tasks.tau[i], ms_spec, neighbours=solved)
         else:
             res = solver.solve_task(tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
-                                    iterate=_iterate_of(tasks, i, solver))
+                                    iterate=iterate)
+        if ms_names:  # every row of such a problem has the spread columns (NaN: not multi-started)
+            res.scalars = {**{n: float("nan") for n in ms_names}, **res.scalars}
+        if res.outcome in ("solved", "acceptable") and np.isfinite(res.X).all():
+            solved.append((np.asarray(tasks.tau[i], float), res.X, res.T))
         rows.append(result_row(task_id, tasks.tau[i], res, Z_X, Z_T, lam_X, lam_T))
         results.append(res)
         if progress is not None:
             progress(res.outcome)
-    meta = ShardMeta(**problem.describe(), iteration=tmeta.iteration, rho=tmeta.rho, gamma=tmeta.gamma,
+    desc = problem.describe()
+    desc["scalar_names"] = list(desc["scalar_names"]) + ms_names
+    meta = ShardMeta(**desc, iteration=tmeta.iteration, rho=tmeta.rho, gamma=tmeta.gamma,
                      repair_iterations=tmeta.repair_iterations)
     batch = TrajectoryBatch.from_rows(meta, rows)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -51,8 +51,8 @@ SQRT2 = math.sqrt(2.0)
 TP = TaskParameter
 GAIT16_TASK_SPACE = {
     # patient / exoskeleton morphology
-    "height": TP("height", 1.50, 1.95, "m", "patient height: HAT COM height and inertia (Winter's tables)"),
-    "weight": TP("weight", 45.0, 100.0, "kg", "patient weight: HAT mass 0.678 W (Winter's tables)"),
+    "height": TP("height", 1.50, 1.95, "m", "patient height: HAT and foot geometry (Winter's tables)"),
+    "weight": TP("weight", 45.0, 100.0, "kg", "patient weight: HAT 0.678 W, thigh / shank / foot 0.100 / 0.0465 / 0.0145 W"),
     "thigh_length": TP("thigh_length", 0.32, 0.44, "m", "hip-knee length of the (exoskeleton) leg"),
     "shank_length": TP("shank_length", 0.27, 0.38, "m", "knee-ankle length"),
     # gait features
@@ -67,15 +67,11 @@ GAIT16_TASK_SPACE = {
     "trunk_pitch": TP("trunk_pitch", -0.1, 0.2, "rad", "mean forward lean of the pelvis/trunk from the vertical"),
     "pelvis_sway": TP("pelvis_sway", 0.0, 0.5, "", "mean lateral pelvis shift towards the swing side / step_width"),
     "pelvic_rotation": TP("pelvic_rotation", -0.1, 0.2, "rad", "pelvis yaw at touchdown (the swing hip forward > 0)"),
-    "touchdown_speed": TP("touchdown_speed", 0.0, 0.3, "m/s", "landing softness: sole speed along the ground normal at touchdown"),
+    "touchdown_speed": TP("touchdown_speed", 0.0, 0.3, "m/s", "landing softness: the largest sole speed along the ground normal at touchdown"),
 }
-GAIT16_RANGES = {
-    "height": [1.6, 1.9], "weight": [55.0, 90.0], "thigh_length": [0.35, 0.41], "shank_length": [0.30, 0.35],
-    "step_length": [0.08, 0.16], "step_width": [0.18, 0.22], "duration": [0.7, 1.0], "clearance": [0.03, 0.07],
-    "step_height": [0.0, 0.06], "apex_timing": [0.4, 0.6], "ground_slope": [-0.05, 0.05],
-    "pelvis_height": [0.91, 0.95], "trunk_pitch": [0.0, 0.08], "pelvis_sway": [0.20, 0.35],
-    "pelvic_rotation": [0.0, 0.06], "touchdown_speed": [0.02, 0.10],
-}
+# Sampled by default: every declared range in full (issue 16; tasks where the step cannot be
+# done are recorded as 'infeasible', not sampled around).
+GAIT16_RANGES = {n: [p.low, p.high] for n, p in GAIT16_TASK_SPACE.items()}
 LEGACY8_TASK_SPACE = {
     "step_length": TP("step_length", 0.05, 0.20, "m",
                       "half stride: the swing sole goes from x = -step_length to +step_length"),
@@ -125,6 +121,10 @@ OPTIONS = {
     "position_limit_margin": None,  # rad, the NLP's joint range is the URDF one shrunk by this at both ends
     "posture_weight": None,      # posture regulariser towards half-sitting (units of effort * torque_ref^2)
     "torque_ref": 100.0,         # N m, scale converting the posture term to torque^2 units
+    "motor_constants": None,     # 'effort_limit': per-joint K_j proportional to the URDF effort limit
+                                 # (talos.motor_constants; effort_coefficient is 1/K^2 at 160 N m) | 'uniform'
+    "touchdown": None,           # 'bound': the landing sole's normal speed <= touchdown_speed (the impact
+                                 # loss decides the landing) | 'equality': = touchdown_speed
     "accel_weight": None,        # joint acceleration regulariser (same units)
     "jerk_weight": None,         # regulariser on the knot-to-knot acceleration changes (same units, s^2):
                                  # removes the alternating a_k mode that the trapezoidal scheme leaves free
@@ -133,6 +133,8 @@ OPTIONS = {
     "cost_scale": None,          # J0: nominal cost (measured median over the default task space)
     "store_cost_terms": True,    # extra 'cost_terms' [L_T, 6]: cumulative cost terms (COST_TERMS)
     "initial_guess": "half_sitting",  # cold start: 'half_sitting' | 'ik' (see initial_guess)
+    "multistart": None,          # {k, x_tol, cost_tol}: k diverse starts of the ORIGINAL problem's solves,
+                                 # the best-cost optimum kept (problems/multistart.py); None: one start
 }
 
 VARIANTS = {
@@ -140,12 +142,12 @@ VARIANTS = {
                "friction_model": "inscribed", "yaw_torque_mu": 0.02, "min_impulse": 0.0, "impulse_cop": True,
                "max_landing_speed": 1.0, "max_landing_angular_speed": 3.0, "interior_points": True,
                "interior_wrench": False, "position_limit_margin": 0.005, "posture_weight": 1e-3, "accel_weight": 0.0, "jerk_weight": 2e-6,
-               "cost_scale": 100.0},
+               "cost_scale": 100.0, "motor_constants": "effort_limit", "touchdown": "bound"},
     "smooth": {"scheme": "trapezoidal", "tasks": "legacy8", "cost": "smooth", "effort_coefficient": 1.0, "impact_weight": 0.0,
                "friction_model": "pyramid", "yaw_torque_mu": None, "min_impulse": 0.0, "impulse_cop": False,
                "max_landing_speed": 0.3, "max_landing_angular_speed": 1.0, "interior_points": False,
                "interior_wrench": False, "position_limit_margin": 0.0, "posture_weight": 0.1, "accel_weight": 1e-4, "jerk_weight": 0.0,
-               "cost_scale": 1600.0},
+               "cost_scale": 1600.0, "motor_constants": "uniform", "touchdown": "equality"},
 }
 COST_TERMS = ["effort", "impact_loss", "posture_reg", "accel_reg", "jerk_reg", "total"]
 
@@ -211,6 +213,11 @@ class TalosWalkProblem(Problem):
         check(isinstance(cs, (list, tuple)) and len(cs) == 2 * NJ and all(float(s) > 0 for s in cs),
               "problem.channel_scales", f"must be {2 * NJ} positive numbers")
         check(opts["initial_guess"] in ("half_sitting", "ik"), "problem.initial_guess", "must be 'half_sitting' or 'ik'")
+        check(opts["motor_constants"] in ("effort_limit", "uniform"), "problem.motor_constants",
+              "must be 'effort_limit' or 'uniform'")
+        check(opts["touchdown"] in ("bound", "equality"), "problem.touchdown", "must be 'bound' or 'equality'")
+        from gtl_pipeline.problems.multistart import parse as parse_multistart
+        parse_multistart(opts["multistart"])  # checked with the config
         supported, default_ranges = TASK_SETS[opts["tasks"]]
         ranges = dict(default_ranges)
         if opts["task_space"] is not None:
@@ -258,7 +265,8 @@ class TalosWalkProblem(Problem):
         if self.gait16:
             ub = talos.upper_body_from_anthropometry(tn["height"], tn["weight"])
             st, ss = tn["thigh_length"] / talos.THIGH_LENGTH, tn["shank_length"] / talos.SHANK_LENGTH
-            morph = ca.vertcat(st, ss, 0.0, *ub)
+            # the coupled patient-exoskeleton model (casadi_dynamics: the 11-entry morphology)
+            morph = ca.vertcat(st, ss, 0.0, *ub, tn["height"], tn["weight"])
             al = tn["ground_slope"]
             q = {"morph": morph, "L": tn["step_length"], "W": tn["step_width"], "c": tn["clearance"],
                  "h": tn["step_height"], "apex": tn["apex_timing"], "slope": al,
@@ -272,6 +280,13 @@ class TalosWalkProblem(Problem):
                  "fwd": ca.DM([1.0, 0, 0])}
         q["tn"] = tn
         return q
+
+    def effort_weights(self) -> np.ndarray:
+        """Per-joint factors w_j of the Joule losses effort_coefficient * sum_j (w_j u_j)^2: K_ref / K_j
+        (option motor_constants; ones when 'uniform')."""
+        if self.opts["motor_constants"] == "uniform":
+            return np.ones(NJ)
+        return talos.MOTOR_CONSTANT_REF[0] / talos.motor_constants()
 
     def duration_bounds(self, t: dict) -> tuple[float, float]:
         return (t["duration"], t["duration"]) if self.gait16 else (t["T_min"], t["T_max"])
@@ -325,7 +340,7 @@ class TalosWalkProblem(Problem):
         LF, RF = talos.LEFT_SOLE_FRAME, talos.RIGHT_SOLE_FRAME
         hl, hw = talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH
         corners = [ca.DM([sx * hl, sy * hw, 0.0]) for sx in (-1, 1) for sy in (-1, 1)]
-        nm = 9 if self.gait16 else 3
+        nm = 11 if self.gait16 else 3
         q, v, a = ca.SX.sym("q", NJ), ca.SX.sym("v", NJ), ca.SX.sym("a", NJ)
         vb, ab, f, morph = ca.SX.sym("vb", 6), ca.SX.sym("ab", 6), ca.SX.sym("f", 6), ca.SX.sym("morph", nm)
         grav = ca.SX.sym("grav", 3)
@@ -399,7 +414,18 @@ class TalosWalkProblem(Problem):
         return transcribe(self)
 
     # ------------------------------------------------------------------ guesses
-    def initial_guess(self, tau) -> np.ndarray:
+    def initial_guesses(self, tau) -> dict[str, np.ndarray]:
+        """The diverse cold starts of the multi-start policy (problems/multistart.py): the configured
+        cold guess first, then the other one ('half_sitting', 'ik'); an IK that fails is left out."""
+        first = self.opts["initial_guess"]
+        out = {first: self.initial_guess(tau)}
+        other = "ik" if first == "half_sitting" else "half_sitting"
+        g = self.initial_guess(tau, kind=other)
+        if g is not None:
+            out[other] = g
+        return out
+
+    def initial_guess(self, tau, kind: str | None = None) -> np.ndarray | None:
         """The cold start: option ``initial_guess`` 'half_sitting' (at rest at every knot) or 'ik'
         (inverse kinematics of a geometric step: the swing sole on the task's clearance profile, the
         pelvis level at the task's height, the COM moving from -L/2 to +L/2; velocities and
@@ -409,8 +435,10 @@ class TalosWalkProblem(Problem):
         q = np.tile(self.q_reference()[:, None], (1, N + 1))
         z = np.zeros((NJ, N + 1))
         v, a = z, z
-        if self.opts["initial_guess"] == "ik":
+        if (kind or self.opts["initial_guess"]) == "ik":
             qk = self._ik_guess(t)
+            if qk is None and kind is not None:
+                return None  # asked for explicitly (multi-start): no duplicate of the half-sitting guess
             if qk is not None:
                 T = 0.5 * sum(self.duration_bounds(t))
                 tk = np.linspace(0.0, T, N + 1)

@@ -431,7 +431,9 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
 
     # gait features of the 16-parameter task
     if "touchdown_speed" in tau:
-        viol["touchdown_speed"] = abs(float(vland.linear[2]) + float(tau["touchdown_speed"]))
+        # an upper bound on the landing sole's downward normal speed (problem option touchdown: 'bound';
+        # an 'equality' solution meets it too)
+        viol["touchdown_speed"] = max(0.0, -(float(vland.linear[2]) + float(tau["touchdown_speed"])))
     if "pelvic_rotation" in tau:
         viol["pelvic_rotation"] = abs(float(Rb[-1, 1, 0]) - math.sin(float(tau["pelvic_rotation"])))
     if "pelvis_height" in tau:

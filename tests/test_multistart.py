@@ -1,0 +1,96 @@
+"""The multi-start policy (problems/multistart.py): parsing, starts, distinct optima, best-of-k, infeasible.
+
+The solves use a small cart-pole swing-up (tens of ms each); the walking worker path is in
+tests/test_talos_walk.py."""
+import math
+
+import numpy as np
+import pytest
+
+from gtl_pipeline.checks import ConfigError
+from gtl_pipeline.problems import multistart as ms
+from gtl_pipeline.problems.base import SolveResult
+from gtl_pipeline.problems.registry import make_problem
+
+
+def test_parse():
+    assert ms.parse(None) is None and ms.parse(False) is None
+    assert ms.parse({}) == ms.DEFAULTS and ms.parse(True) == ms.DEFAULTS
+    assert ms.parse({"k": 5})["k"] == 5
+    for bad, field in (({"k": 0}, "k"), ({"k": True}, "k"), ({"k": 2.0}, "k"), ({"x_tol": -1}, "x_tol"),
+                       ({"kk": 3}, "kk"), ({"seed": 1.5}, "seed")):
+        with pytest.raises(ConfigError, match=f"problem.multistart.{field}"):
+            ms.parse(bad)
+    with pytest.raises(ConfigError, match="problem.multistart"):
+        ms.parse([3])
+    assert ms.scalar_names(2) == ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap", "ms_cost_0", "ms_cost_1"]
+
+
+def test_nearest_is_measured_in_normalised_task_space():
+    low, high = np.array([0.0, 0.0]), np.array([1.0, 100.0])
+    nb = [(np.array([0.5, 0.0]), "a", 1.0), (np.array([0.0, 30.0]), "b", 1.0), (np.array([0.1, 1.0]), "c", 1.0)]
+    # raw distances would pick b last; normalised, b (0.3) is nearer than a (0.5)
+    assert [x[1] for x in ms.nearest(np.array([0.0, 0.0]), nb, low, high, 3)] == ["c", "b", "a"]
+    assert ms.nearest(np.zeros(2), [], low, high, 2) == [] and ms.nearest(np.zeros(2), nb, low, high, 0) == []
+
+
+class _Pb:
+    p = 4  # two positions, two velocities
+
+
+def _res(cost, shift, outcome="solved", status="Solve_Succeeded"):
+    X = np.zeros((5, 4))
+    X[:, 0] = shift
+    return SolveResult(X=X, T=1.0, U=np.zeros((5, 1)), status=status, outcome=outcome, iterations=3,
+                       solve_time_s=1.0, wall_time_s=1.0, cost=cost, guide_distance=math.nan)
+
+
+def test_distinct_optima_and_spread():
+    rs = [_res(10.5, 0.0), _res(10.0, 0.3), _res(10.0001, 0.301), _res(math.nan, 0.0, "failed", "Maximum_Iterations_Exceeded")]
+    d = ms.distinct_optima(_Pb(), rs, x_tol=0.05, cost_tol=1e-3)
+    assert d == [10.0, 10.5]  # the 2nd and 3rd are one optimum; the failed start is not one
+    # same positions but a cost 5 % apart: two optima (cost_tol); far positions at equal cost: two as well
+    assert len(ms.distinct_optima(_Pb(), [_res(1.0, 0.0), _res(1.05, 0.0)], 0.05, 1e-3)) == 2
+    assert len(ms.distinct_optima(_Pb(), [_res(1.0, 0.0), _res(1.0, 0.2)], 0.05, 1e-3)) == 2
+    m = ms.MultiStart(["a", "b", "c", "d"], [10.5, 10.0, 10.0001, math.nan], [r.status for r in rs], d, best=1)
+    assert m.converged == 3 and not m.infeasible
+    assert m.first_gap == pytest.approx(0.05)
+    sc = m.scalars(5)
+    assert sc["ms_distinct"] == 2 and sc["ms_starts"] == 4 and math.isnan(sc["ms_cost_3"]) and math.isnan(sc["ms_cost_4"])
+    inf = ms.MultiStart(["a", "b"], [math.nan] * 2, ["Infeasible_Problem_Detected"] * 2, [], -1)
+    assert inf.infeasible and math.isnan(inf.first_gap)
+    # one start that merely ran out of iterations: failed, not infeasible
+    assert not ms.MultiStart(["a", "b"], [math.nan] * 2, ["Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded"],
+                             [], -1).infeasible
+
+
+@pytest.fixture(scope="module")
+def swingup():
+    pb = make_problem({"name": "swingup", "intervals": 20, "L_T": 40})
+    return pb, pb.build()
+
+
+def test_best_of_k_on_a_real_problem(swingup):
+    pb, solver = swingup
+    tau = np.array([0.3, 0.55, 1.5, 1.8, 0.3])
+    spec = {**ms.DEFAULTS, "k": 3, "perturbation": 0.3}
+    single = solver.solve(tau)
+    other = solver.solve(np.array([0.3, 0.55, 1.5, 1.8, -0.3]))  # swings the other way: a diverse start
+    res, m = ms.solve_multistart(solver, tau, spec, neighbours=[(np.array([0.3, 0.55, 1.5, 1.8, -0.3]), other.X, other.T)])
+    assert m.starts == ["cold:cold", "neighbour", "perturbed"]
+    assert res.outcome in ("solved", "acceptable") and res.start == "cold"
+    finite = [c for c in m.costs if math.isfinite(c)]
+    assert res.cost == min(finite) and res.cost <= single.cost * (1 + 1e-6)
+    assert res.solve_time_s >= sum([0.0]) and res.scalars["ms_converged"] == len(finite)
+    assert 1 <= res.scalars["ms_distinct"] <= len(finite)
+    assert res.scalars["ms_cost_0"] == pytest.approx(single.cost, rel=1e-6)  # the first start is the cold one
+    assert set(ms.scalar_names(3)) <= set(res.scalars) and "cost" not in res.scalars
+
+
+def test_infeasible_task_is_recorded_not_failed(swingup):
+    pb, solver = swingup
+    tau = np.array([2.0, 2.0, 0.5, 0.5, 0.0])  # heavy, long pole, half a second, 20 N: no swing-up exists
+    res, m = ms.solve_multistart(solver, tau, {**ms.DEFAULTS, "k": 2})
+    assert m.statuses == ["Infeasible_Problem_Detected"] * 2
+    assert res.outcome == "infeasible" and not np.isfinite(res.X).any() and math.isnan(res.cost)
+    assert res.scalars["ms_converged"] == 0 and res.w is None
