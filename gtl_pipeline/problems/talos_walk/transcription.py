@@ -100,7 +100,7 @@ def transcribe(pb) -> Transcription:
     if pb.gait16:
         parts += [("touchdown", vr[2] + td_s), ("pelvic_rotation", Rb[1] - rot_s)]
     c_knot, seg_k = _segments(parts)
-    e_knot = ca.sumsqr(uk) + float(o["posture_weight"]) * tr2 * ca.sumsqr(q - q_ref) + \
+    e_knot = ca.sumsqr(uk * ca.DM(pb.effort_weights())) + float(o["posture_weight"]) * tr2 * ca.sumsqr(q - q_ref) + \
         float(o["accel_weight"]) * tr2 * ca.sumsqr(a)
     f_knot = c_e * wtrap_s * h_k * e_knot / pb.cost_scale
     knot_kind = BlockKind("walk_knot", ca.Function("walk_knot", [z, pk], [f_knot, c_knot]), seg_k)
@@ -205,7 +205,7 @@ def transcribe(pb) -> Transcription:
             R("landing_speed", -vmax, vmax, "landing_speed")
             R("landing_angular_speed", -wmax, wmax, "landing_angular_speed")
             if pb.gait16:
-                R("touchdown", 0, 0, "touchdown_speed")
+                R("touchdown", 0, inf if o["touchdown"] == "bound" else 0, "touchdown_speed")  # v_z >= -speed
                 R("pelvic_rotation", 0, 0, "pelvic_rotation")
             E = lambda seg, lo, hi, name: nlp.rows(ge, 0, seg, lo, hi, name)  # noqa: E731
             E("impact_dynamics", 0, 0, "impact_dynamics")
@@ -281,7 +281,7 @@ def _outputs(pb, w, tau, tq, fns, scheme) -> dict:
     e_u, e_post, e_acc = [], [], []
     for k in range(N + 1):
         uk = fns["knot"](Q[:, k], Vv[:, k], A[:, k], V["vb"][:, k], V["ab"][:, k], V["f"][:, k] * F_SCALE, morph, grav)[3]
-        e_u.append(ca.sumsqr(uk))
+        e_u.append(ca.sumsqr(uk * ca.DM(pb.effort_weights())))  # per-joint motor constants
         e_post.append(ca.sumsqr(Q[:, k] - q_ref))
         e_acc.append(ca.sumsqr(A[:, k]))
     vrN = fns["knot"](Q[:, N], Vv[:, N], A[:, N], V["vb"][:, N], V["ab"][:, N], V["f"][:, N] * F_SCALE, morph, grav)[8]
