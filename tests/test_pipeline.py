@@ -235,10 +235,13 @@ def test_walking_cost_split_is_stored_as_shard_columns_and_inspected(tmp_path):
     _gtl("solve", "--config", path, "--tasks", 2, "--out", out, "--json")
     shard = out / "iter_000/trajectories/shard_00000.parquet"
     meta, batch = read_trajectory_shard(shard)
-    assert meta.scalar_names and all(n.startswith("cost_") for n in meta.scalar_names)
-    ok = batch.outcome != "failed"
+    cost_names = [n for n in meta.scalar_names if n.startswith("cost_")]
+    # the cost split, and the multi-start spread of the walking config (problem.multistart: ms_*)
+    assert cost_names and all(n.startswith(("cost_", "ms_")) for n in meta.scalar_names)
+    assert np.all(batch.scalars["ms_starts"] == cfg["problem"]["multistart"]["k"])
+    ok = batch.converged
     np.testing.assert_allclose(batch.scalars["cost_total"][ok], batch.cost[ok], rtol=1e-9)
-    parts = sum(batch.scalars[n] for n in meta.scalar_names if n != "cost_total")
+    parts = sum(batch.scalars[n] for n in cost_names if n != "cost_total")
     np.testing.assert_allclose(parts[ok], batch.cost[ok], rtol=1e-9)
     cols = duckdb.sql(f"select scalar_cost_effort, cost from '{shard}'").fetchall()
     assert len(cols) == 2
