@@ -1,0 +1,151 @@
+"""Closed-loop walks in MuJoCo for several planners on the same task sequences (issue 17, item 3).
+
+    python benchmarks/closed_loop.py compare --run-dir RUN [--walks 10 --steps 20 --seed 0
+        --repair-iterations 5 --out results.json --mcap walk.mcap --png strip.png]
+    python benchmarks/closed_loop.py fixture --config configs/talos_walk.yaml \
+        --out tests/data/walk_centre_optimum.npz
+
+compare: the optimum (each task solved cold by the run's problem), every recorded checkpoint of the
+run (iteration 0 = Regression W^0, then the method's W^k: GTL-0 for a gtl0 run), and the latest
+checkpoint's predictions repaired with at most K iterations of the original NLP; one table row per
+model (walks without a fall, tracking p95, CoP beyond the margin, speed ratio) and the JSON of every
+walk. fixture: the optimum of the centre task on a flat floor (step_height = ground_slope = 0), in
+the file format of `gtl plan --out`, with the model mass it was solved for (the tests' fixture).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def fixture(args) -> None:
+    from gtl_pipeline.config import load_config
+    from gtl_pipeline.simulation.model import SimModel, morphology_of
+    from gtl_pipeline.simulation.tasks import FLAT_FLOOR
+
+    pb = load_config(args.config).make_problem()
+    names = list(pb.task_space.names)
+    tau = 0.5 * (np.asarray(pb.task_space.low) + np.asarray(pb.task_space.high))
+    for n, v in FLAT_FLOOR.items():
+        if n in names:
+            tau[names.index(n)] = v
+    res = pb.build().solve(tau)
+    task = dict(zip(names, tau.tolist()))
+    mass = SimModel.build(morphology_of(task)).mass
+    np.savez_compressed(args.out, X=res.X, T=res.T, U=res.U, tau=tau, param_names=np.array(names),
+                        state_names=np.array(pb.state_names), control_names=np.array(pb.control_names),
+                        extra_base_v=res.extras["base_v"], extra_base_q=res.extras["base_q"],
+                        extra_stance_wrench=res.extras["stance_wrench"], model_mass=mass,
+                        outcome=np.array(res.outcome))
+    print(f"{args.out}: {res.outcome} in {res.iterations} iterations, T = {res.T:.3f} s, model mass {mass:.3f} kg")
+
+
+def _row(name: str, summary: dict, extra: dict) -> str:
+    def f(v, spec=".3g"):
+        return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+    return (f"| {name} | {summary['no_fall']}/{summary['walks']} | {f(summary['steps_completed_median'], '.0f')} | "
+            f"{f(summary['tracking_p95_rad_median'])} | {f(100 * summary['cop_outside_margin_median'], '.1f')}% | "
+            f"{f(100 * summary['cop_at_edge_median'], '.1f')}% | {f(summary['speed_ratio_median'], '.3f')} | "
+            f"{f(summary['speed_within_5pct'], '.2f')} | {extra.get('plans', '')} |")
+
+
+def compare(args) -> None:
+    from gtl_pipeline.planner import Planner
+    from gtl_pipeline.simulation.metrics import summarise
+    from gtl_pipeline.simulation.runner import run_walk, walk_sequences
+    from gtl_pipeline.simulation.sources import OptimumSource, PlannerSource
+    from storage import RunDir
+
+    rd = RunDir(Path(args.run_dir))
+    rd.load()
+    iterations = sorted({int(e["iteration"]) for e in rd.shards(kind="checkpoint").values()})
+    first = Planner.load(args.run_dir, iteration=iterations[0], torch_threads=1)
+    problem = first.problem
+    seqs = walk_sequences(problem.task_space, args.walks, args.steps, args.seed,
+                          vary=[v for v in args.vary.split(",") if v])
+    models = []
+    if not args.no_optimum:
+        models.append(("optimum", OptimumSource(problem)))
+    for it in iterations:
+        p = first if it == iterations[0] else Planner.load(args.run_dir, iteration=it, torch_threads=1)
+        label = "Regression W^0" if it == 0 else f"{p.meta.get('method', 'W')} W^{it}"
+        models.append((label, PlannerSource(p, name=label)))
+    last = Planner.load(args.run_dir, iteration=iterations[-1], torch_threads=1)
+    models.append((f"W^{iterations[-1]} repaired (K={args.repair_iterations})",
+                   PlannerSource(last, repair=True, repair_iterations=args.repair_iterations)))
+    results, lines = {}, []
+    t_all = time.perf_counter()
+    for name, src in models:
+        rows, cache = [], {}
+        t0 = time.perf_counter()
+        for i, seq in enumerate(seqs):
+            log, m, sim = run_walk(seq, src, sim_cache=cache)
+            m["walk"] = i
+            rows.append(m)
+            if i == 0 and args.mcap and name == "optimum":
+                from gtl_pipeline.simulation.recording import write_walk
+
+                write_walk(args.mcap, log, sim, m)
+            if i == 0 and args.png and name == "optimum":
+                from gtl_pipeline.simulation.render import write_strip
+
+                print("strip:", write_strip(args.png, sim, log, title=f"optimum, walk 0 of seed {args.seed}: "
+                                            f"{m['steps_completed']} steps, {'fell' if m['fell'] else 'no fall'}"))
+        s = summarise(rows)
+        extra = {"plan_cpu_s_median": float(np.median(src.cpu_s)) if src.cpu_s else None,
+                 "wall_s": time.perf_counter() - t0}
+        conv = getattr(src, "converged", None)
+        plans = [c for r in rows for c in r["plans_converged"]]
+        if plans and all(c is not None for c in plans):
+            extra["plans"] = f"{sum(plans)}/{len(plans)} converged"
+        elif conv:
+            extra["plans"] = f"{sum(conv)}/{len(conv)} converged"
+        results[name] = {"summary": s, "walks": rows, **extra}
+        lines.append(_row(name, s, extra))
+        print(lines[-1], f"({extra['wall_s']:.0f} s)", flush=True)
+    head = ("| model | walks without a fall | steps completed (median) | tracking p95 [rad] (median) | "
+            "CoP beyond the 2 cm margin (median) | CoP at the edge (median) | speed ratio (median) | "
+            "walks within 5% of the speed | plans |\n|---|---|---|---|---|---|---|---|---|")
+    print(head)
+    print("\n".join(lines))
+    print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
+                                             default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
+                                             else str(o)))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("compare")
+    c.add_argument("--run-dir", required=True)
+    c.add_argument("--walks", type=int, default=10)
+    c.add_argument("--steps", type=int, default=20)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--vary", default="step_length,duration")
+    c.add_argument("--repair-iterations", type=int, default=5)
+    c.add_argument("--no-optimum", action="store_true")
+    c.add_argument("--out")
+    c.add_argument("--mcap")
+    c.add_argument("--png")
+    f = sub.add_parser("fixture")
+    f.add_argument("--config", default="configs/talos_walk.yaml")
+    f.add_argument("--out", default="tests/data/walk_centre_optimum.npz")
+    args = ap.parse_args(argv)
+    {"compare": compare, "fixture": fixture}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""What a simulated walk says about a planner: fell or not, CoP excursions, tracking, speed.
+
+- fell: the pelvis fell below `walk.FALL_HEIGHT` above the lower sole or tilted past `walk.FALL_TILT`.
+- CoP: of the planned stance sole (MuJoCo's contact forces, sole frame), on the samples where it
+  carries at least `walk.CONTACT_MIN_FORCE`. The plan keeps it `cop_margin` inside the sole; the
+  simulator cannot put it outside the sole, so an excursion shows as the CoP beyond the margin
+  (`cop_outside_margin`: fraction of stance samples, `cop_excursion_m`: the largest distance past
+  the margin rectangle) and at the very edge, where the foot starts to roll (`cop_at_edge`: within
+  5 mm of it).
+- tracking error: |q - q_ref| over the 12 joints and all samples, p95 and max [rad].
+- speed: achieved = forward (world x) pelvis displacement / elapsed time; desired = sum of the
+  executed steps' step lengths / sum of their durations (the footprints advance one step length per
+  step). Only for walks that did not fall.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gtl_pipeline.robots import talos
+
+from .walk import CONTACT_MIN_FORCE, WalkLog
+
+EDGE_BAND = 0.005  # m
+
+
+def walk_metrics(log: WalkLog, cop_margin: float = 0.02) -> dict:
+    n = len(log.t)
+    idx = np.arange(n)
+    st = log.stance.astype(int)
+    cop = log.cop[idx, st]  # [n, 2] the stance sole's CoP
+    loaded = log.normal_force[idx, st] > CONTACT_MIN_FORCE
+    hl, hw = talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH
+    c = cop[loaded]
+    if len(c):
+        past = np.maximum(np.abs(c) - np.array([hl - cop_margin, hw - cop_margin]), 0.0)
+        outside = np.any(past > 0, axis=1)
+        edge = np.any(np.abs(c) > np.array([hl - EDGE_BAND, hw - EDGE_BAND]), axis=1)
+        excursion = float(np.max(np.linalg.norm(past, axis=1)))
+        frac_out, frac_edge = float(outside.mean()), float(edge.mean())
+    else:
+        excursion = frac_out = frac_edge = math.nan
+    err = np.abs(log.q - log.q_ref)
+    out = {
+        "fell": bool(log.fell), "fall_time_s": log.fall_time, "steps_planned": None,
+        "steps_completed": int(log.steps_completed),
+        "tracking_p95_rad": float(np.percentile(err, 95)) if n else math.nan,
+        "tracking_max_rad": float(err.max()) if n else math.nan,
+        "cop_outside_margin": frac_out, "cop_at_edge": frac_edge, "cop_excursion_m": excursion,
+        "torque_saturated": float(np.mean(log.saturated > 0)) if n else math.nan,
+        "achieved_speed": math.nan, "desired_speed": math.nan, "speed_ratio": math.nan,
+    }
+    if not log.fell and n > 1 and log.desired_time > 0:
+        elapsed = float(log.t[-1] - log.t[0])
+        out["achieved_speed"] = float(log.base_q[-1, 0] - log.base_q[0, 0]) / elapsed
+        out["desired_speed"] = log.desired_distance / log.desired_time
+        out["speed_ratio"] = out["achieved_speed"] / out["desired_speed"]
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per-model summary over walks: fall-free rate, medians and the worst tracking / speed figures."""
+    if not rows:
+        return {"walks": 0}
+    ok = [r for r in rows if not r["fell"]]
+    speed = np.array([r["speed_ratio"] for r in ok], float)
+
+    def med(key, rs=rows):
+        v = np.array([r[key] for r in rs], float)
+        v = v[np.isfinite(v)]
+        return float(np.median(v)) if len(v) else math.nan
+
+    return {
+        "walks": len(rows), "no_fall": len(ok), "no_fall_rate": len(ok) / len(rows),
+        "steps_completed_median": med("steps_completed"),
+        "tracking_p95_rad_median": med("tracking_p95_rad"),
+        "tracking_p95_rad_no_fall_median": med("tracking_p95_rad", ok) if ok else math.nan,
+        "cop_outside_margin_median": med("cop_outside_margin"), "cop_at_edge_median": med("cop_at_edge"),
+        "cop_excursion_m_median": med("cop_excursion_m"),
+        "speed_ratio_median": float(np.median(speed)) if len(speed) else math.nan,
+        "speed_within_5pct": float(np.mean(np.abs(speed - 1) <= 0.05)) if len(speed) else math.nan,
+        "torque_saturated_median": med("torque_saturated"),
+    }

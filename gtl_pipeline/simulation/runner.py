@@ -1,0 +1,42 @@
+"""Walks end to end: task sequences -> planned steps (a source) -> MuJoCo -> metrics."""
+from __future__ import annotations
+
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .controller import JointTracker
+from .metrics import walk_metrics
+from .model import SimModel, morphology_of
+from .tasks import sample_walk
+from .walk import PlannedStep, WalkLog, simulate_walk
+
+
+def walk_sequences(task_space, n_walks: int, n_steps: int, seed: int, **kw) -> list[list[dict]]:
+    """The same task sequences for every model (one generator per walk, seeded by (seed, walk))."""
+    return [sample_walk(task_space, n_steps, np.random.default_rng([int(seed), w]), **kw) for w in range(n_walks)]
+
+
+def run_walk(tasks: Sequence[dict], source: Callable[[dict], PlannedStep], *, cop_margin: float = 0.02,
+             controller_gains: dict | None = None, sim_cache: dict | None = None) -> tuple[WalkLog, dict, SimModel]:
+    """Plan every step of one task sequence with `source`, then simulate the walk."""
+    t0 = time.perf_counter()
+    steps = [source(t) for t in tasks]
+    plan_s = time.perf_counter() - t0
+    morph = morphology_of(tasks[0])
+    key = repr(sorted((k, repr(v)) for k, v in morph.items()))
+    if sim_cache is not None and key in sim_cache:
+        sim = sim_cache[key]
+    else:
+        sim = SimModel.build(morph)
+        if sim_cache is not None:
+            sim_cache.clear()  # one morphology per walk: keep the last one only
+            sim_cache[key] = sim
+    ctrl = JointTracker.default(sim, **(controller_gains or {}))
+    t1 = time.perf_counter()
+    log = simulate_walk(sim, steps, ctrl)
+    m = walk_metrics(log, cop_margin=cop_margin)
+    m.update(steps_planned=len(steps), plan_wall_s=plan_s, sim_wall_s=time.perf_counter() - t1,
+             plans_converged=[s.converged for s in steps])
+    return log, m, sim

@@ -1,0 +1,228 @@
+"""Chain planned steps into a walk in MuJoCo, tracked by the joint controller; log what the metrics read.
+
+A planned step (`PlannedStep`) is the problem's left-stance step: joints X [L_T, 24] (positions,
+velocities), duration T, joint torques U [L_T, 12], and where known the base pose and the stance
+wrench in the stance-sole frame. Step k of a walk is executed as planned for even k (left stance)
+and through the left/right mirror map (`robots.mirror`) for odd k (right stance): the periodic gait
+of the problem, whose post-impact state mirrored is the next step's initial state.
+
+Steps switch by time (at T_k), as a joint-tracking exoskeleton controller does. Where two
+successive plans do not meet (the tasks differ: another step length, duration...), the joint
+position reference is blended from where the previous plan ended to the new plan over the first
+`blend` fraction of the new step (a smoothstep); joint velocities jump as planned (the impact).
+
+The robot starts in the first plan's initial state: joints X_0[0], the base pose that puts the left
+sole flat at the origin (Pinocchio forward kinematics of the planned joints), the planned base twist.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from gtl_pipeline.robots import talos
+from gtl_pipeline.robots.legs_model import WalkingModel, base_pose_from_stance
+from gtl_pipeline.robots.mirror import mirror_q
+
+from .controller import JointTracker
+from .model import SimModel
+
+NJ = 12
+FALL_HEIGHT = 0.55  # m: the pelvis below this height above the lower sole is a fall
+FALL_TILT = 0.7  # rad: the pelvis z axis this far from the vertical is a fall
+CONTACT_MIN_FORCE = 20.0  # N: a sole carrying less is not in contact (no CoP)
+
+
+@dataclass(frozen=True)
+class PlannedStep:
+    """One left-stance step to execute; see the module docstring."""
+
+    tau: Mapping[str, float]
+    X: np.ndarray  # [L_T, 24]
+    T: float
+    U: np.ndarray  # [L_T, 12] feed-forward torques
+    base_v0: np.ndarray | None = None  # [6] planned base twist at t = 0 (base frame: v, omega)
+    source: str = ""
+    converged: bool | None = None  # the plan is an NLP solution (None: a raw prediction)
+
+    @classmethod
+    def from_step(cls, step, source: str = "") -> "PlannedStep":
+        """From a `planner.Step` (its X, T, U and, where present, base motion)."""
+        if step.U is None:
+            raise ValueError("the step has no torques U: load the planner with its problem (outputs=True)")
+        bv = None if not step.extras or "base_v" not in step.extras else np.asarray(step.extras["base_v"])[0]
+        return cls(tau=dict(step.tau), X=np.asarray(step.X), T=float(step.T), U=np.asarray(step.U), base_v0=bv,
+                   source=source, converged=bool(step.converged) if step.repaired else None)
+
+    @classmethod
+    def from_solution(cls, tau: Mapping[str, float], res, source: str = "optimum") -> "PlannedStep":
+        """From a `SolveResult` of the problem's solver."""
+        bv = np.asarray(res.extras["base_v"])[0] if "base_v" in (res.extras or {}) else None
+        return cls(tau=dict(tau), X=np.asarray(res.X), T=float(res.T), U=np.asarray(res.U), base_v0=bv,
+                   source=source, converged=bool(res.success))
+
+
+def _mirrored(step: PlannedStep, odd: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    q, v, u = step.X[:, :NJ], step.X[:, NJ:2 * NJ], step.U
+    if odd:
+        q, v, u = mirror_q(q), mirror_q(v), mirror_q(u)
+    return q, v, u
+
+
+@dataclass
+class WalkLog:
+    """What one simulated walk did, sampled every `record_dt` (arrays over the samples)."""
+
+    t: np.ndarray  # [n] s
+    step_index: np.ndarray  # [n] the step executed
+    q: np.ndarray  # [n, 12] measured joint positions
+    v: np.ndarray  # [n, 12]
+    q_ref: np.ndarray  # [n, 12] the tracked reference
+    torque: np.ndarray  # [n, 12] commanded (clipped) torques
+    saturated: np.ndarray  # [n] number of joints at their torque limit
+    base_q: np.ndarray  # [n, 7] pelvis position + quaternion (x, y, z, qx, qy, qz, qw), world
+    cop: np.ndarray  # [n, 2, 2] CoP of (left, right) sole in its sole frame (NaN: not in contact)
+    normal_force: np.ndarray  # [n, 2] N
+    stance: np.ndarray  # [n] 0 = left, 1 = right (the planned stance foot)
+    steps: list[PlannedStep]
+    step_start: np.ndarray  # [k] start time of each executed step
+    fell: bool
+    fall_time: float | None
+    steps_completed: int
+    desired_distance: float  # m, sum of the executed steps' lengths (footprints advance L per step)
+    desired_time: float
+    joint_names: list[str] = field(default_factory=lambda: list(talos.LEG_JOINT_NAMES))
+
+
+def initial_state(sim: SimModel, step: PlannedStep) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos, qvel) of MuJoCo for the first plan's initial state (left sole flat at the origin)."""
+    import pinocchio as pin
+
+    wm = WalkingModel(sim.pin_model)
+    qj, vj = step.X[0, :NJ], step.X[0, NJ:2 * NJ]
+    bq = base_pose_from_stance(wm, qj)  # xyz + quaternion xyzw
+    qpos = np.zeros(sim.mj.nq)
+    qpos[:3] = bq[:3]
+    qpos[3:7] = [bq[6], bq[3], bq[4], bq[5]]  # MuJoCo: w, x, y, z
+    qpos[sim.qadr] = qj
+    qvel = np.zeros(sim.mj.nv)
+    if step.base_v0 is not None:
+        R = pin.Quaternion(bq[6], bq[3], bq[4], bq[5]).toRotationMatrix()
+        qvel[:3] = R @ step.base_v0[:3]  # MuJoCo's free joint: linear velocity in the world frame
+        qvel[3:6] = step.base_v0[3:6]  # angular velocity in the body frame (as Pinocchio's local twist)
+    qvel[sim.vadr] = vj
+    return qpos, qvel
+
+
+def _sole_cops(sim: SimModel, data, mujoco) -> tuple[np.ndarray, np.ndarray]:
+    """CoP (sole frame, x y) and normal force of each sole from MuJoCo's contact forces."""
+    cop = np.full((2, 2), np.nan)
+    fz = np.zeros(2)
+    acc = np.zeros((2, 4))  # sum fz, sum fz*x, sum fz*y, sum fz*z (world)
+    f6 = np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        for s, g in enumerate(sim.sole_geoms):
+            if g in (c.geom1, c.geom2):
+                mujoco.mj_contactForce(sim.mj, data, i, f6)
+                fw = np.asarray(c.frame).reshape(3, 3).T @ f6[:3]
+                n = abs(fw[2])
+                acc[s] += [n, n * c.pos[0], n * c.pos[1], n * c.pos[2]]
+    for s in range(2):
+        fz[s] = acc[s, 0]
+        if acc[s, 0] > CONTACT_MIN_FORCE:
+            p = acc[s, 1:] / acc[s, 0]
+            site = sim.sole_sites[s]
+            R = data.site_xmat[site].reshape(3, 3)
+            local = R.T @ (p - data.site_xpos[site])
+            cop[s] = local[:2]
+    return cop, fz
+
+
+def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTracker | None = None, *,
+                  blend: float = 0.2, record_dt: float = 0.005, stop_on_fall: bool = True) -> WalkLog:
+    """Execute `steps` one after the other (mirrored on odd steps); see the module docstring."""
+    import mujoco
+
+    if not steps:
+        raise ValueError("no steps to simulate")
+    controller = controller or JointTracker.default(sim)
+    m = sim.mj
+    controller.configure(sim)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = initial_state(sim, steps[0])
+    mujoco.mj_forward(m, d)
+    dt = float(m.opt.timestep)
+    every = max(1, int(round(record_dt / dt)))
+    rec: dict[str, list] = {k: [] for k in ("t", "k", "q", "v", "qr", "u", "sat", "bq", "cop", "fz", "st")}
+    t_global, fell, fall_time, prev_end, done = 0.0, False, None, None, 0
+    starts = []
+    desired_distance = desired_time = 0.0
+    act = sim.act
+    for k, step in enumerate(steps):
+        q_plan, v_plan, u_plan = _mirrored(step, odd=bool(k % 2))
+        L = q_plan.shape[0]
+        n = max(1, int(round(step.T / dt)))
+        s = np.arange(n) * dt / step.T * (L - 1)
+        grid = np.arange(L)
+        qr = np.stack([np.interp(s, grid, q_plan[:, j]) for j in range(NJ)], axis=1)
+        vr = np.stack([np.interp(s, grid, v_plan[:, j]) for j in range(NJ)], axis=1)
+        ur = np.stack([np.interp(s, grid, u_plan[:, j]) for j in range(NJ)], axis=1)
+        if prev_end is not None and blend > 0:
+            delta = prev_end - q_plan[0]
+            tb = blend * step.T
+            tt = np.arange(n) * dt
+            x = np.clip(tt / tb, 0.0, 1.0)
+            b = 3 * x ** 2 - 2 * x ** 3
+            db = np.where(tt < tb, 6 * x * (1 - x) / tb, 0.0)
+            qr = qr + (1 - b)[:, None] * delta
+            vr = vr - db[:, None] * delta
+        prev_end = q_plan[-1]
+        ctrl = controller.controls(qr, vr, ur)
+        starts.append(t_global)
+        for i in range(n):
+            d.ctrl[act] = ctrl[i]
+            if i % every == 0:
+                mujoco.mj_forward(m, d)  # actuator forces and contacts of this state, for the log
+                cop, fz = _sole_cops(sim, d, mujoco)
+                u = d.actuator_force[act].copy()
+                rec["t"].append(t_global + i * dt)
+                rec["k"].append(k)
+                rec["q"].append(d.qpos[sim.qadr].copy())
+                rec["v"].append(d.qvel[sim.vadr].copy())
+                rec["qr"].append(qr[i].copy())
+                rec["u"].append(u)
+                rec["sat"].append(int(np.sum(np.abs(u) >= sim.tau_max - 1e-6)))
+                bq = d.qpos[:7]
+                rec["bq"].append(np.array([bq[0], bq[1], bq[2], bq[4], bq[5], bq[6], bq[3]]))
+                rec["cop"].append(cop)
+                rec["fz"].append(fz)
+                rec["st"].append(k % 2)
+                if _fallen(sim, d):
+                    fell, fall_time = True, t_global + i * dt
+                    break
+            mujoco.mj_step(m, d)
+        if fell and stop_on_fall:
+            break
+        t_global += n * dt
+        done += 1
+        desired_distance += _step_length(step.tau)
+        desired_time += step.T
+    arr = {k: np.asarray(v) for k, v in rec.items()}
+    return WalkLog(t=arr["t"], step_index=arr["k"], q=arr["q"], v=arr["v"], q_ref=arr["qr"], torque=arr["u"],
+                   saturated=arr["sat"], base_q=arr["bq"], cop=arr["cop"].reshape(-1, 2, 2),
+                   normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], steps=list(steps[:len(starts)]),
+                   step_start=np.asarray(starts), fell=fell, fall_time=fall_time, steps_completed=done,
+                   desired_distance=desired_distance, desired_time=desired_time)
+
+
+def _step_length(tau: Mapping[str, float]) -> float:
+    return float(tau.get("step_length", 0.0))
+
+
+def _fallen(sim: SimModel, d) -> bool:
+    base = d.xpos[1]
+    R = d.xmat[1].reshape(3, 3)
+    lowest = min(d.site_xpos[s][2] for s in sim.sole_sites)
+    return bool(base[2] - lowest < FALL_HEIGHT or R[2, 2] < np.cos(FALL_TILT))

@@ -1,0 +1,156 @@
+"""Closed-loop simulation in MuJoCo (gtl_pipeline/simulation): the model follows the morphology, the
+optimum of a task walks under the joint controller, a walk is written as MCAP for Foxglove, and
+`gtl simulate` runs and refuses bad input with one line.
+
+The optimum is the shipped fixture tests/data/walk_centre_optimum.npz (the centre task on a flat
+floor, solved by the project's solver), made by
+
+    python benchmarks/closed_loop.py fixture --config configs/talos_walk.yaml --out tests/data/walk_centre_optimum.npz
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from gtl_pipeline.robots import talos  # noqa: E402
+from gtl_pipeline.simulation.controller import JointTracker  # noqa: E402
+from gtl_pipeline.simulation.metrics import walk_metrics  # noqa: E402
+from gtl_pipeline.simulation.model import SimModel, morphology_of  # noqa: E402
+from gtl_pipeline.simulation.walk import PlannedStep, simulate_walk  # noqa: E402
+
+FIXTURE = Path(__file__).parent / "data" / "walk_centre_optimum.npz"
+REGENERATE = ("python benchmarks/closed_loop.py fixture --config configs/talos_walk.yaml "
+              "--out tests/data/walk_centre_optimum.npz")
+
+
+@pytest.fixture(scope="module")
+def centre():
+    z = np.load(FIXTURE)
+    tau = dict(zip([str(n) for n in z["param_names"]], z["tau"].tolist()))
+    step = PlannedStep(tau=tau, X=z["X"], T=float(z["T"]), U=z["U"], base_v0=z["extra_base_v"][0])
+    sim = SimModel.build(morphology_of(tau))
+    # The plan's torques are those of the model it was solved for: a changed mass model needs a new fixture.
+    assert sim.mass == pytest.approx(float(z["model_mass"]), rel=1e-6), \
+        f"the robot's mass model changed since the fixture was solved: regenerate it with `{REGENERATE}`"
+    return step, sim
+
+
+def test_the_simulator_model_is_the_planners_model_of_each_morphology():
+    import mujoco
+
+    short = morphology_of({"height": 1.6, "weight": 55.0, "thigh_length": 0.35, "shank_length": 0.30})
+    tall = morphology_of({"height": 1.9, "weight": 90.0, "thigh_length": 0.41, "shank_length": 0.35})
+    for morph in (short, tall):
+        sim = SimModel.build(morph)
+        pm = talos.load_talos_legs(**morph)
+        assert float(np.sum(sim.mj.body_mass)) == pytest.approx(sum(i.mass for i in pm.inertias), rel=1e-9)
+        assert sim.mj.nu == 12 and list(sim.tau_max) == list(pm.effortLimit[6:])
+        d = mujoco.MjData(sim.mj)
+        d.qpos[2] = 1.0
+        d.qpos[3] = 1.0
+        mujoco.mj_forward(sim.mj, d)
+        knee = d.xpos[sim.mj.body("leg_left_4_link").id]
+        ankle = d.xpos[sim.mj.body("leg_left_5_link").id]
+        assert np.linalg.norm(knee - ankle) == pytest.approx(0.325 * morph["shank_scale"], abs=1e-9)
+    assert SimModel.build(short).mass < SimModel.build(tall).mass
+
+
+def test_the_optimum_walks_and_tracks(centre):
+    step, sim = centre
+    log = simulate_walk(sim, [step] * 4)
+    m = walk_metrics(log)
+    assert not m["fell"] and m["steps_completed"] == 4
+    assert m["tracking_p95_rad"] < 0.005  # measured 0.0016 (docs/simulation.md); the paper's controller: 0.01
+    assert abs(m["speed_ratio"] - 1.0) < 0.08
+    assert m["torque_saturated"] < 0.05
+    # both feet took turns: each sole carried the robot in its own stance
+    for side in (0, 1):
+        assert np.all(log.normal_force[(log.stance == side) & (log.t - log.step_start[log.step_index] > 0.2), side]
+                      > 300)
+
+
+def test_without_feed_forward_and_with_soft_gains_the_same_plan_falls(centre):
+    step, sim = centre
+    soft = JointTracker.default(sim, kp=[200.0] * 6, kd=[5.0] * 6, feedforward=False)
+    m = walk_metrics(simulate_walk(sim, [step] * 4, soft))
+    assert m["fell"] and m["steps_completed"] < 4
+
+
+def test_a_walk_is_written_as_mcap_for_foxglove(centre, tmp_path):
+    import pinocchio as pin
+    from mcap.reader import make_reader
+
+    from gtl_pipeline.simulation.recording import write_walk
+    from storage.mcap_walks import read_walk_mcap
+
+    step, sim = centre
+    log = simulate_walk(sim, [step])
+    path = write_walk(tmp_path / "walk.mcap", log, sim, {"fell": log.fell}, every=2)
+    n = len(log.t[::2])
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schemas = {s.name: s.encoding for s in summary.schemas.values()}
+    assert schemas == {"foxglove.JointStates": "jsonschema", "foxglove.FrameTransforms": "jsonschema",
+                       "std_msgs/String": "jsonschema"}
+    topics = {c.topic: summary.statistics.channel_message_counts[cid] for cid, c in summary.channels.items()}
+    assert topics == {"/joint_states": n, "/tf": n, "/robot_description": 1}
+    back = read_walk_mcap(path)
+    assert back["attachments"] == ["robot.urdf"] and back["summary"] == {"fell": False}
+    np.testing.assert_allclose(back["q"], log.q[::2], atol=1e-12)
+    np.testing.assert_allclose(back["base_pose"], log.base_q[::2], atol=1e-12)
+    # the URDF is the simulated robot: its kinematics at the logged state put the left sole where MuJoCo had it
+    model = pin.buildModelFromXML(back["urdf"], pin.JointModelFreeFlyer())
+    assert model.nq == 19 and set(talos.LEG_JOINT_NAMES) <= set(model.names)
+    data = model.createData()
+    i = len(log.t) // 2
+    q = np.concatenate([log.base_q[i], np.zeros(12)])
+    for j, name in enumerate(log.joint_names):
+        q[model.joints[model.getJointId(name)].idx_q] = log.q[i, j]
+    pin.framesForwardKinematics(model, data, q)
+    sole = data.oMf[model.getFrameId(talos.LEFT_SOLE_FRAME)].translation
+    assert abs(sole[2]) < 0.005 and np.linalg.norm(sole[:2]) < 0.01  # the stance sole stays at the origin
+
+
+def test_task_sequences_change_only_the_named_parameters_within_the_central_ranges():
+    from gtl_pipeline.config import load_config
+    from gtl_pipeline.simulation.tasks import central_ranges, sample_walk
+
+    ts = load_config(Path(__file__).parents[1] / "configs" / "talos_walk.yaml").make_problem().task_space
+    seq = sample_walk(ts, 20, np.random.default_rng(0))
+    lo, hi = central_ranges(ts)
+    names = list(ts.names)
+    V = np.array([[t[n] for n in names] for t in seq])
+    changing = {names[i] for i in np.flatnonzero(np.ptp(V, axis=0) > 0)}
+    assert changing == {"step_length", "duration"}
+    assert np.all(V[:, names.index("step_height")] == 0) and np.all(V[:, names.index("ground_slope")] == 0)
+    free = [i for i, n in enumerate(names) if n not in ("step_height", "ground_slope")]
+    assert np.all(V[:, free] >= lo[free]) and np.all(V[:, free] <= hi[free])
+    with pytest.raises(ValueError, match="not in the task space"):
+        sample_walk(ts, 2, np.random.default_rng(0), vary=["speed"])
+
+
+def test_simulate_command_runs_a_plan_file_and_refuses_bad_input(tmp_path):
+    from click.testing import CliRunner
+
+    from gtl_pipeline.simulation.command import simulate
+
+    runner = CliRunner()
+    out = tmp_path / "walk.mcap"
+    r = runner.invoke(simulate, ["--plan-file", str(FIXTURE), "--steps", "2", "--json", "--mcap", str(out)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["summary"]["no_fall"] == 1 and d["walks"][0]["steps_completed"] == 2 and out.is_file()
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a step")
+    for args, words in ((["--steps", "2"], "nothing to simulate"),
+                        (["--plan-file", str(bad)], "not a step file"),
+                        (["--plan-file", str(FIXTURE), "--repair"], "already planned"),
+                        (["--run-dir", str(tmp_path / "missing")], "no such directory")):
+        r = runner.invoke(simulate, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert words in r.output and len(r.output.strip().splitlines()) == 1, r.output
