@@ -25,6 +25,7 @@ measured); the block Hessians here are the exact per-block star colourings.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -354,8 +355,11 @@ def compile_functions(units: list[list[ca.Function]], cache_dir=None, flags=DEFA
 
     The digest covers the C source, the CasADi version, the compiler and its flags, so a Function
     that did not change (the knot block when only the number of knots did) is not compiled again.
-    Two processes compiling at once each write a temporary file and rename it into place (atomic):
-    the loser's rename replaces an identical file, never a half-written one."""
+    Workers sharing the cache (a shared filesystem, several nodes): each library is compiled under
+    an exclusive lock of its own (`<library>.lock`, flock: on NFS it needs a lock manager, as the
+    manifest does), so one process compiles it and the others wait for that lock and then load the
+    result. The library is written to a temporary file and renamed into place (atomic), so a reader
+    never sees a half-written one, and a process killed mid-compile leaves only its temporary."""
     from concurrent.futures import ThreadPoolExecutor
 
     root = cache_root(cache_dir)
@@ -386,12 +390,16 @@ def compile_functions(units: list[list[ca.Function]], cache_dir=None, flags=DEFA
 
         def build(item):
             src_path, lib, size = item
-            tmp_lib = src_path.with_suffix(".so")
-            res = subprocess.run([compiler, "-shared", "-fPIC", *flags, str(src_path), "-o", str(tmp_lib), "-lm"],
-                                 capture_output=True, text=True)
-            if res.returncode != 0:
-                raise RuntimeError(f"{compiler} failed on {src_path.name} ({res.returncode}): {res.stderr.strip()[:300]}")
-            os.replace(tmp_lib, lib)
+            with _exclusive(lib.with_name(lib.name + ".lock")):
+                if lib.exists():  # another process compiled it while this one waited for the lock
+                    return
+                tmp_lib = src_path.with_suffix(".so")
+                res = subprocess.run([compiler, "-shared", "-fPIC", *flags, str(src_path), "-o", str(tmp_lib), "-lm"],
+                                     capture_output=True, text=True)
+                if res.returncode != 0:
+                    raise RuntimeError(f"{compiler} failed on {src_path.name} ({res.returncode}): "
+                                       f"{res.stderr.strip()[:300]}")
+                os.replace(tmp_lib, lib)
 
         if todo:
             if log is not None:
@@ -400,6 +408,20 @@ def compile_functions(units: list[list[ca.Function]], cache_dir=None, flags=DEFA
             with ThreadPoolExecutor(jobs or os.cpu_count() or 1) as ex:
                 list(ex.map(build, sorted(todo, key=lambda t: -t[2])))
     return out
+
+
+@contextlib.contextmanager
+def _exclusive(path: Path):
+    """An exclusive flock on `path` (created if missing), held for the block; released by the kernel
+    if this process dies."""
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def warn(msg: str) -> None:
