@@ -64,6 +64,11 @@ class ShardReport:
     wall_s: float
     build_s: float
     reused: bool = False
+    # The first solve on a fresh worker (the one after its NLP build) pays loading the compiled code,
+    # page faults and the linear solver's set-up: timed apart from the others (0.0: not a fresh worker).
+    first_solve_s: float = 0.0
+    later_solve_s: float = 0.0  # the shard's other solves, summed
+    later_solves: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -141,7 +146,9 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     ms_spec = multistart.parse((getattr(problem, "opts", None) or {}).get("multistart"))
     ms_names = multistart.scalar_names(ms_spec["k"]) if ms_spec else []
     rows, results, solved = [], [], []
+    first_s, later_s = 0.0, 0.0
     for i, task_id in enumerate(tasks.task_id):
+        t_solve = time.perf_counter()
         pick = lambda a: None if a is None else a[i]  # noqa: E731
         Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
         iterate = _iterate_of(tasks, i, solver)
@@ -154,6 +161,10 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
         else:
             res = solver.solve_task(tasks.tau[i], Z_X, Z_T, lam_X, lam_T, tmeta.rho, tmeta.gamma, warm_from_targets,
                                     iterate=iterate)
+        if i == 0 and build_s > 0:
+            first_s = time.perf_counter() - t_solve
+        else:
+            later_s += time.perf_counter() - t_solve
         if ms_names:  # every row of such a problem has the spread columns (NaN: not multi-started)
             res.scalars = {**{n: float("nan") for n in ms_names}, **res.scalars}
         if res.outcome in ("solved", "acceptable") and np.isfinite(res.X).all():
@@ -172,4 +183,5 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
         _write_iterates(out, tasks.task_id, results, solver)
     write_trajectory_outputs(out, meta, batch, write_mcap=write_mcap)
     return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome),
-                       time.process_time() - t_cpu, time.perf_counter() - t_wall, build_s)
+                       time.process_time() - t_cpu, time.perf_counter() - t_wall, build_s, first_solve_s=first_s,
+                       later_solve_s=later_s, later_solves=len(tasks.task_id) - (1 if first_s else 0))
