@@ -26,6 +26,12 @@ TOL8_TRAPEZOIDAL = {"inverse_dynamics_joints": 15.0, "inverse_dynamics_base_forc
                     "inverse_dynamics_base_moment": 30.0}
 
 
+def _centre(pb, **changes):
+    t = dict(zip(pb.task_space.names, 0.5 * (pb.task_space.low + pb.task_space.high)))
+    t.update(changes)
+    return t, np.array([t[n] for n in pb.task_space.names])
+
+
 def test_config_errors_and_variants():
     with pytest.raises(ConfigError, match="problem.bogus"):
         TalosWalkProblem({**CONFIG, "bogus": 1})
@@ -55,13 +61,19 @@ def test_config_errors_and_variants():
 
 
 def test_patient_model_and_slope_gravity_match_pinocchio():
-    """The 9-entry morphology (patient HAT on the pelvis) and a tilted gravity, CasADi vs Pinocchio."""
+    """The problem's 11-entry morphology (the coupled patient-exoskeleton model: the patient's HAT on
+    the pelvis, the patient's legs on the stretched leg links) and a tilted gravity, CasADi vs Pinocchio."""
     morph = talos.patient_morphology(1.8, 80.0, 0.40, 0.31)
-    ub = morph["upper_body"]
-    m9 = [morph["thigh_scale"], morph["shank_scale"], 0.0, *ub]
+    pb = TalosWalkProblem(CONFIG)
+    t, tau = _centre(pb, height=1.8, weight=80.0, thigh_length=0.40, shank_length=0.31)
+    m9 = np.asarray(ca.DM(pb.task_quantities(tau)["morph"])).ravel()
+    assert len(m9) == 11 and tuple(m9[9:]) == (1.8, 80.0)
     model = load_talos_legs(**morph)
+    rigid = load_talos_legs()  # the robot's links: 90.27 kg, of which the upper body (55.12 kg) is replaced
+    exo_stretch = sum(rigid.inertias[rigid.getJointId(n)].mass * (s - 1) for names, s in (
+        (talos.THIGH_BODIES, 0.40 / talos.THIGH_LENGTH), (talos.SHANK_BODIES, 0.31 / talos.SHANK_LENGTH)) for n in names)
     assert sum(I.mass for I in model.inertias) == pytest.approx(
-        90.272192 - 55.123 + talos.pelvis_inertia().mass + 0.678 * 80.0, abs=1e-2)
+        90.272192 - 55.123 + talos.pelvis_inertia().mass + exo_stretch + 80.0, abs=1e-2)  # the whole patient
     a = 0.1
     gvec = 9.81 * np.array([-np.sin(a), 0.0, -np.cos(a)])
     model.gravity = pin.Motion(gvec, np.zeros(3))
@@ -77,18 +89,16 @@ def test_patient_model_and_slope_gravity_match_pinocchio():
         np.testing.assert_allclose(tau, pin.rnea(model, data, qn, vn, an), atol=1e-9)
     assert mass[0] == pytest.approx(sum(I.mass for I in model.inertias))
     assert morphology({"height": 1.8, "weight": 80.0, "thigh_length": 0.40, "shank_length": 0.31}) == morph
+    assert pb.total_mass(t) == pytest.approx(float(mass[0]))
+    # per-joint motor constants: Joule weights 160 / tau_max (knee 300 N m: 0.53; hip yaw, ankle roll 100 N m: 1.6)
+    np.testing.assert_allclose(pb.effort_weights()[:6], [1.6, 1.0, 1.0, 160 / 300, 1.0, 1.6])
+    assert np.all(TalosWalkProblem(SMOOTH).effort_weights() == 1.0)
 
 
 @pytest.fixture(scope="module")
 def energy():
     pb = TalosWalkProblem(CONFIG)
     return pb, pb.build()
-
-
-def _centre(pb, **changes):
-    t = dict(zip(pb.task_space.names, 0.5 * (pb.task_space.low + pb.task_space.high)))
-    t.update(changes)
-    return t, np.array([t[n] for n in pb.task_space.names])
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +129,32 @@ def test_energy_step_converges_and_validates(energy, flat):
     assert np.all(np.abs(F[:, :2]).max(1) <= 0.6 / np.sqrt(2) * F[:, 2] + 2.0)
     assert np.all(np.abs(F[:, 5]) <= 0.02 * F[:, 2] + 3.0)
     assert rep.details["min_stance_knee"] > 0.2  # the pelvis height, not the knee bound, bends the knee
+
+
+def test_touchdown_is_an_upper_bound(energy, flat):
+    """problem.touchdown 'bound': the landing sole's normal speed is at most touchdown_speed (the
+    validator checks the bound: a faster landing fails it, a slower one passes)."""
+    pb, solver = energy
+    t, res = flat
+    V = pb.split_numeric(res.w)
+    tq = pb.task_quantities(np.array([t[n] for n in pb.task_space.names]))
+    N = pb.N
+    vr = np.asarray(pb._functions()["knot"](V["q"][:, N], V["v"][:, N], V["a"][:, N], V["vb"][:, N], V["ab"][:, N],
+                                            V["f"][:, N] * 100.0, ca.DM(tq["morph"]), ca.DM(tq["gravity"]))[8]).ravel()
+    assert vr[2] >= -t["touchdown_speed"] - 1e-6
+    tol = VALIDATOR.tolerances(CONFIG, TOL8)
+    slower = validate_walking_trajectory(VALIDATOR.model_cache, dict(t, touchdown_speed=0.3), res.X, res.T, tol=tol)
+    assert slower.violations["touchdown_speed"] == 0.0
+    faster = validate_walking_trajectory(VALIDATOR.model_cache, dict(t, touchdown_speed=max(0.0, -vr[2] - 0.05)),
+                                         res.X, res.T, tol=tol)
+    assert "touchdown_speed" in faster.failed_checks
+    _, _, lbg, ubg = solver.tr.bounds(np.array([t[n] for n in pb.task_space.names]))
+    rows = [r for name, a, b in solver.tr.constraint_groups if name == "touchdown_speed" for r in range(a, b)]
+    assert len(rows) == 1 and np.asarray(lbg)[rows[0]] == 0 and np.isinf(np.asarray(ubg)[rows[0]])
+    eq = TalosWalkProblem({**CONFIG, "touchdown": "equality"}).opts["touchdown"]
+    assert eq == "equality"
+    with pytest.raises(ConfigError, match="problem.touchdown"):
+        TalosWalkProblem({**CONFIG, "touchdown": "soft"})
 
 
 def test_cost_split(energy, flat):
@@ -206,3 +242,29 @@ def test_ik_initial_guess_is_a_geometric_step():
         np.testing.assert_allclose(wm.data.oMf[wm.right].translation, [x, -t["step_width"], z], atol=1e-6)
     with pytest.raises(ConfigError, match="problem.initial_guess"):
         TalosWalkProblem({**CONFIG, "initial_guess": "zeros"})
+
+
+def test_worker_multistart_keeps_the_best_and_records_the_spread(tmp_path):
+    """An original shard of a problem with `multistart`: each task from k starts (the second task has
+    the first one's optimum as its neighbour start), the best cost kept, the spread in ms_* columns,
+    read back from Parquet; the 'infeasible' outcome is a storable one."""
+    from storage import OUTCOMES, ShardMeta, TaskBatch, read_trajectory_shard, write_task_shard
+    from workers.solve_shard import solve_shard
+
+    cfg = {**CONFIG, "multistart": {"k": 3}}
+    pb = TalosWalkProblem(cfg)
+    _, c = _centre(pb)
+    tau = np.stack([c, c + 0.02 * (pb.task_space.high - pb.task_space.low)])
+    meta = ShardMeta(**pb.describe(), iteration=0)
+    task = write_task_shard(tmp_path / "tasks.parquet", meta, TaskBatch(task_id=[0, 1], iteration=0, tau=tau))
+    rep = solve_shard(task, tmp_path / "out.parquet", cfg, write_mcap=False)
+    assert rep.rows == 2 and "infeasible" in OUTCOMES
+    m, b = read_trajectory_shard(tmp_path / "out.parquet")
+    names = [f"ms_cost_{i}" for i in range(3)]
+    assert set(names + ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap"]) <= set(m.scalar_names)
+    assert np.all(b.scalars["ms_starts"] == 3) and b.converged.all()
+    costs = np.stack([b.scalars[n] for n in names], axis=1)
+    np.testing.assert_allclose(b.cost, np.nanmin(costs, axis=1), rtol=1e-12)  # the target is the best of k
+    assert np.all(b.scalars["ms_distinct"] >= 1) and np.all(b.start == "cold")
+    g = b.scalars["ms_first_gap"]
+    assert np.all(g[np.isfinite(g)] >= -1e-12)  # the first start never beats the kept optimum

@@ -284,7 +284,9 @@ def test_gait_features_pass_with_their_own_values(cache, ref):
 
 
 @pytest.mark.parametrize("change, check, amount", [
-    ({"touchdown_speed": 0.05}, "touchdown_speed", 0.05),
+    # the touchdown speed is an upper bound on the landing's downward normal speed: the reference lands
+    # at rest, so only a bound below zero (a required upward speed of 5 cm/s) fails it
+    ({"touchdown_speed": -0.05}, "touchdown_speed", 0.05),
     ({"pelvic_rotation": 0.04}, "pelvic_rotation", np.sin(0.04)),
     ({"trunk_pitch": 0.05}, "trunk_pitch", np.sin(0.05)),
     ({"duration": 0.7}, "duration", 0.1),
@@ -293,6 +295,11 @@ def test_gait_feature_mismatch_fails(cache, ref, change, check, amount):
     rep = validate_walking_trajectory(cache, _gait_tau(ref, **change), ref.X, ref.T, tol=TOL)
     assert check in rep.failed_checks
     assert rep.violations[check] == pytest.approx(amount, rel=1e-3, abs=1e-6)
+
+
+def test_touchdown_speed_is_an_upper_bound(cache, ref):
+    rep = validate_walking_trajectory(cache, _gait_tau(ref, touchdown_speed=0.05), ref.X, ref.T, tol=TOL)
+    assert rep.violations["touchdown_speed"] == 0.0  # landing slower than the bound: allowed
 
 
 def test_pelvis_height_and_sway_mismatch_fail(cache, ref):
