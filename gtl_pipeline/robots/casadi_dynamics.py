@@ -67,12 +67,6 @@ def quat_to_rot(quat):
     )
 
 
-def rot_to_quat_numpy(R: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) of a rotation matrix (numpy), Pinocchio convention, w >= 0."""
-    qv = pin.Quaternion(np.asarray(R, dtype=float)).coeffs().copy()
-    return qv if qv[3] >= 0 else -qv
-
-
 def rot_to_quat(R):
     """Symbolic (x, y, z, w) of a rotation matrix near identity (trace > -1): Shepperd's w-branch."""
     w = 0.5 * ca.sqrt(1 + R[0, 0] + R[1, 1] + R[2, 2])

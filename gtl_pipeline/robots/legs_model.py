@@ -13,7 +13,6 @@ import pinocchio as pin
 from .talos import LEFT_SOLE_FRAME, LEG_JOINT_NAMES, RIGHT_SOLE_FRAME, load_talos_legs
 
 N_JOINTS = len(LEG_JOINT_NAMES)
-MORPHOLOGY_DEFAULTS = {"thigh_scale": 1.0, "shank_scale": 1.0, "payload_kg": 0.0}
 
 
 def _default_loader(**kw) -> pin.Model:

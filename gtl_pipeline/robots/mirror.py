@@ -52,12 +52,6 @@ def mirror_base(qb7=None, vb6=None):
     return qm, vm
 
 
-def mirror_base_casadi(x, signs):
-    import casadi as ca
-
-    return ca.vertcat(*[float(signs[i]) * x[i] for i in range(len(signs))])
-
-
 def mirror_full(q19, v18=None):
     """Mirror of a full free-flyer state of the reduced model (numpy)."""
     q19 = np.asarray(q19, dtype=float)
@@ -67,7 +61,3 @@ def mirror_full(q19, v18=None):
     v18 = np.asarray(v18, dtype=float)
     vm = np.concatenate([v18[:6] * BASE_V_SIGNS, mirror_q(v18[6:])])
     return qm, vm
-
-
-def mirror_wrench(w6):
-    return np.asarray(w6) * WRENCH_SIGNS
