@@ -303,10 +303,6 @@ def _state_copy(net: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in net.state_dict().items()}
 
 
-def _stat(values: np.ndarray, name: str) -> float:
-    return float(np.median(values) if name == "median" else np.mean(values))
-
-
 def train(
     tau: np.ndarray,
     X: np.ndarray,

@@ -25,8 +25,6 @@ KINDS = ("tasks", "trajectories")
 _STRINGS = tuple(k for k, d in SCALAR_COLUMNS.items() if d is str)
 _INTS = tuple(k for k, d in SCALAR_COLUMNS.items() if d is np.int64)
 _FLOATS = tuple(k for k, d in SCALAR_COLUMNS.items() if d is np.float64)  # "T" first: written before X
-_OPTIONAL_SCALARS = ("Z_T", "lam_T")
-_OPTIONAL_TENSORS = ("Z_X", "lam_X")
 
 
 def _tensor(arr: np.ndarray) -> pa.ExtensionArray:
