@@ -49,6 +49,8 @@ class Progress:
         self.total, self.desc, self.interval_s = total, desc, interval_s
         self.stream = stream if stream is not None else sys.stderr
         self.done, self.counts = 0, Counter()
+        self.first: list[float] = []  # first solve of each fresh worker, s
+        self.later = [0.0, 0]  # the other solves: total s, count
         self.t0 = self.last = time.perf_counter()
         self.bar = None
         self.plain = False
@@ -60,9 +62,14 @@ class Progress:
             else:
                 self.plain = True
 
-    def update(self, rows: int, counts: dict) -> None:
+    def update(self, rows: int, counts: dict, report: dict | None = None) -> None:
         self.done += rows
         self.counts.update(counts)
+        if report and report.get("first_solve_s"):  # timed apart: a fresh worker's first solve
+            self.first.append(report["first_solve_s"])
+        if report and report.get("later_solves"):
+            self.later[0] += report["later_solve_s"]
+            self.later[1] += report["later_solves"]
         if self.bar is not None:
             self.bar.update(rows)
             self.bar.set_postfix({k: self.counts.get(k, 0) for k in OUTCOMES})
@@ -72,7 +79,13 @@ class Progress:
         parts = ", ".join(f"{k} {self.counts.get(k, 0)}" for k in OUTCOMES)
         others = sorted(set(self.counts) - set(OUTCOMES))
         parts += "".join(f", {k} {self.counts[k]}" for k in others)
-        return f"{self.desc}: {self.done}/{self.total} tasks ({parts}), {time.perf_counter() - self.t0:.1f} s"
+        line = f"{self.desc}: {self.done}/{self.total} tasks ({parts}), {time.perf_counter() - self.t0:.1f} s"
+        if self.first:
+            line += (f"; first solve on a fresh worker {sum(self.first) / len(self.first):.2f} s "
+                     f"(mean of {len(self.first)})")
+            if self.later[1]:
+                line += f", the others {self.later[0] / self.later[1]:.3f} s"
+        return line
 
     def tick(self, force: bool = False) -> None:
         now = time.perf_counter()
@@ -170,6 +183,7 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
     submit_many = getattr(executor, "submit_many", None) if cap is None else None
     in_flight: dict[Future, list] = {}  # future -> [job, time it was first seen running]
     replace = abandon = False
+    fatal = None  # an error after which nothing in flight can land (BackendSpec: an exception's stops_dispatch)
     try:
         while in_flight or (queue and not replace):
             if submit_many is not None and queue and not replace:  # e.g. one Slurm job array
@@ -209,7 +223,9 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
                 try:
                     rep = fut.result().to_dict()
                 except Exception as exc:  # noqa: BLE001 - one bad shard must not lose the others
-                    if backend.is_worker_loss(exc):
+                    if getattr(exc, "stops_dispatch", False):  # the backend lost its cluster (a Dask scheduler)
+                        fatal = fatal or exc
+                    elif backend.is_worker_loss(exc):
                         # Only shards in flight get here, and the dispatcher keeps no more in flight than
                         # the backend runs at once (BackendSpec.in_flight): a shard still queued is never
                         # counted as lost when a worker dies.
@@ -228,7 +244,9 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
                 for job, rep in landed:
                     errors.pop(job.index, None)
                     reports.append(rep)
-                    progress.update(rep["rows"], rep["counts"])
+                    progress.update(rep["rows"], rep["counts"], rep)
+            if fatal is not None:
+                raise DispatchError(f"{fatal} ({len(reports)} shards recorded by this command)")
             if timeout:
                 now = time.time()  # the stamps' clock
                 for fut, entry in list(in_flight.items()):
