@@ -150,6 +150,13 @@ def check_options(options: dict) -> None:
         _probe(options["scheduler"], timeout)
 
 
+class SchedulerLost(RuntimeError):
+    """The client lost its scheduler: no shard in flight can land any more (the dispatcher stops at
+    once with this one error; the shards already recorded stay, a re-run with a scheduler resumes)."""
+
+    stops_dispatch = True
+
+
 START_TOPIC = "gtl-shard-started"
 PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -208,6 +215,7 @@ class DaskExecutor(Executor):
 
     def __init__(self, client, cluster=None):
         self.client, self.cluster = client, cluster
+        self.address = getattr(client.scheduler, "address", None) or "?"
         self._pending: dict[str, tuple[Future, object]] = {}  # dask key -> (cf future, dask future)
         self._lock = threading.Lock()
         self._closed = False
@@ -240,8 +248,12 @@ class DaskExecutor(Executor):
             self._pending.pop(dfut.key, None)
         try:
             result = dfut.result()
-        except CancelledError:
-            if not cf.cancel():
+        except CancelledError as exc:
+            if getattr(exc, "reason", None) == "scheduler-connection-lost" and not self._closed:
+                settle(cf.set_exception, SchedulerLost(
+                    f"lost the Dask scheduler at {self.address} (connection closed); the shards that landed are "
+                    f"recorded: start a scheduler and re-run with --scheduler ADDRESS to solve the others"))
+            elif not cf.cancel():
                 settle(cf.set_exception, CancelledError(f"task {dfut.key} was cancelled"))
             else:
                 settle(cf.set_running_or_notify_cancel)

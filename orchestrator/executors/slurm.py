@@ -118,7 +118,9 @@ def folder_of(options: dict) -> Path:
     if options.get("folder"):
         return Path(options["folder"]).absolute()
     if options.get("run_dir"):
-        return Path(options["run_dir"]) / "slurm_logs"
+        from storage import RunDir  # the run directory's layout is storage's
+
+        return RunDir(options["run_dir"]).job_log_dir()
     return Path("slurm_logs").absolute()
 
 
@@ -156,8 +158,9 @@ class SubmititExecutor(Executor):
     """A `concurrent.futures.Executor` over a submitit executor: each submission a job, `submit_many`
     one job array; a thread polls the jobs and settles the futures (running once the job runs)."""
 
-    def __init__(self, executor, poll_s: float = 2.0, watcher=None):
+    def __init__(self, executor, poll_s: float = 2.0, watcher=None, ledger: Path | None = None):
         self.executor, self.poll_s = executor, poll_s
+        self.ledger = ledger  # the ids of the jobs in flight, for the next orchestrator if this one dies
         self.watcher = watcher  # job states from squeue where sacct cannot answer (slurm_state.py)
         self._jobs: list[tuple[object, Future]] = []
         self._lock = threading.Lock()
@@ -184,6 +187,9 @@ class SubmititExecutor(Executor):
                 job.watcher = self.watcher
                 self.watcher.register_job(job.job_id)
         futures = [Future() for _ in jobs]
+        if self.ledger is not None:
+            with open(self.ledger, "a") as fh:
+                fh.write("".join(f"{job.job_id}\n" for job in jobs))
         with self._lock:
             self._jobs.extend(zip(jobs, futures))
         if self._thread is None:
@@ -249,6 +255,8 @@ class SubmititExecutor(Executor):
         self._stop.set()
         if wait and self._thread is not None:
             self._thread.join()
+        if self.ledger is not None:
+            self.ledger.unlink(missing_ok=True)
 
 
 def _last_error(message: str, job) -> str:
@@ -256,6 +264,37 @@ def _last_error(message: str, job) -> str:
     lines = [ln for ln in message.splitlines() if ln.strip() and not ln.startswith("-")]
     exc_lines = [ln for ln in lines if not ln.startswith((" ", "Traceback", "Job (task", "You can check", "or at"))]
     return f"{exc_lines[-1] if exc_lines else lines[-1]} (job {job.job_id}; log {job.paths.stderr})"
+
+
+LEDGER = "jobs_in_flight.txt"
+
+
+def cancel_leftovers(folder: Path, timeout_s: float = 120.0) -> list[str]:
+    """Cancel the jobs an earlier orchestrator of this folder submitted and never saw end (it was killed).
+
+    Their outputs would land unrecorded while this orchestrator solves the same shards again: cancel
+    them and wait until they have left the queue (an output one finished meanwhile is reused by
+    solve_shard, an unrecorded one is moved aside by the stage). Returns the ids still queued."""
+    ledger = folder / LEDGER
+    try:
+        ids = sorted({ln.strip() for ln in ledger.read_text().splitlines() if ln.strip()})
+    except OSError:
+        return []
+    from .slurm_state import queued
+
+    live = [j for j in ids if j in queued()]
+    if live:
+        import subprocess
+
+        subprocess.run(["scancel", *live], capture_output=True, timeout=60)
+        deadline = time.time() + timeout_s
+        while time.time() < deadline and set(live) & set(queued(active_only=True)):
+            time.sleep(0.5)
+        print(f"slurm: cancelled {len(live)} job(s) left running by an earlier orchestrator of this run "
+              f"({', '.join(live[:5])}{' ...' if len(live) > 5 else ''}); their shards are solved again",
+              file=sys.stderr, flush=True)
+    ledger.unlink(missing_ok=True)
+    return live
 
 
 def create(workers: int, options: dict) -> Executor:
@@ -273,8 +312,11 @@ def create(workers: int, options: dict) -> Executor:
         except RuntimeError as exc:
             raise ConfigError(f"execution.options.cluster: {exc}") from None
         ex.update_parameters(**sbatch_parameters(options))
-        if accounting_off():  # sacct fails on every poll there: states from squeue instead
-            return SubmititExecutor(ex, poll_s=float(options.get("poll_s", 2.0)), watcher=queue_watcher())
+        folder.mkdir(parents=True, exist_ok=True)
+        cancel_leftovers(folder)
+        watcher = queue_watcher() if accounting_off() else None  # sacct fails on every poll there: squeue
+        return SubmititExecutor(ex, poll_s=float(options.get("poll_s", 2.0)), watcher=watcher,
+                                ledger=folder / LEDGER)
     return SubmititExecutor(ex, poll_s=float(options.get("poll_s", 2.0)))
 
 

@@ -29,6 +29,33 @@ def accounting_off() -> bool:
     return False
 
 
+ACTIVE = {"PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
+          "RESIZING", "SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT"}
+
+
+def queued(active_only: bool = False) -> set[str]:
+    """This user's job ids in squeue (an array's pending elements expanded: 12_3), optionally only
+    those not yet ended."""
+    from submitit.slurm.slurm import read_job_id
+
+    try:
+        out = subprocess.run(["squeue", "--noheader", "--states=all", "--me", "--format=%i|%T"],
+                             capture_output=True, text=True, timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        return set()
+    ids = set()
+    for line in out.split():
+        job_id, _, state = line.partition("|")
+        if active_only and state not in ACTIVE:
+            continue
+        for parts in read_job_id(job_id):
+            if len(parts) == 1:
+                ids.add(parts[0])
+            else:
+                ids |= {f"{parts[0]}_{i}" for i in range(int(parts[1]), int(parts[-1]) + 1)}
+    return ids
+
+
 def queue_watcher(delay_s: float = 60.0):
     """A submitit InfoWatcher fed by squeue (one call for all of this user's jobs)."""
     from submitit.slurm.slurm import SlurmInfoWatcher
