@@ -1,0 +1,139 @@
+"""Against a real Slurm (the single node `.ci/slurm-single-node` starts; skipped with the reason without
+one): submitit job arrays through `gtl run`, the plain `gtl submit` script through `sbatch`, a
+cancelled element, a job at its time limit, and an orchestrator killed while its jobs run.
+Swing-up shards (cheap solves); every test checks that every task was solved exactly once."""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gtl_pipeline.config import ExecutionConfig
+from orchestrator.dispatch import dispatch_shards
+from orchestrator.executors import make_backend
+from storage import RunDir, read_trajectory_shard
+from tests.cluster_fixtures import (ROOT, TRAIN, check_run, cli_module, gtl, logs_on_failure, shard_jobs,
+                                    slurm, squeue_states, wait_for)  # noqa: F401 - slurm is a fixture
+
+pytestmark = pytest.mark.slow
+
+SLURM = {"executor": "slurm", "workers": 2, "options": {"poll_s": 0.5, "time": 5}}
+
+
+def _config(tiny_config, n_tasks=12, shard_size=4, execution=SLURM):
+    return tiny_config(gtl={"n_tasks": n_tasks, "shard_size": shard_size}, training=TRAIN, execution=execution)
+
+
+def test_plain_submit_script_through_sbatch_completes_an_iteration(tmp_path, tiny_config, slurm):
+    cfg_path, _ = _config(tiny_config)
+    run_dir = tmp_path / "run"
+    with logs_on_failure(run_dir / "slurm_logs", *slurm):
+        new = gtl("submit", "--config", cfg_path, "--run-dir", run_dir, "--print-script", "--time", 5, check=False)
+        if new.returncode == 0:  # `gtl submit --config` creates the run (issue 20 item 1)
+            k, script = 0, new.stdout
+        else:  # before it: a local iteration creates the run, the array solves the next one
+            gtl("iteration", "--config", cfg_path, "--run-dir", run_dir, "--executor", "local", "--no-progress")
+            k = 1
+            script = gtl("submit", "--print-script", "--run-dir", run_dir, "--time", 5, "--config", cfg_path).stdout
+        path = tmp_path / "it.sbatch"
+        path.write_text(script)
+        sub = subprocess.run(["sbatch", "--wait", str(path)], capture_output=True, text=True, timeout=240, cwd=ROOT)
+        assert sub.returncode == 0, sub.stdout + sub.stderr
+        check_run(run_dir, k)  # every element solved and recorded its own shard
+        proc = gtl("iteration", "--run-dir", run_dir, "--executor", "serial", "--no-progress")
+        assert f"iteration {k}" in proc.stdout  # the orchestrator found them solved, trained and published
+        assert RunDir(run_dir).load()["iterations"][str(k)]["state"] == "done"
+
+
+def test_a_cancelled_element_is_resent_and_a_timed_out_one_requeued(tmp_path, tiny_config, slurm, monkeypatch,
+                                                                      capfd):
+    """Shard 1 is cancelled with scancel while it runs: reported, resent, solved. Shard 2 outlives its
+    --time (1 minute; submitit asks for the USR2 warning 90 s before the end, i.e. at once): submitit
+    requeues it, the requeued job solves it. The sleep on their first attempt is the only stand-in."""
+    cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=3, execution={"executor": "serial"})
+    ctx, out, jobs = shard_jobs(tmp_path / "run", cfg_path, 12, 3)
+    logs = tmp_path / "logs"
+    monkeypatch.setenv("GTL_TEST_SLOW_SHARDS", "shard_00001.parquet,shard_00002.parquet")
+    monkeypatch.chdir(ROOT)  # the jobs import tests.cluster_fixtures from their working directory
+    backend = make_backend(ExecutionConfig(executor="slurm", workers=2,
+                                           options={"time": 1, "poll_s": 0.5, "folder": str(logs)}))
+    cancelled = []
+
+    def cancel_shard_1():
+        marker = out.path(1).with_name(f".{out.path(1).name}.attempted")
+        wait_for(marker.exists, 120, "shard 1's job to start")
+        job = next(j for j, s in squeue_states().items() if s == "RUNNING" and j.endswith("_1"))
+        subprocess.run(["scancel", job], check=True)
+        cancelled.append(job)
+
+    import threading
+
+    from tests.cluster_fixtures import slow_first_attempt
+
+    thread = threading.Thread(target=lambda: _catch(cancel_shard_1, cancelled), daemon=True)
+    thread.start()
+    landed = []
+    with logs_on_failure(logs, *slurm):
+        dispatch_shards(backend, jobs, ctx.cfg.problem, lambda j, r: (out.record(r["output"], r["rows"]),
+                                                                     landed.append(j.index)),
+                        show_progress=False, worker_fn=slow_first_attempt)
+        thread.join(5)
+        assert cancelled and not isinstance(cancelled[0], BaseException), cancelled
+        assert sorted(landed) == [0, 1, 2, 3]
+        ids = np.concatenate([read_trajectory_shard(out.path(i))[1].task_id for i in range(4)])
+        assert len(ids) == 12 == len(np.unique(ids))
+        err = capfd.readouterr().err
+        assert f"slurm: job {cancelled[0]} ended without a result (state CANCELLED)" in err, err
+        assert "resent" in err and "_2 ended" not in err  # the timed-out one was requeued, not lost
+        log2 = "\n".join(p.read_text() for p in logs.rglob("*_2_0_log.err"))
+        assert "Caught signal SIGUSR2" in log2 and "timed-out" in log2, log2[-2000:]
+        info = subprocess.run(["scontrol", "show", "job", cancelled[0].split("_")[0] + "_2"], capture_output=True,
+                              text=True).stdout
+        assert re.search(r"Restarts=[1-9]", info), info  # Slurm requeued that element
+
+
+def _catch(fn, sink):
+    try:
+        fn()
+    except BaseException as exc:  # noqa: BLE001 - reported by the test's assertion
+        sink.append(exc)
+
+
+def test_orchestrator_killed_while_jobs_run_resumes_without_duplicates(tmp_path, tiny_config, slurm):
+    """`gtl iteration --executor slurm` submits one job array; SIGKILLed while its jobs run, the jobs
+    go on; the next `gtl iteration` cancels them, solves what is not recorded as one new array, every
+    task exactly once (this is also the test of `--executor slurm` completing an iteration)."""
+    cfg_path, _ = _config(tiny_config, n_tasks=24, shard_size=4)
+    run_dir, logs = tmp_path / "run", tmp_path / "run" / "slurm_logs"
+    with logs_on_failure(logs, *slurm):
+        proc = subprocess.Popen([sys.executable, "-m", cli_module(), "iteration", "--config", str(cfg_path),
+                                 "--run-dir", str(run_dir), "--executor", "slurm", "--no-progress"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        try:
+            wait_for(lambda: (logs / "jobs_in_flight.txt").exists()
+                     and any(s == "RUNNING" for s in squeue_states().values()), 120, "the array to run")
+            os.killpg(proc.pid, signal.SIGKILL)  # no clean-up: the array goes on without its orchestrator
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        left = (logs / "jobs_in_flight.txt").read_text().split()
+        assert len(left) == 6 and len(list(logs.glob("*_submission.sh"))) == 1
+        resumed = gtl("iteration", "--config", cfg_path, "--run-dir", run_dir, "--executor", "slurm")
+        assert "iteration 0" in resumed.stdout
+        assert check_run(run_dir).size == 24
+        states = squeue_states()
+        assert not [j for j in left if states.get(j) in ("RUNNING", "PENDING")]  # none outlived the resume
+        if "cancelled" in resumed.stderr:  # some were still queued: cancelled, their shards solved again
+            assert re.search(r"slurm: cancelled \d+ job\(s\) left running by an earlier orchestrator", resumed.stderr)
+        arrays = sorted(logs.glob("*_submission.sh"), key=lambda p: int(p.name.split("_")[0]))
+        assert len(arrays) <= 2 and all("#SBATCH --array=0-" in a.read_text() or "--array" not in a.read_text()
+                                        for a in arrays)
+        assert "sacct" not in resumed.stderr  # no accounting on this node: states from squeue, quietly
+        assert re.search(r"iter 0 solve: 24/24 tasks .*; first solve on a fresh worker [\d.]+ s \(mean of \d+\), "
+                         r"the others [\d.]+ s", resumed.stderr), resumed.stderr[-2000:]
