@@ -1,5 +1,7 @@
 """Executor backends with real processes: Dask (LocalCluster), Slurm via submitit's local executor, the
-local pool's orphans, shard timeouts, worker loss, the sbatch scripts (golden files), option errors."""
+local pool's orphans, shard timeouts, the sbatch scripts (golden files), option errors, the shared
+compile cache. Whole runs on a real Dask scheduler and a real Slurm: tests/test_real_dask.py,
+tests/test_real_slurm.py."""
 from __future__ import annotations
 
 import json
@@ -9,7 +11,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from io import StringIO
 from pathlib import Path
@@ -62,32 +63,8 @@ def _free_port() -> int:
 
 
 # ------------------------------------------------------------------------------- whole runs
-def test_gtl_run_on_a_dask_local_cluster(tmp_path, tiny_config):
-    cfg_path, cfg = tiny_config()
-    run_dir = tmp_path / "run"
-    proc = _gtl("run", "--config", cfg_path, "--run-dir", run_dir, "--executor", "dask")
-    assert "iteration 0" in proc.stdout
-    # stderr is not a terminal: plain progress lines, no tqdm frames
-    assert re.search(r"iter 0 solve: 12/12 tasks \(solved \d+, acceptable \d+, failed \d+\), [\d.]+ s", proc.stderr)
-    _check_run(run_dir)
-    # the executor chosen for an invocation is not part of the run: the stored config is unchanged ...
-    assert RunDir(run_dir).config()["execution"] == cfg["execution"]
-    # ... and a config that differs only in its execution section resumes the run
-    other = tmp_path / "other_exec.yaml"
-    other.write_text(yaml.safe_dump({**cfg, "execution": {"executor": "serial"}}))
-    proc = _gtl("iteration", "--config", other, "--run-dir", run_dir, "--no-progress")
-    assert "iteration 1" in proc.stdout
-    assert RunDir(run_dir).config()["execution"] == cfg["execution"]
-
-
-def test_gtl_run_with_submitit_local_jobs(tmp_path, tiny_config):
-    cfg_path, _ = tiny_config(execution={"executor": "slurm", "workers": 2,
-                                         "options": {"cluster": "local", "poll_s": 0.2, "time": 10}})
-    run_dir = tmp_path / "run"
-    _gtl("run", "--config", cfg_path, "--run-dir", run_dir, "--executor", "slurm", "--no-progress")
-    _check_run(run_dir)
-    logs = run_dir / "slurm_logs"
-    assert len(list(logs.glob("*_result.pkl"))) == 2  # one job per shard, logs under the run
+# `gtl run` on a Dask scheduler and on Slurm arrays, and a killed Dask worker: tests/test_real_dask.py and
+# tests/test_real_slurm.py (real `dask scheduler`/`dask worker` processes, a real single-node Slurm).
 
 
 # ------------------------------------------------------------------------------- dispatch
@@ -186,50 +163,6 @@ def test_progress_is_plain_lines_off_a_terminal(tmp_path, capsys):
                     desc="iter 3 solve", worker_fn=fake_worker)
     err = capsys.readouterr().err
     assert "iter 3 solve: 9/9 tasks (solved 9, acceptable 0, failed 0)" in err and "\r" not in err
-
-
-def test_dask_worker_loss_every_task_lands_once(tmp_path, tiny_config):
-    from orchestrator.sampling import sample_tasks
-    from orchestrator.stages import TaskSet, open_run, write_tasks
-
-    n, size = 32, 4
-    cfg_path, _ = tiny_config(gtl={"n_tasks": n, "shard_size": size}, problem={"intervals": 50})
-    ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)
-    rd = ctx.rd
-    shards = write_tasks(ctx, rd.shards_of(0, "tasks"), TaskSet(*sample_tasks(ctx.problem.task_space, n, 0, 0)), 0)
-    out = rd.shards_of(0, "trajectories")
-    jobs = [ShardJob(i, str(s), str(out.path(i)), size) for i, s in enumerate(shards)]
-    backend = make_backend(ExecutionConfig(executor="dask", workers=2))
-    executors, killed = [], []
-    create = backend.create
-
-    def factory():
-        executors.append(create())
-        return executors[-1]
-
-    backend.create = factory
-
-    def killer():
-        deadline = time.time() + 120
-        while not rd.shards(0, "trajectories") and time.time() < deadline:
-            time.sleep(0.01)
-        pids = executors[0].client.run(os.getpid)  # worker address -> pid
-        pid = next(iter(pids.values()))
-        os.kill(pid, signal.SIGKILL)
-        killed.append(pid)
-
-    threading.Thread(target=killer, daemon=True).start()
-    landed = []
-
-    def on_done(job, rep):
-        out.record(rep["output"], rep["rows"])
-        landed.append(job.index)
-
-    dispatch_shards(backend, jobs, ctx.cfg.problem, on_done, show_progress=False)
-    assert killed and len(executors) == 1  # Dask rescheduled the lost worker's shard by itself
-    assert sorted(landed) == list(range(len(jobs)))
-    ids = np.concatenate([read_trajectory_shard(out.path(i))[1].task_id for i in range(len(jobs))])
-    assert len(ids) == n == len(np.unique(ids))
 
 
 ORPHAN_SCRIPT = """
@@ -459,3 +392,35 @@ def test_manifest_snapshot_reads_once_and_sees_own_updates(tmp_path, monkeypatch
         out.record(out.path(1), 5)  # this process's own update is seen inside
         assert out.is_complete(1) and len(out.recorded()) == 2
     assert out.is_complete(1) and len(loads) > 2  # outside: read from the file again
+
+
+# ------------------------------------------------------------------------------- shared compile cache
+COMPILE_SCRIPT = """
+import sys
+import casadi as ca
+from gtl_pipeline.problems.blocks import compile_functions
+x = ca.SX.sym("x", 3)
+f = ca.Function("cache_probe", [x], [ca.sumsqr(x) + ca.sin(x[0])])
+paths = compile_functions([[f]], cache_dir=sys.argv[1], flags=("-O0",), compiler=sys.argv[2])
+g = ca.external("cache_probe", str(paths["cache_probe"]))
+print(float(g([1.0, 2.0, 3.0])))
+"""
+
+
+def test_two_workers_sharing_the_compile_cache_compile_once(tmp_path):
+    """Two processes start the same compile at once: one runs the compiler, the other waits for its
+    lock and loads the library; both evaluate it correctly."""
+    cache, count = tmp_path / "cache", tmp_path / "compiles"
+    cc = tmp_path / "cc"  # the real gcc, slowed down and counted
+    cc.write_text(f'#!/bin/sh\necho $$ >> {count}\nsleep 1\nexec gcc "$@"\n')
+    cc.chmod(0o755)
+    script = tmp_path / "compile.py"
+    script.write_text(COMPILE_SCRIPT)
+    procs = [subprocess.Popen([sys.executable, str(script), str(cache), str(cc)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=Path(__file__).parent.parent) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    expected = 1 + 4 + 9 + np.sin(1.0)
+    assert [float(o[0]) for o in outs] == pytest.approx([expected, expected])
+    assert len(count.read_text().split()) == 1  # compiled once
+    assert [p.name for p in cache.iterdir() if p.suffix == ".so"] and not list(cache.glob(".gen-*"))
