@@ -13,7 +13,9 @@ import time
 
 from gtl_pipeline.config import load_config
 from orchestrator.sampling import sample_tasks
-from orchestrator.stages import TaskSet, load_trajectories, open_run, solve_stage, write_tasks
+from orchestrator.run import open_run
+from orchestrator.solve import load_trajectories, solve_stage
+from orchestrator.tasks import TaskSet, write_tasks
 
 
 def orchestration_overhead(config, n_tasks: int) -> None:

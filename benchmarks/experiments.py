@@ -151,9 +151,9 @@ def _scores_line(s: dict) -> str:
 def regression_curve(a, base):
     import numpy as np
 
-    from gtl_pipeline.training import save_checkpoint, train
     from orchestrator.evaluation import EV
-    from orchestrator.stages import fit_targets, open_run, training_norm
+    from orchestrator.run import open_run
+    from orchestrator.train import fit_network, fit_targets
 
     run_dir = Path(a.root) / f"gtl0_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
     ctx = open_run(run_dir, show_progress=False)
@@ -180,12 +180,9 @@ def regression_curve(a, base):
             if not path.exists():
                 import dataclasses
 
-                import torch
-
-                torch.set_num_threads(a.threads)
                 training = dataclasses.replace(cfg.training, steps=steps, seed=seed)
-                res = train(tau[:n], X[:n], T[:n], training, cfg.network, **training_norm(ctx))
-                save_checkpoint(path, res.net, {"n_tasks": n, "steps": steps, "seed": seed})
+                fit_network(ctx, tau[:n], X[:n], T[:n], path, {"n_tasks": n, "steps": steps, "seed": seed},
+                            training=training, threads=a.threads)
             s = _score(path, orig, ok, ch)
             rows.append({"n": n, "seed": seed, "steps": steps, **s})
             print(f"{n} | {seed} | {steps} | {_scores_line(s)}", flush=True)
@@ -221,10 +218,11 @@ def training_seeds(a, base):
     import numpy as np
     import torch
 
-    from gtl_pipeline.training import load_checkpoint, save_checkpoint, train
+    from gtl_pipeline.training import load_checkpoint
     from orchestrator.evaluation import EV
-    from orchestrator.methods import get_method
-    from orchestrator.stages import fit_targets, load_trajectories, open_run, training_norm
+    from orchestrator.run import open_run
+    from orchestrator.solve import load_trajectories
+    from orchestrator.train import fit_network, fit_targets
 
     torch.set_num_threads(a.threads)
     out = {}
@@ -232,7 +230,7 @@ def training_seeds(a, base):
     for method_name in a.methods:
         run_dir = Path(a.root) / f"{method_name}_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
         ctx = open_run(run_dir, show_progress=False)
-        method = get_method(ctx.cfg)
+        method = ctx.method
         if not ctx.rd.evaluation_shards("originals", "trajectories", EV).recorded():
             print(f"{run_dir.name}: no test originals (evaluate it first)")
             continue
@@ -251,9 +249,9 @@ def training_seeds(a, base):
                     if not path.exists():
                         init = method.init_from(k)
                         state = None if init is None else load_checkpoint(out_dir / f"W{init}_seed{seed}.pt")[0].state_dict()
-                        res = train(tau, X, T, dataclasses.replace(ctx.cfg.training, seed=seed), ctx.cfg.network,
-                                    init_state=state, **training_norm(ctx))
-                        save_checkpoint(path, res.net, {"iteration": k, "seed": seed, "n_tasks": len(tau)})
+                        fit_network(ctx, tau, X, T, path, {"iteration": k, "seed": seed, "n_tasks": len(tau)},
+                                    training=dataclasses.replace(ctx.cfg.training, seed=seed), init_state=state,
+                                    threads=a.threads)
                 s = _score(path, orig, ok, ch)
                 rows.append({"iteration": k, "seed": seed, **s})
                 print(f"{run_dir.name} | W^{k} | {seed} | {_scores_line(s)}", flush=True)

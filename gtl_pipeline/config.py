@@ -344,9 +344,14 @@ class RunConfig:
     evaluation: EvaluationConfig
     raw: dict = field(repr=False, compare=False, default_factory=dict)
     source: str = ""
+    # The problem parse_config built to check the problem section (a Problem is a cheap, immutable
+    # description): make_problem() hands it out instead of building it again.
+    built_problem: Any = field(repr=False, compare=False, default=None)
 
     def make_problem(self):
-        """The problem of the `problem:` section (its options checked by the problem itself)."""
+        """The problem of the `problem:` section (its options checked by the problem itself), built once."""
+        if self.built_problem is not None:
+            return self.built_problem
         from gtl_pipeline.problems.registry import make_problem
 
         return make_problem(self.problem)
@@ -394,8 +399,8 @@ def parse_config(raw: dict, source: str = "<dict>") -> RunConfig:
         source=source,
     )
     _check_limits(cfg)
-    cfg.make_problem()  # validates the problem section (names the field on error)
-    return cfg
+    # validates the problem section (names the field on error); kept for make_problem()
+    return dataclasses.replace(cfg, built_problem=cfg.make_problem())
 
 
 def _check_limits(cfg: RunConfig) -> None:

@@ -271,7 +271,7 @@ class Planner:
             if problem_config is not None:
                 raise PlannerError(f"problem_config: {ckpt} belongs to the run {run.root}, whose own config is used "
                                    "(an explicit problem config is for a checkpoint outside any run)")
-            cfg = parse_config(run.config(), str(run.root / "config.yaml"))
+            cfg = parse_config(run.config(), str(run.config_file))
             section = dict(cfg.problem)
         elif problem_config is not None:
             section = _problem_section(problem_config)

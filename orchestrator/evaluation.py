@@ -43,17 +43,19 @@ import dataclasses
 import io
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 
 from gtl_pipeline.checks import check_int
 from gtl_pipeline.metrics import format_table, norm_inf_error, paired_bootstrap_ci, summarize_errors, threshold_key
-from orchestrator.methods import get_method
+from orchestrator.errors import StageError
+from orchestrator.run import Run, open_run
 from orchestrator.sampling import EVALUATION_ITERATION, VALIDATION_ITERATION, central, sample_tasks
-from orchestrator.stages import (Context, StageError, TaskSet, fit_targets, open_run, set_torch_threads, solve_stage,
-                                 training_norm, write_tasks)
+from orchestrator.solve import solve_stage
+from orchestrator.tasks import TaskSet, write_tasks
+from orchestrator.train import fit_network, fit_targets
 from orchestrator.validate import validate_predictions
+from storage import value_counts
 from storage.atomic import atomic_write_bytes, sha256_file
 from storage.checkpoints import seal_checkpoint
 
@@ -65,8 +67,8 @@ SPLITS = {"test": lambda ev: (ev.seed, EV, ""),
           "validation": lambda ev: (ev.validation_seed, VALIDATION_ITERATION, "validation_")}
 
 
-@dataclasses.dataclass
-class _SetContext(Context):
+@dataclasses.dataclass(frozen=True)
+class _SetRun(Run):
     """The context of one evaluation solve set whose task shards carry `repair_iterations`
     (storage.ShardMeta: the worker solves the original NLP once from Z on that budget)."""
 
@@ -76,17 +78,18 @@ class _SetContext(Context):
         return dataclasses.replace(super().meta(iteration, rho, keep_iterates), repair_iterations=self.repair_iterations)
 
 
-def _set_context(ctx: Context, repair_iterations: int = 0, warm_from_targets: bool | None = None) -> Context:
+def _set_context(ctx: Run, repair_iterations: int = 0, warm_from_targets: bool | None = None) -> Run:
+    """The run as one evaluation set solves it: a new Run (dataclasses.replace), never a re-parse."""
     if not repair_iterations and warm_from_targets is None:
         return ctx
     cfg = ctx.cfg
     if warm_from_targets is not None and warm_from_targets != cfg.gtl.warm_start_from_targets:
         cfg = dataclasses.replace(cfg, gtl=dataclasses.replace(cfg.gtl, warm_start_from_targets=warm_from_targets))
-    fields = {f.name: getattr(ctx, f.name) for f in dataclasses.fields(Context)}
-    return _SetContext(**{**fields, "cfg": cfg}, repair_iterations=repair_iterations)
+    fields = {f.name: getattr(ctx, f.name) for f in dataclasses.fields(Run)}
+    return _SetRun(**{**fields, "cfg": cfg}, repair_iterations=repair_iterations)
 
 
-def solve_set(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0,
+def solve_set(ctx: Run, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=None, rho=0.0,
               repair_iterations: int = 0, warm_from_targets: bool | None = None):
     """Task shards + solutions under evaluation/<name>/ (idempotent), sorted by task id; `it` is
     the iteration number the shards are recorded under (EV for test tasks). `repair_iterations`
@@ -103,7 +106,7 @@ def solve_set(ctx: Context, name: str, tasks: TaskSet, it: int, Z_X=None, Z_T=No
     return batch.select(np.argsort(batch.task_id))
 
 
-def _training_steps(ctx: Context, method, k: int) -> int:
+def _training_steps(ctx: Run, method, k: int) -> int:
     """Gradient steps W^k has received in all: its own and those of the networks it started from."""
     total, j = 0, k
     while j is not None:
@@ -113,29 +116,22 @@ def _training_steps(ctx: Context, method, k: int) -> int:
     return total
 
 
-def _control_model(ctx: Context, k_max: int, steps: int = 0, validation=None):
+def _control_model(ctx: Run, k_max: int, steps: int = 0, validation=None):
     """Regression on original optima of the (k_max+1) * N tasks that GTL-0 saw up to iteration k_max,
     trained for `steps` gradient steps (the cumulative budget of W^{k_max}: equal data AND equal training;
     0 = the config's budget). `validation`: the method's model-selection set, so both are selected alike."""
-    import dataclasses
-
-    from gtl_pipeline.training import save_checkpoint, train
-
-    rd, cfg, problem = ctx.rd, ctx.cfg, ctx.problem
+    rd, cfg = ctx.rd, ctx.cfg
     path = rd.control_checkpoint_path(k_max, steps)
     parts = [rd.shards_of(0, "trajectories").read_trajectories()]
-    for k in range(1, k_max + 1):
-        tasks = TaskSet(*sample_tasks(problem.task_space, cfg.gtl.n_tasks, cfg.gtl.seed, k))
-        parts.append(solve_set(ctx, f"control_originals_iter_{k:03d}", tasks, EV))
+    for k in range(1, k_max + 1):  # the fresh tasks of iteration k (GTL-0's, Regression's), solved originally
+        parts.append(solve_set(ctx, f"control_originals_iter_{k:03d}", ctx.method.fresh_tasks(ctx, k), EV))
     n_seen = sum(len(p) for p in parts)  # tasks seen, as GTL-0 counts them (failed solves included)
     if path.exists():
         return path, n_seen
     tau, X, T, _ = fit_targets(parts)
-    set_torch_threads(cfg)
     training = dataclasses.replace(cfg.training, steps=steps) if steps else cfg.training
-    res = train(tau, X, T, training, cfg.network, validation=validation, **training_norm(ctx))
-    save_checkpoint(path, res.net, {"problem": problem.name, "control_upto": k_max, "n_tasks": n_seen, "steps": steps,
-                                    "param_names": problem.task_space.names, "state_names": problem.state_names})
+    fit_network(ctx, tau, X, T, path, {"control_upto": k_max, "n_tasks": n_seen, "steps": steps},
+                training=training, validation=validation)
     seal_checkpoint(path)  # not recorded in the manifest: its own digest vouches for it (storage/checkpoints.py)
     return path, n_seen
 
@@ -196,7 +192,7 @@ def _level_columns(prefix: str, levels: dict | None) -> dict:
     return {f"{prefix}_{lv}": frac for lv, frac in (levels or {}).items()}
 
 
-def _repair_summary(ctx: Context, tau, Z_X, repaired, ch, budget: int) -> dict:
+def _repair_summary(ctx: Run, tau, Z_X, repaired, ch, budget: int) -> dict:
     """What a `budget`-iteration repair of each prediction gives (module docstring)."""
     feas = validate_predictions(ctx.bundle, ctx.problem, tau, repaired.X, repaired.T, ctx.cfg.problem)
     converged = repaired.outcome != "failed"
@@ -212,7 +208,7 @@ def _repair_summary(ctx: Context, tau, Z_X, repaired, ch, budget: int) -> dict:
             "moved_max": float(np.max(fin)) if fin.size else math.nan}
 
 
-def _baseline_rows(ctx: Context, tau, originals, ch, rows, errors, feasibility) -> list[str]:
+def _baseline_rows(ctx: Run, tau, originals, ch, rows, errors, feasibility) -> list[str]:
     """Baselines (gtl_pipeline/baselines.py: kNN, polynomial ridge, per side of the bundle's switch
     parameter) fitted on iteration 0's original optima, parameters chosen on a split of those; scored
     against the original optima only (no guided solves, no repairs). Appends to rows/errors/feasibility."""
@@ -249,15 +245,10 @@ CONTROLS = (("rho0_warm", "rho = 0 (original NLP) from the prediction: the start
             ("guided_cold", "rho = gtl.rho from the cold guess: the penalty's pull alone"))
 
 
-def _counts(values) -> dict:
-    vals, cnt = np.unique(np.asarray(values, dtype=str), return_counts=True)
-    return {str(v): int(c) for v, c in zip(vals, cnt)}
-
-
-def adopt_originals(ctx: Context, source_run, name: str, tasks: TaskSet, it: int) -> int:
+def adopt_originals(ctx: Run, source_run, name: str, tasks: TaskSet, it: int) -> int:
     """Copy the original optima of evaluation set `name` from another run instead of re-solving
     them; refused unless that run has the same problem config and the very same tasks."""
-    src = open_run(source_run, show_progress=False)
+    src = open_run(source_run, show_progress=False, solves=False, create=False)
     if src.cfg.problem != ctx.cfg.problem:
         raise StageError(f"--originals-from {src.rd.root}: its problem config differs from this run's")
     src_tasks = src.rd.evaluation_shards(name, "tasks", it)
@@ -280,9 +271,9 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
     each budget has its own solve folders, so several coexist)."""
     from gtl_pipeline.training import load_checkpoint
 
-    ctx = open_run(run_dir, show_progress=show_progress)
-    rd, cfg, problem, bundle = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle
-    method = get_method(cfg)
+    ctx = run_dir if isinstance(run_dir, Run) else open_run(run_dir, show_progress=show_progress, create=False)
+    rd, cfg, problem, bundle, method = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle, ctx.method
+    rho = method.guidance_rho  # one source of rho: the method's
     ev = cfg.evaluation
     iterations = rd.completed_iterations()
     if not iterations:
@@ -312,7 +303,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
         # The folder is keyed by the checkpoint's checksum: a retrained network gets fresh guided
         # solves instead of silently reusing those of its predecessor.
         key = sha256_file(path)[:10]
-        guided = solve_set(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=cfg.gtl.rho)
+        guided = solve_set(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=rho)
         ok_g = guided.outcome != "failed"
         e_orig, eT_orig = _errors_vs(Z_X, Z_T, originals, ch, failed_is_inf=False)
         e_guided, eT_guided = _errors_vs(Z_X, Z_T, guided, ch, failed_is_inf=True)
@@ -338,7 +329,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
                          "T_mean_abs": _mean_with_failures(errors[name][f"T_vs_{ref}"]), **feas_cols})
         rows[-1]["guided_cost_over_optimal_median"] = float(np.median(cost_ratio)) if cost_ratio.size else float("nan")
         rows[-1]["guided_failed"] = int((~ok_g).sum())
-        rows[-1]["starts"] = _counts(guided.start)
+        rows[-1]["starts"] = value_counts(guided.start)
         if name != last:
             continue
         # the controls of "vs guided": each from its own solves
@@ -348,12 +339,12 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
                                  repair_iterations=-1)
             else:
                 sols = solve_set(ctx, f"{prefix}control_guided_cold_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T,
-                                 rho=cfg.gtl.rho, warm_from_targets=False)
+                                 rho=rho, warm_from_targets=False)
             e, eT = _errors_vs(Z_X, Z_T, sols, ch, failed_is_inf=True)
             errors[name][f"vs_{ref}"], errors[name][f"T_vs_{ref}"] = e, eT
             control_rows.append({"model": name, "iteration": k, "vs": ref, **summarize_with_failures(e, ev.thresholds),
-                                 "T_mean_abs": _mean_with_failures(eT), "starts": _counts(sols.start),
-                                 "rho": 0.0 if ref == "rho0_warm" else cfg.gtl.rho})
+                                 "T_mean_abs": _mean_with_failures(eT), "starts": value_counts(sols.start),
+                                 "rho": 0.0 if ref == "rho0_warm" else rho})
     baselines = _baseline_rows(ctx, tau, originals, ch, rows, errors, feasibility)
     comparisons = []
     for other in [m[0] for m in models if m[0] != last] + baselines:
@@ -371,7 +362,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
     result = {"run_dir": str(rd.root), "problem": problem.name, "method": method.name, "split": split,
               "seed": int(seed), "central_fraction": ev.central_fraction, "n_test": int(ev.n_tasks),
               "error_channels": bundle.error_channel_names(problem), "error_unit": bundle.metric.unit,
-              "rho": cfg.gtl.rho, "original_failed": int((~ok_orig).sum()), "rows": rows,
+              "rho": rho, "original_failed": int((~ok_orig).sum()), "rows": rows,
               "guided_controls": control_rows, "guided_controls_meaning": dict(CONTROLS), "comparisons": comparisons,
               "prediction_feasibility": feasibility,
               "repair_iterations": int(K), "repaired_feasibility": repaired_feas,
@@ -390,11 +381,11 @@ def evaluation_figure(run_dir, n_examples: int = 3):
     from gtl_pipeline.plotting.run_figures import evaluation_figure as draw
     from gtl_pipeline.training import load_checkpoint
 
-    ctx = open_run(run_dir, show_progress=False)
+    ctx = run_dir if isinstance(run_dir, Run) else open_run(run_dir, show_progress=False, solves=False, create=False)
     rd, problem, bundle = ctx.rd, ctx.problem, ctx.bundle
     errors_path, results_path = rd.evaluation_file("errors"), rd.evaluation_file("results")
     if not errors_path.exists() or not results_path.exists():
-        raise FileNotFoundError(f"{errors_path}: run `gtl evaluate --run-dir {run_dir}` first")
+        raise FileNotFoundError(f"{errors_path}: run `gtl evaluate --run-dir {rd.root}` first")
     npz = np.load(errors_path)
     models = list(dict.fromkeys(k.split("__")[0] for k in npz.files))
     errors = {m: {"vs_original": npz[f"{m}__vs_original"], "vs_guided": npz[f"{m}__vs_guided"]} for m in models}
@@ -412,7 +403,7 @@ def evaluation_figure(run_dir, n_examples: int = 3):
                          "predictions": {name: (np.linspace(0, T[j], problem.L_T), X[j, :, ch])
                                          for name, (X, T) in preds.items()}})
     return draw(errors, examples, threshold=ctx.cfg.evaluation.thresholds[0], unit=bundle.metric.unit,
-                channel_name=problem.state_names[ch], title=f"{problem.name}: {Path(run_dir).name}")
+                channel_name=problem.state_names[ch], title=f"{problem.name}: {rd.root.name}")
 
 
 def _pct(x) -> str | None:

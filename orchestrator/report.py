@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.evaluation import summarize_with_failures
-from orchestrator.methods import get_method
-from orchestrator.sampling import SWEEP_ITERATION, central
-from orchestrator.stages import TaskSet, open_run
+from orchestrator.run import Run, open_run
+from orchestrator.sampling import SWEEP_ITERATION, TASK_ID_STRIDE, central
+from orchestrator.tasks import TaskSet
 from storage.atomic import atomic_write_bytes
 
 REPORT_THRESHOLDS = (0.01, 0.015)  # the paper's columns (0.01 rad: the real robot's tracking tolerance)
@@ -176,13 +176,14 @@ def _sweep(ctx, parameter: str, n: int) -> tuple[np.ndarray, TaskSet]:
     j = names.index(parameter)
     tau = np.tile(0.5 * (space.low + space.high), (n, 1))
     tau[:, j] = np.linspace(space.low[j], space.high[j], n)
-    ids = SWEEP_ITERATION * 10_000_000 + np.arange(n, dtype=np.int64)
+    ids = SWEEP_ITERATION * TASK_ID_STRIDE + np.arange(n, dtype=np.int64)
     return tau[:, j], TaskSet(ids, tau)
 
 
 def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: int = 101, n_examples: int = 3,
                  show_progress: bool = True) -> Path:
-    """Figures and report.md of one run (or several seeds of one setting); returns the Markdown path."""
+    """Figures and report.md of one run (or several seeds of one setting); returns the Markdown path.
+    `run_dirs`: paths or open Runs (the first is the one solved into and reported on)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -193,15 +194,16 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     from gtl_pipeline.training import load_checkpoint
     from orchestrator.evaluation import EV, solve_set
 
-    run_dirs = [Path(r) for r in run_dirs]
-    ctx = open_run(run_dirs[0], show_progress=show_progress)
-    rd, cfg, problem, bundle = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle
-    out = Path(out_dir) if out_dir else rd.root / "report"
+    ctxs = [r if isinstance(r, Run) else open_run(r, show_progress=show_progress if i == 0 else False,
+                                                  solves=i == 0, create=False)
+            for i, r in enumerate(run_dirs)]
+    ctx = ctxs[0]
+    run_dirs = [c.rd.root for c in ctxs]
+    rd, cfg, problem, bundle, method = ctx.rd, ctx.cfg, ctx.problem, ctx.bundle, ctx.method
+    out = Path(out_dir) if out_dir else rd.report_dir()
     out.mkdir(parents=True, exist_ok=True)
-    ctxs = [ctx] + [open_run(r, show_progress=False) for r in run_dirs[1:]]
     runs = [_load_results(c.rd) for c in ctxs]
     result, errors = runs[0]
-    method = get_method(cfg)
     unit = bundle.metric.unit
     models = {m: k for m, k in result["models"].items() if k is not None}
     first, last = min(models.values()), max(models.values())
@@ -214,10 +216,10 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     # Fig. 3: sampled held-out tasks
     originals = rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
     originals = originals.select(np.argsort(originals.task_id))
-    guided_dirs = sorted(rd.evaluation_dir().glob(f"guided_{last_name}_*"))
+    guided_sets = rd.evaluation_sets(f"guided_{last_name}_")
     guided = None
-    if guided_dirs:
-        guided = rd.evaluation_shards(guided_dirs[-1].name, "trajectories", EV).read_trajectories()
+    if guided_sets:
+        guided = rd.evaluation_shards(guided_sets[-1], "trajectories", EV).read_trajectories()
         guided = guided.select(np.argsort(guided.task_id))
     picks = np.linspace(0, len(originals) - 1, min(n_examples, len(originals))).astype(int)
     shown = {name: nets[name].predict(originals.tau[picks]) for name in (method.label(first), last_name)}
@@ -245,7 +247,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
 
     key = sha256_file(rd.checkpoint(last))[:10]
     sw_guided = solve_set(ctx, f"sweep_{parameter}_guided_{last_name}_{key}", sweep, SWEEP_ITERATION,
-                        Z_X=Z_X, Z_T=Z_T, rho=method.rho(max(last, 1)) or cfg.gtl.rho)
+                        Z_X=Z_X, Z_T=Z_T, rho=method.guidance_rho)
     ch = channels[0]
     ci = problem.state_names.index(ch)
     at = int(round(PHASE * (problem.L_T - 1)))
@@ -292,7 +294,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     seeds = [(c.cfg.gtl.seed, c.cfg.training.seed) for c in ctxs]
     md = [f"# {problem.name}: {method.name} ({rd.root.name})", "",
           f"- runs: {len(run_dirs)} ({', '.join(str(r) for r in run_dirs)}); seeds (gtl, training): {seeds}",
-          f"- N = {cfg.gtl.n_tasks} tasks per iteration, iterations {sorted(models.values())}, rho = {cfg.gtl.rho}, "
+          f"- N = {cfg.gtl.n_tasks} tasks per iteration, iterations {sorted(models.values())}, rho = {method.guidance_rho}, "
           f"gamma = {cfg.gtl.gamma}, alpha = {cfg.gtl.alpha}",
           f"- held-out test tasks: {result['n_test']} (seed {result.get('seed')}, central fraction "
           f"{result.get('central_fraction', 1.0)}); error: norm-inf over {', '.join(result['error_channels'])} [{unit}]",

@@ -1,9 +1,10 @@
 """A plain sbatch array script for one iteration's shards, for sites with their own tooling.
 
-`gtl submit --print-script --run-dir R [--iteration k]` writes iteration k's task shards (as
+`gtl submit --print-script --run-dir R [--config C] [--iteration k]` creates the run from C when R
+is not one yet (validated first, under the run lock), writes iteration k's task shards (as
 `gtl iteration` would), moves stale outputs aside, and prints a script whose array element i runs
 
-    python -m gtl_pipeline.cli worker solve-shard <task shard i> --out <trajectory shard i> --record
+    python -m orchestrator.cli worker solve-shard <task shard i> --out <trajectory shard i> --record
 
 for the shards not yet solved. The shard list is embedded in the script (no side file to lose).
 `--record` makes each job record its output in the run's manifest (a flock'd update, safe from many
@@ -17,10 +18,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from orchestrator.stages import StageError, record_solved
+from orchestrator.errors import StageError
+from orchestrator.executors.base import WORKER_ENV
+from orchestrator.solve import pending_shards, record_solved
+from orchestrator.tasks import task_shards_for
 
-LOG_FOLDER = "slurm_logs"
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 SBATCH_KEYS = ("partition", "time", "mem", "account", "qos")
 
 
@@ -36,34 +38,20 @@ class ArrayPlan:
     options: dict  # the run's execution.options when its executor is 'slurm' (partition, time, ...)
 
 
-def plan_iteration(run_dir, iteration: int | None = None, config_path=None) -> ArrayPlan:
+def plan_iteration(run, iteration: int | None = None) -> ArrayPlan:
     """Write iteration k's task shards if needed and list the (task, output) pairs still to solve."""
-    from orchestrator.iteration import task_shards_for
-    from orchestrator.methods import get_method
-    from orchestrator.stages import open_run
-
-    ctx = open_run(run_dir, config_path, show_progress=False)
-    rd, method = ctx.rd, get_method(ctx.cfg)
+    rd = run.rd
     nxt = rd.next_iteration()
     k = nxt if iteration is None else int(iteration)
     if k > nxt:
         raise StageError(f"--iteration {k}: iteration {nxt} is not done yet (submit iteration {nxt} first, "
                          f"then train it with `gtl iteration`)")
-    task_shards = task_shards_for(ctx, method, k)
-    out = rd.shards_of(k, "trajectories")
-    out.folder.mkdir(parents=True, exist_ok=True)
-    pairs = []
-    for i, ts in enumerate(task_shards):
-        if out.is_complete(i):
-            continue
-        out.prepare(i)
-        out.prepare_mcap(i)
-        pairs.append((Path(ts), out.path(i)))
+    pairs = [(ts, out) for _, ts, out in pending_shards(rd.shards_of(k, "trajectories"), task_shards_for(run, k))]
     if not pairs:
         raise NothingToSubmit(f"iteration {k} of {rd.root}: every shard is solved; nothing to submit "
                               f"(`gtl iteration --run-dir {rd.root}` goes on from there)")
-    (rd.root / LOG_FOLDER).mkdir(exist_ok=True)  # Slurm does not create the folders of --output
-    execution = ctx.cfg.execution
+    rd.job_log_dir().mkdir(exist_ok=True)  # Slurm does not create the folders of --output
+    execution = run.cfg.execution
     options = dict(execution.options) if execution.executor == "slurm" else {}
     if options:  # setup lines of a run directory's stored config are not printed into a script to run
         from orchestrator.executors import get_backend
@@ -85,7 +73,9 @@ def array_script(plan: ArrayPlan, options: dict | None = None, python: str | Non
     python = python or sys.executable
     n = len(plan.shards)
     par = options.get("array_parallelism")
-    logs = plan.run_dir / LOG_FOLDER
+    from storage import RunDir
+
+    logs = RunDir(plan.run_dir).job_log_dir()
     lines = [
         "#!/bin/bash",
         f"# gtl: iteration {plan.iteration} of {plan.run_dir}: {n} shard(s), one per array element.",
@@ -110,7 +100,7 @@ def array_script(plan: ArrayPlan, options: dict | None = None, python: str | Non
         ")",
         'TASK="${SHARDS[$((2 * SLURM_ARRAY_TASK_ID))]}"',
         'OUT="${SHARDS[$((2 * SLURM_ARRAY_TASK_ID + 1))]}"',
-        f'exec {shlex.quote(python)} -m gtl_pipeline.cli worker solve-shard "$TASK" --out "$OUT" --record',
+        f'exec {shlex.quote(python)} -m orchestrator.cli worker solve-shard "$TASK" --out "$OUT" --record',
         "",
     ]
     return "\n".join(lines)
@@ -121,15 +111,16 @@ def record_worker_output(report: dict) -> Path:
 
     The same entry `solve_stage` records for a shard it dispatched; the manifest update is flock'd,
     so every job of an array may record at once."""
-    from storage import RunDir, RunDirError
+    from storage import RunDirError
+    from storage.run_dir import find_run
 
     out = Path(report["output"]).absolute()
-    root = next((p for p in out.parents if (p / "manifest.json").is_file()), None)
-    if root is None:
+    rd = find_run(out)
+    if rd is None:
         raise RunDirError(f"--record: {out} is not inside a run directory (no manifest.json above it)")
-    rel = out.relative_to(root).parts
-    if len(rel) != 3 or not rel[0].startswith("iter_") or not rel[0][5:].isdigit() or rel[1] != "trajectories":
-        raise RunDirError(f"--record: {out} is not a trajectory shard of {root} "
+    where = rd.locate(out)
+    if where is None or where[1] != "trajectories":
+        raise RunDirError(f"--record: {out} is not a trajectory shard of {rd.root} "
                           "(iter_NNN/trajectories/shard_*.parquet)")
-    record_solved(RunDir(root).shards_of(int(rel[0][5:]), "trajectories"), [{**report, "output": str(out)}])
-    return root
+    record_solved(rd.shards_of(where[0], "trajectories"), [{**report, "output": str(out)}])
+    return rd.root

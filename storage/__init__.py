@@ -1,6 +1,6 @@
 """Storage: Parquet + MCAP shards, run-directory layout and manifest, atomic writes, summaries."""
 from .atomic import atomic_path, atomic_write_bytes, sha256_file
-from .batches import FORMAT_VERSION, OUTCOMES, STARTS, ShardMeta, TaskBatch, TrajectoryBatch
+from .batches import FORMAT_VERSION, OUTCOMES, STARTS, ShardMeta, TaskBatch, TrajectoryBatch, value_counts
 from .errors import CheckpointError, CorruptShardError, OverwriteError, RunDirError, RunLockedError, ShardError, StorageError
 from .inspect import format_summary, summarize
 from .mcap_shards import read_mcap_joint_states, write_mcap_shard
@@ -17,7 +17,7 @@ from .worker_io import validate_task_batch, write_trajectory_outputs
 
 __all__ = [
     "FORMAT_VERSION", "OUTCOMES", "STARTS",
-    "ShardMeta", "TaskBatch", "TrajectoryBatch",
+    "ShardMeta", "TaskBatch", "TrajectoryBatch", "value_counts",
     "StorageError", "ShardError", "CheckpointError", "CorruptShardError", "OverwriteError", "RunDirError", "RunLockedError",
     "atomic_path", "atomic_write_bytes", "sha256_file",
     "write_trajectory_shard", "read_trajectory_shard", "write_task_shard", "read_task_shard", "read_shard_info",

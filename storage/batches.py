@@ -410,3 +410,9 @@ class TrajectoryBatch(_Batch):
             row["scalars"] = {k: float(v[i]) for k, v in self.scalars.items()}
             out.append(row)
         return out
+
+
+def value_counts(values: Any) -> dict[str, int]:
+    """{value: count} of a column (outcome, start, status): what shard reports and summaries count."""
+    vals, cnt = np.unique(np.asarray(values, dtype=str), return_counts=True)
+    return {str(v): int(c) for v, c in zip(vals, cnt)}

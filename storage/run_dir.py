@@ -27,7 +27,11 @@ MANIFEST_PREV = "manifest.json.prev"  # the version before the last update (RunD
 CONFIG_YAML = "config.yaml"
 LOCK = ".manifest.lock"
 RUN_LOCK = ".run.lock"  # held for a whole command that writes into the run (RunDir.exclusive)
-_TEMP_RE = re.compile(r"^\..+\.tmp$")  # storage.atomic's temporaries: .<name>.<random>.tmp
+_TEMP_RE = re.compile(r"^\..+\.tmp$")
+_ITER_RE = re.compile(r"^iter_\d{3,}$")
+_SHARD_RE = re.compile(r"^shard_(\d{5,})\.parquet$")
+SHARD_KINDS = ("tasks", "trajectories", "targets")
+JOB_LOGS = "slurm_logs"  # a plain sbatch array's --output / --error folder  # storage.atomic's temporaries: .<name>.<random>.tmp
 MANIFEST_VERSION = 2  # 2: the manifest carries its own checksum and config.yaml's
 DONE = "done"
 CHECKSUM_KEY = "checksum"
@@ -159,6 +163,50 @@ class RunDir:
             raise RunDirError(f"evaluation file kind {kind!r}: expected one of {sorted(names)}")
         return self.evaluation_dir() / f"{prefix}{names[kind]}"
 
+    def evaluation_sets(self, prefix: str = "") -> list[str]:
+        """Names of the evaluation solve sets (evaluation/<name>/) that start with `prefix`, sorted."""
+        folder = self.evaluation_dir()
+        return sorted(p.name for p in folder.glob(f"{prefix}*") if p.is_dir()) if folder.is_dir() else []
+
+    def report_dir(self) -> Path:
+        """Where `gtl report` writes report.md and its figures by default."""
+        return self.root / "report"
+
+    def job_log_dir(self) -> Path:
+        """Where a plain sbatch array script (`gtl submit`) sends its jobs' stdout and stderr."""
+        return self.root / JOB_LOGS
+
+    def job_script_path(self, k: int) -> Path:
+        """The plain sbatch array script `gtl submit` writes for iteration k (without --print-script)."""
+        return self.job_log_dir() / f"submit_iter_{int(k):03d}.sbatch"
+
+    @property
+    def config_file(self) -> Path:
+        """config.yaml: the readable copy of the run's config (the manifest holds the run's own)."""
+        return self.root / CONFIG_YAML
+
+    def retire_targets(self, k: int) -> Path | None:
+        """Move iteration k's published targets aside (`targets.stale-<time>`: kept, never overwritten)
+        before a retrained W^k publishes new ones; returns where they went (None: there were none)."""
+        old = self.targets_dir(k)
+        if not old.exists():
+            return None
+        new = old.with_name(f"targets.stale-{time.strftime('%Y%m%dT%H%M%S')}")
+        old.rename(new)
+        return new
+
+    def locate(self, path: str | os.PathLike) -> tuple[int, str, int] | None:
+        """(iteration, kind, shard index) of an iteration shard of this run (iter_NNN/<kind>/shard_NNNNN.parquet),
+        or None for any other path."""
+        try:
+            rel = Path(path).absolute().relative_to(self.root).parts
+        except ValueError:
+            return None
+        m = _SHARD_RE.match(rel[2]) if len(rel) == 3 else None
+        if m is None or not _ITER_RE.match(rel[0]) or rel[1] not in SHARD_KINDS:
+            return None
+        return int(rel[0][5:]), rel[1], int(m.group(1))
+
     def control_checkpoint_path(self, k_max: int, steps: int = 0) -> Path:
         """The equal-data Regression control of iterations 0..k_max (trained by the evaluation for
         `steps` gradient steps; 0 = the config's budget)."""
@@ -171,7 +219,7 @@ class RunDir:
 
     def shards_of(self, k: int, kind: str) -> "ShardFolder":
         """The task, trajectory or target shards of iteration k (targets of k are the tasks of k+1)."""
-        folder = {"tasks": self.tasks_dir, "trajectories": self.trajectories_dir, "targets": self.targets_dir}
+        folder = dict(zip(SHARD_KINDS, (self.tasks_dir, self.trajectories_dir, self.targets_dir)))
         if kind not in folder:
             raise RunDirError(f"shard kind {kind!r}: expected one of {sorted(folder)}")
         return ShardFolder(self, k, kind, folder[kind](k))
@@ -221,7 +269,9 @@ class RunDir:
             if found:
                 raise RunDirError(f"{self.root}: holds run files ({', '.join(found[:4])}) but no {MANIFEST}: the "
                                   f"manifest was lost; {self._repair_hint()}") from None
-            raise RunDirError(f"{self.root}: no {MANIFEST} (not a run directory, or create() was never called)") from None
+            raise RunDirError(f"{self.root}: not a run directory (no {MANIFEST}); create it with "
+                              f"`gtl submit --config CONFIG --run-dir {self.root}` or "
+                              f"`gtl run --config CONFIG --run-dir {self.root}`") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise RunDirError(f"{self.manifest_path}: unreadable manifest ({type(exc).__name__}); "
                               f"{self._repair_hint()}") from None
@@ -714,6 +764,35 @@ def find_run(path: str | os.PathLike, levels: int = 5) -> RunDir | None:
         if (parent / MANIFEST).is_file():
             return RunDir(parent)
     return None
+
+
+def config_above(path: str | os.PathLike) -> Path | None:
+    """The nearest config.yaml in the parents of `path` (a task shard's run, or a folder a user laid out)."""
+    for parent in Path(path).absolute().parents:
+        if (parent / CONFIG_YAML).exists():
+            return parent / CONFIG_YAML
+    return None
+
+
+def trajectory_shards_under(path: str | os.PathLike) -> tuple[list[Path], int]:
+    """The trajectory shards of a shard file, a folder of shards or a run (task and target shards
+    left out), and how many shard files were found in all."""
+    path = Path(path)
+    found = sorted(path.rglob("shard_*.parquet")) if path.is_dir() else [path]
+    return [p for p in found if "tasks" not in p.parts and "targets" not in p.parts], len(found)
+
+
+def default_trajectory_path(task_shard: str | os.PathLike) -> Path:
+    """Where a worker writes the solution of a task shard given alone: inside a run, the trajectory
+    shard of the iteration that solves it (targets of k are solved by iteration k+1); elsewhere
+    ../trajectories/<name> next to the shard's folder."""
+    shard = Path(task_shard)
+    rd = find_run(shard)
+    where = rd.locate(shard) if rd is not None else None
+    if where is not None:
+        k, kind, i = where
+        return rd.shards_of(k + 1 if kind == "targets" else k, "trajectories").path(i)
+    return shard.parent.parent / "trajectories" / shard.name
 
 
 def verify_in_run(path: str | os.PathLike) -> dict[str, Any] | None:

@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from gtl_pipeline.config import ConfigError, load_config, parse_config
-from orchestrator.stages import check_run_config
+from orchestrator.run import check_run_config
 from tests.conftest import ROOT, TINY_SWINGUP
 
 
@@ -61,7 +61,7 @@ def test_cli_rejects_bad_config_and_writes_nothing(tmp_path, change):
     cfg_path = tmp_path / "bad.yaml"
     cfg_path.write_text(yaml.safe_dump(_with(**change)))
     run_dir = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", "iteration", "--config", str(cfg_path),
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", "iteration", "--config", str(cfg_path),
                            "--run-dir", str(run_dir), "--no-progress"], capture_output=True, text=True)
     assert proc.returncode != 0
     field = next(iter(change))

@@ -115,7 +115,7 @@ def test_failed_guided_solve_is_a_failure(run_dir, monkeypatch):
     """A guided solve that fails is an error of +inf in its row (n unchanged, counted in `failed`)."""
     from gtl_pipeline.problems.solver import ProblemSolver
     from orchestrator.sampling import VALIDATION_ITERATION, central, sample_tasks
-    from orchestrator.stages import open_run
+    from orchestrator.run import open_run
 
     ctx = open_run(run_dir, show_progress=False)
     ev = ctx.cfg.evaluation

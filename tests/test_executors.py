@@ -32,7 +32,7 @@ GOLDEN = Path(__file__).parent / "golden"
 
 
 def _gtl(*args, check=True, env=None, timeout=240):
-    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", *map(str, args)], capture_output=True,
                           text=True, env=env, timeout=timeout)
     if check:
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -240,7 +240,7 @@ def test_cli_execution_errors_are_one_line_and_write_nothing(tmp_path, tiny_conf
 
 def test_solve_time_limit_records_the_status_and_leaves_it_out_of_training(tmp_path):
     from gtl_pipeline.problems.registry import make_problem
-    from orchestrator.stages import fit_targets
+    from orchestrator.train import fit_targets
     from tests.conftest import TINY_SWINGUP
 
     with pytest.raises(ConfigError, match=r"^problem.solve_time_limit_s:"):
@@ -250,7 +250,9 @@ def test_solve_time_limit_records_the_status_and_leaves_it_out_of_training(tmp_p
     assert res.status == "Maximum_WallTime_Exceeded" and res.outcome == "failed"
 
     from orchestrator.sampling import sample_tasks
-    from orchestrator.stages import TaskSet, open_run, solve_stage, write_tasks
+    from orchestrator.run import open_run
+    from orchestrator.solve import solve_stage
+    from orchestrator.tasks import TaskSet, write_tasks
 
     cfg = {**TINY_SWINGUP, "problem": {**TINY_SWINGUP["problem"], "solve_time_limit_s": 1e-6},
            "execution": {"executor": "serial"}}
@@ -266,7 +268,7 @@ def test_solve_time_limit_records_the_status_and_leaves_it_out_of_training(tmp_p
 
 
 def test_execution_section_is_not_part_of_the_run(tmp_path, tiny_config):
-    from orchestrator.stages import open_run
+    from orchestrator.run import open_run
     from storage import RunDirError
 
     cfg_path, cfg = tiny_config()
@@ -325,7 +327,8 @@ def test_dask_jobqueue_job_script():
 
 
 def test_gtl_submit_prints_an_array_script_that_solves_and_records(tmp_path, tiny_config):
-    from orchestrator.stages import open_run, solve_stage
+    from orchestrator.run import open_run
+    from orchestrator.solve import solve_stage
 
     options = {**SLURM_OPTIONS, "cluster": "local", "setup": ['echo "array element $SLURM_ARRAY_TASK_ID" >&2']}
     cfg_path, _ = tiny_config(execution={"executor": "slurm", "options": options})
@@ -348,10 +351,9 @@ def test_gtl_submit_prints_an_array_script_that_solves_and_records(tmp_path, tin
     _check_run(run_dir)
     # the orchestrator finds them solved (nothing is dispatched again) and goes on from there
     ctx = open_run(run_dir, show_progress=False)
-    from orchestrator.iteration import task_shards_for
-    from orchestrator.methods import get_method
+    from orchestrator.tasks import task_shards_for
 
-    assert solve_stage(ctx, 0, task_shards_for(ctx, get_method(ctx.cfg), 0)) == []
+    assert solve_stage(ctx, 0, task_shards_for(ctx, 0)) == []
     proc = _gtl("submit", "--print-script", "--run-dir", run_dir, check=False)
     assert proc.returncode == 2 and "nothing to submit" in proc.stderr
 

@@ -8,7 +8,7 @@ import torch
 from click.testing import CliRunner
 
 from gtl_pipeline import export
-from gtl_pipeline.cli import main
+from orchestrator.cli import main
 from gtl_pipeline.config import NetworkConfig
 from gtl_pipeline.network import TrajectoryNet
 from gtl_pipeline.training import save_checkpoint

@@ -34,7 +34,7 @@ def _env(**extra) -> dict:
 
 
 def _cmd(*args) -> list[str]:
-    return [sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)]
+    return [sys.executable, "-m", "orchestrator.cli", *map(str, args)]
 
 
 def _gtl(*args, env=None, cwd=ROOT, timeout=300) -> subprocess.CompletedProcess:
@@ -503,7 +503,7 @@ def test_shell_options_stored_in_a_run_directory_never_run(finished, tmp_path, c
 def test_stored_execution_options_marked_and_given_ones_trusted(tiny_config, tmp_path):
     from gtl_pipeline.config import parse_config
     from orchestrator.executors import make_backend
-    from orchestrator.stages import open_run, with_execution
+    from orchestrator.run import open_run, with_execution
 
     cfg_path, _ = tiny_config(execution={"executor": "slurm", "options": {"cluster": "local", "setup": ["true"]}})
     ctx = open_run(tmp_path / "run", cfg_path, show_progress=False)

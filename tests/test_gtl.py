@@ -78,7 +78,7 @@ def test_full_gtl_end_to_end(tmp_path):
     assert y1.lam_X is not None and not np.any(y1.lam_X) and not np.any(y1.lam_T)
     # the first update follows iteration 1: Lambda^1 = alpha ((X^1, gamma T^1) - Z^1), what iteration 2 carries
     from orchestrator.methods.gtl import GTL
-    from orchestrator.stages import open_run
+    from orchestrator.run import open_run
 
     ctx = open_run(tmp_path / "run", show_progress=False)
     method = GTL(ctx.cfg)
@@ -205,7 +205,7 @@ def test_evaluation_adopts_the_originals_of_a_run_with_the_same_tasks(tmp_path):
     """A second run with the same problem and test split copies the held-out optima (verified, the
     same checksums) instead of re-solving them; a different split is refused before anything is copied."""
     from orchestrator.evaluation import evaluate_run
-    from orchestrator.stages import StageError
+    from orchestrator.errors import StageError
     from storage import RunDir
 
     for name in ("a", "b", "c"):

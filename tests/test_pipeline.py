@@ -18,7 +18,10 @@ from orchestrator.dispatch import dispatch_shards
 from orchestrator.executors import make_backend
 from orchestrator.iteration import run_iteration
 from orchestrator.sampling import sample_tasks
-from orchestrator.stages import TaskSet, open_run, solve_stage, train_stage, write_tasks
+from orchestrator.run import open_run
+from orchestrator.solve import solve_stage
+from orchestrator.tasks import TaskSet, write_tasks
+from orchestrator.train import train_stage
 from storage import RunDir, read_mcap_joint_states, read_task_shard, read_trajectory_shard, summarize
 from workers.solve_shard import solve_shard
 
@@ -26,7 +29,7 @@ pytestmark = pytest.mark.slow
 
 
 def _gtl(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", *map(str, args)], capture_output=True, text=True)
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc

@@ -15,7 +15,7 @@ import torch
 import yaml
 from click.testing import CliRunner
 
-from gtl_pipeline.cli import main
+from orchestrator.cli import main
 from gtl_pipeline.config import config_to_yaml, parse_config
 from gtl_pipeline.network import TrajectoryNet
 from gtl_pipeline.planner import (PlanInputError, Planner, PlannerError, RepairUnavailableError, Step,

@@ -11,7 +11,7 @@ pytestmark = pytest.mark.slow
 
 
 def _gtl(*args):
-    proc = subprocess.run([sys.executable, "-m", "gtl_pipeline.cli", *map(str, args)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "orchestrator.cli", *map(str, args)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     return proc
 

@@ -7,7 +7,9 @@ from gtl_pipeline.checks import ConfigError
 
 
 class Method(ABC):
-    """Decides what iteration k does; `orchestrator.iteration.run_iteration` runs the stages."""
+    """Decides what iteration k does; `orchestrator.iteration.run_iteration` runs the stages.
+
+    Every method takes the `orchestrator.run.Run` as `run` (named `ctx` in older code)."""
 
     name: str
 
@@ -26,8 +28,22 @@ class Method(ABC):
         """Whether iteration k solves the guided problem with targets Z = W^{k-1}(tau)."""
         return False
 
+    @property
+    def guidance_rho(self) -> float:
+        """The guidance weight of this method's guided solves (the evaluation's guided solves too)."""
+        return self.gtl.rho
+
     def rho(self, k: int) -> float:
-        return self.gtl.rho if self.guided(k) else 0.0
+        """The weight iteration k's solves use: `guidance_rho` when guided, else 0 (the original NLP)."""
+        return self.guidance_rho if self.guided(k) else 0.0
+
+    def fresh_tasks(self, run, k: int):
+        """N fresh tasks of iteration k (seeded by gtl.seed and k): what Regression and GTL-0 solve,
+        full GTL's fixed set (k = 0) and the evaluation's equal-data control."""
+        from orchestrator.sampling import sample_tasks
+        from orchestrator.tasks import TaskSet
+
+        return TaskSet(*sample_tasks(run.problem.task_space, self.gtl.n_tasks, self.gtl.seed, k))
 
     @abstractmethod
     def training_iterations(self, k: int) -> list[int]:

@@ -30,13 +30,13 @@ multiplier change at most `gtl.admm_tol`; or the paper's rule, primal_residual_s
 decreasing (>= that of iteration k-1); or `gtl.max_iterations`. Held-out evaluation solves the guided
 problem with Lambda = 0.
 
-Model selection. W^k is fitted by `orchestrator.stages.train_stage` with the config's training
+Model selection. W^k is fitted by `orchestrator.train.train_stage` with the config's training
 section: by default a `training.val_fraction` hold-out of the fixed task set selects the model, and
 those held-out tasks' Z is a generalisation prediction whose error accumulates in their
 multipliers. `GTL.validation_set` gives the original optima of the separate validation tasks
 (`evaluation.validation_seed`, the ones `gtl evaluate --split validation` solves); passing them as
-`train(..., validation=...)` fits every task of the fixed set and selects on them (the wiring into
-train_stage is not done here).
+`train(..., validation=...)` fits every task of the fixed set and selects on them (iteration.py
+passes it to train_stage).
 """
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ import numpy as np
 
 from gtl_pipeline.checks import check
 from orchestrator.sampling import sample_tasks
-from orchestrator.stages import TaskSet
+from orchestrator.tasks import TaskSet
 
 from .base import Method
 
@@ -80,7 +80,7 @@ class GTL(Method):
         separate set full GTL's model selection should use (`train(..., validation=...)`)."""
         from orchestrator.evaluation import solve_set
         from orchestrator.sampling import VALIDATION_ITERATION, central
-        from orchestrator.stages import fit_targets
+        from orchestrator.train import fit_targets
 
         ev = ctx.cfg.evaluation
         space = central(ctx.problem.task_space, ev.central_fraction)
@@ -91,7 +91,7 @@ class GTL(Method):
 
     # ------------------------------------------------------------------ plan
     def _fixed(self, ctx) -> TaskSet:
-        return TaskSet(*sample_tasks(ctx.problem.task_space, self.gtl.n_tasks, self.gtl.seed, 0))
+        return self.fresh_tasks(ctx, 0)
 
     def guided(self, k: int) -> bool:
         return k > 0

@@ -7,8 +7,7 @@ Z = W^{k-1}(tau) (warm-started from Z), then W^k is fitted on the last `gtl.trai
 from __future__ import annotations
 
 from gtl_pipeline.checks import check
-from orchestrator.sampling import sample_tasks
-from orchestrator.stages import TaskSet
+from orchestrator.tasks import TaskSet
 
 from .base import Method
 
@@ -20,7 +19,7 @@ class GTL0(Method):
         check(self.gtl.alpha == 0, "gtl.alpha", f"GTL-0 has alpha = 0 by definition, got {self.gtl.alpha!r}")
 
     def tasks(self, ctx, k: int) -> TaskSet:
-        return TaskSet(*sample_tasks(ctx.problem.task_space, self.gtl.n_tasks, self.gtl.seed, k))
+        return self.fresh_tasks(ctx, k)
 
     def guided(self, k: int) -> bool:
         return k > 0

@@ -2,8 +2,7 @@
 fitted from scratch on every optimum so far: iteration k is the equal-data control of GTL-0's W^k."""
 from __future__ import annotations
 
-from orchestrator.sampling import sample_tasks
-from orchestrator.stages import TaskSet
+from orchestrator.tasks import TaskSet
 
 from .base import Method
 
@@ -12,7 +11,7 @@ class Regression(Method):
     name = "regression"
 
     def tasks(self, ctx, k: int) -> TaskSet:
-        return TaskSet(*sample_tasks(ctx.problem.task_space, self.gtl.n_tasks, self.gtl.seed, k))
+        return self.fresh_tasks(ctx, k)
 
     def training_iterations(self, k: int) -> list[int]:
         return list(range(k + 1))

@@ -27,4 +27,4 @@ SHARDS=(
 )
 TASK="${SHARDS[$((2 * SLURM_ARRAY_TASK_ID))]}"
 OUT="${SHARDS[$((2 * SLURM_ARRAY_TASK_ID + 1))]}"
-exec <PYTHON> -m gtl_pipeline.cli worker solve-shard "$TASK" --out "$OUT" --record
+exec <PYTHON> -m orchestrator.cli worker solve-shard "$TASK" --out "$OUT" --record

@@ -1,5 +1,9 @@
 """The `gtl` command line: every stage of the pipeline, locally or as a cluster job.
 
+It sits on the top floor (orchestrator/, which may import everything below it: gtl_pipeline,
+workers, storage). Every command that works on a run opens it once (orchestrator.run.locked_run:
+one parse of the config, one problem, one backend check) and hands that Run to the stages.
+
 Errors a user can fix (bad config, corrupt shard, missing run) exit with status 2 and one line
 naming the field or file; nothing is written before the config has been validated.
 """
@@ -24,12 +28,13 @@ class UserError(click.ClickException):
 
 
 def _user_error_types() -> tuple[type, ...]:
-    """Exceptions a user can act on. Orchestrator types are looked up only when their module was
+    """Exceptions a user can act on. The dispatcher's type is looked up only when its module was
     imported (if it was not, nothing of that kind can have been raised), so `gtl inspect` stays light."""
+    from orchestrator.errors import StageError
     from storage import StorageError
 
-    types = [ConfigError, StorageError, FileNotFoundError]
-    for module, name in (("orchestrator.dispatch", "DispatchError"), ("orchestrator.stages", "StageError")):
+    types = [ConfigError, StorageError, FileNotFoundError, StageError]
+    for module, name in (("orchestrator.dispatch", "DispatchError"),):
         mod = sys.modules.get(module)
         if mod is not None and hasattr(mod, name):
             types.append(getattr(mod, name))
@@ -64,13 +69,12 @@ def _fail_cleanly(fn):
     return wrapper
 
 
-def _lock_existing_run(run_dir):
-    """The exclusive lock of an existing run (a folder that is not a run gets no lock file)."""
-    from storage import RunDir
+def _locked_run(run_dir, config_path=None, **kwargs):
+    """orchestrator.run.locked_run: the Run of this command, under the run's lock (a second command
+    on the same run refuses with one line)."""
+    from orchestrator.run import locked_run
 
-    rd = RunDir(run_dir)
-    rd.load()  # RunDirError: not a run directory
-    return rd.exclusive()
+    return locked_run(run_dir, config_path, **kwargs)
 
 
 def _echo_json(obj) -> None:
@@ -102,8 +106,9 @@ def execution_opts(fn):
     return fn
 
 
-def _execution_overrides(config_path, run_dir, executor, scheduler, workers, shard_timeout=None) -> dict | None:
-    """The execution overrides of the flags, checked (one line naming the field) before anything is written."""
+def _execution_overrides(executor, scheduler, workers, shard_timeout=None) -> dict | None:
+    """The execution overrides of the flags (checked with the run's config when the Run opens: one
+    line naming the field, before anything is written). No config is read here."""
     over: dict = {}
     if shard_timeout is not None:
         over["shard_timeout_s"] = float(shard_timeout) or None
@@ -116,20 +121,7 @@ def _execution_overrides(config_path, run_dir, executor, scheduler, workers, sha
         over["executor"] = executor
     if workers is not None:
         over["workers"] = workers
-    if not over:
-        return None
-    from gtl_pipeline.config import load_config, parse_config
-    from orchestrator.executors import check_execution
-    from orchestrator.stages import with_execution
-    from storage import RunDir
-
-    rd = RunDir(run_dir)
-    cfg = load_config(config_path) if config_path or not rd.exists() else parse_config(rd.config())
-    # an option given here is the user's, whatever the stored config says
-    over["stored_options"] = {k: v for k, v in cfg.execution.stored_options.items()
-                              if k not in over.get("options", {})}
-    check_execution(with_execution(cfg, over).execution)
-    return over
+    return over or None
 
 
 @main.command()
@@ -141,16 +133,16 @@ def _execution_overrides(config_path, run_dir, executor, scheduler, workers, sha
 @_fail_cleanly
 def run(config_path, run_dir, iterations, no_progress, executor, scheduler, workers, shard_timeout):
     """Run ITERATIONS more iterations of a run's method (gtl.method; GTL-0's iteration 0 is Regression)."""
-    from orchestrator.iteration import run as run_iterations
+    from orchestrator.iteration import run_iterations
     from orchestrator.methods.base import RunComplete
 
-    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers, shard_timeout)
-    try:
-        for summary in run_iterations(run_dir, config_path, iterations, show_progress=not no_progress,
-                                      execution=execution):
-            _print_iteration(summary)
-    except RunComplete as exc:
-        click.echo(str(exc))
+    execution = _execution_overrides(executor, scheduler, workers, shard_timeout)
+    with _locked_run(run_dir, config_path, show_progress=not no_progress, execution=execution) as r:
+        try:
+            for summary in run_iterations(r, iterations):  # one lock, one Run for all of them
+                _print_iteration(summary)
+        except RunComplete as exc:
+            click.echo(str(exc))
 
 
 def _print_iteration(s: dict) -> None:
@@ -178,14 +170,15 @@ def _train_line(t: dict) -> str:
 @_fail_cleanly
 def iteration(config_path, run_dir, no_progress, executor, scheduler, workers, shard_timeout):
     """Run the next iteration of a run directory (what `make iteration` calls)."""
-    from orchestrator.iteration import run_iteration
+    from orchestrator.iteration import next_iteration
     from orchestrator.methods.base import RunComplete
 
-    execution = _execution_overrides(config_path, run_dir, executor, scheduler, workers, shard_timeout)
-    try:
-        _print_iteration(run_iteration(run_dir, config_path, show_progress=not no_progress, execution=execution))
-    except RunComplete as exc:
-        click.echo(str(exc))
+    execution = _execution_overrides(executor, scheduler, workers, shard_timeout)
+    with _locked_run(run_dir, config_path, show_progress=not no_progress, execution=execution) as r:
+        try:
+            _print_iteration(next_iteration(r))
+        except RunComplete as exc:
+            click.echo(str(exc))
 
 
 @main.command()
@@ -197,25 +190,20 @@ def iteration(config_path, run_dir, no_progress, executor, scheduler, workers, s
 @_fail_cleanly
 def solve(config_path, n_tasks, out, seed, as_json):
     """Solve sampled tasks (original problems, no learning), write shards, summarise."""
-    from gtl_pipeline.config import config_to_yaml, load_config
-    from orchestrator.sampling import sample_tasks
-    from orchestrator.stages import Context, TaskSet, check_run_config, solve_stage, write_tasks
-    from storage import RunDir, summarize
+    from gtl_pipeline.config import load_config
+    from orchestrator.solve import solve_stage
+    from orchestrator.tasks import write_tasks
+    from storage import summarize
 
     overrides = {"gtl.n_tasks": n_tasks}
     if seed is not None:
         overrides["gtl.seed"] = seed
     cfg = load_config(config_path, overrides)
-    check_run_config(cfg)
-    problem = cfg.make_problem()
-    rd = RunDir(out)
-    with rd.exclusive():  # a second command on the same folder refuses
-        rd.create(cfg.raw, config_to_yaml(cfg))
-        ctx = Context(rd, cfg, problem, cfg.bundle, show_progress=not as_json)
-        tasks = TaskSet(*sample_tasks(problem.task_space, n_tasks, cfg.gtl.seed, 0))
+    with _locked_run(out, config=cfg, show_progress=not as_json) as r:  # a second command on it refuses
+        rd = r.rd
         t0 = time.perf_counter()
-        shards = write_tasks(ctx, rd.shards_of(0, "tasks"), tasks, 0)
-        solve_stage(ctx, 0, shards)
+        shards = write_tasks(r, rd.shards_of(0, "tasks"), r.method.fresh_tasks(r, 0), 0)
+        solve_stage(r, 0, shards)
         wall = time.perf_counter() - t0
     full = summarize(rd.trajectories_dir(0))
     if as_json:
@@ -244,15 +232,13 @@ def worker():
 def solve_shard_cmd(shard, out, config_path, record):
     """Solve one task shard into one trajectory shard (+ MCAP); prints the worker's JSON report."""
     from gtl_pipeline.config import load_config
+    from storage.run_dir import config_above, default_trajectory_path
     from workers.solve_shard import solve_shard
 
     shard = Path(shard)
     if config_path is None:
-        for parent in shard.resolve().parents:
-            if (parent / "config.yaml").exists():
-                config_path = parent / "config.yaml"
-                break
-        else:
+        config_path = config_above(shard.resolve())
+        if config_path is None:
             raise UserError(f"{shard}: no config.yaml above it; pass --config")
     rd = _verify_worker_inputs(shard, Path(config_path))
     cfg = load_config(config_path)
@@ -260,7 +246,7 @@ def solve_shard_cmd(shard, out, config_path, record):
             rd.config().get("problem"), sort_keys=True):
         raise UserError(f"--config {config_path}: its problem section differs from the run's ({rd.root}); "
                         "an output recorded in the run must solve the run's own problem")
-    out = Path(out) if out else shard.parent.parent / "trajectories" / shard.name
+    out = Path(out) if out else default_trajectory_path(shard)
     report = solve_shard(shard, out, cfg.problem, warm_from_targets=cfg.gtl.warm_start_from_targets)
     if record:
         from orchestrator.submit import record_worker_output
@@ -278,7 +264,7 @@ def _verify_worker_inputs(shard: Path, config_path: Path) -> None:
     if rd is None:
         return None
     rd.verify(shard, required=True)
-    if config_path.resolve() == (rd.root / "config.yaml").resolve():
+    if config_path.resolve() == rd.config_file.resolve():
         rd.verify_config_yaml()
     return rd
 
@@ -289,25 +275,22 @@ def _verify_worker_inputs(shard: Path, config_path: Path) -> None:
 @_fail_cleanly
 def train(run_dir, k):
     """(Re)train W^k on iteration k's stored trajectories and republish the targets of iteration k+1."""
-    with _lock_existing_run(run_dir):  # a second command on the same run refuses
-        _train(run_dir, k)
+    with _locked_run(run_dir, create=False, solves=False) as r:  # a second command on the same run refuses
+        _train(r, k)
 
 
-def _train(run_dir, k):
-    from orchestrator.methods import get_method
-    from orchestrator.stages import open_run, publish_targets, train_stage
+def _train(ctx, k):
+    from orchestrator.tasks import publish_targets
+    from orchestrator.train import train_stage
 
-    ctx = open_run(run_dir)
-    rd, method = ctx.rd, get_method(ctx.cfg)
+    rd, method = ctx.rd, ctx.method
     if rd.iteration_state(k + 1) is not None:
         raise UserError(f"iteration {k + 1} already solved W^{k}'s targets; retraining W^{k} would orphan them "
                         f"(start a new run directory instead)")
     for j in method.training_iterations(k):  # refuse corrupt data before spending any time
         rd.shards_of(j, "trajectories").verified()
     summary = train_stage(ctx, k, method.training_iterations(k), method.init_from(k))
-    old = rd.targets_dir(k)
-    if old.exists():  # targets of the previous W^k: kept aside, never overwritten
-        old.rename(old.with_name(f"targets.stale-{time.strftime('%Y%m%dT%H%M%S')}"))
+    rd.retire_targets(k)  # targets of the previous W^k: kept aside, never overwritten
     if method.guided(k + 1):
         publish_targets(ctx, k, method.tasks(ctx, k + 1), method.rho(k + 1))
     _echo_json(summary)
@@ -329,9 +312,8 @@ def evaluate(run_dir, no_control, as_json, split, originals_from):
     every choice of settings; the test split is for reporting only."""
     from orchestrator.evaluation import evaluate_run, format_evaluation
 
-    with _lock_existing_run(run_dir):  # a second command on the same run refuses
-        result = evaluate_run(run_dir, control=not no_control, show_progress=not as_json, split=split,
-                              originals_from=originals_from)
+    with _locked_run(run_dir, create=False, show_progress=not as_json) as r:  # a second command refuses
+        result = evaluate_run(r, control=not no_control, split=split, originals_from=originals_from)
     if as_json:
         _echo_json(result)
     else:
@@ -350,8 +332,8 @@ def report(run_dirs, out, n_sweep, no_progress):
     """Figures and a Markdown summary of evaluated runs (several RUN_DIRS: seeds of one setting)."""
     from orchestrator.report import write_report
 
-    with _lock_existing_run(run_dirs[0]):
-        path = write_report(run_dirs, out, n_sweep=n_sweep, show_progress=not no_progress)
+    with _locked_run(run_dirs[0], create=False, show_progress=not no_progress) as r:
+        path = write_report([r, *run_dirs[1:]], out, n_sweep=n_sweep)
     click.echo(f"wrote {path}")
 
 
@@ -591,10 +573,11 @@ def validate(path, as_json):
     """Re-check stored trajectories numerically, with the problem's own validator (independent of the NLP)."""
     from orchestrator.validate import validate_shard
 
-    found = sorted(Path(path).rglob("shard_*.parquet")) if Path(path).is_dir() else [Path(path)]
-    paths = [p for p in found if "tasks" not in p.parts and "targets" not in p.parts]
+    from storage.run_dir import trajectory_shards_under
+
+    paths, n_found = trajectory_shards_under(path)
     if not paths:
-        what = f"only task shards ({len(found)})" if found else "no shard_*.parquet files"
+        what = f"only task shards ({n_found})" if n_found else "no shard_*.parquet files"
         raise UserError(f"{path}: no trajectory shards to validate ({what}); `gtl validate` checks solved "
                         "trajectories: give a trajectory shard, a trajectories folder or a run")
     results = [validate_shard(p) for p in paths]
@@ -627,28 +610,40 @@ def repair(run_dir):
 
 
 @main.command()
-@click.option("--run-dir", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--run-dir", required=True, type=click.Path(file_okay=False),
+              help="Run directory (created from --config if it is not a run yet).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="Config of a new run (validated, then the run is created); for an existing run, its own config "
+                   "with the execution section to use (its slurm setup lines are printed into the script; a run "
+                   "directory's stored ones never are).")
 @click.option("--iteration", "k", default=None, type=click.IntRange(0, None),
               help="Which iteration's shards (default: the next one to run).")
-@click.option("--print-script", is_flag=True, help="Print a plain sbatch array script (one shard per element).")
+@click.option("--print-script", is_flag=True,
+              help="Print the sbatch array script (one shard per element) instead of writing it into the run.")
 @click.option("--partition", default=None, help="--partition (default: execution.options.partition, if slurm).")
 @click.option("--time", "time_min", default=None, type=click.IntRange(1, None), help="--time per shard job, minutes.")
 @click.option("--mem", default=None, help="--mem per shard job, e.g. 4G.")
-@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
-              help="The run's config with the execution section to use (its setup lines are printed into the "
-                   "script; a run directory's stored ones never are).")
 @_fail_cleanly
-def submit(run_dir, k, print_script, partition, time_min, mem, config_path):
-    """Prepare an iteration's shards for a site's own batch tooling (writes its task shards)."""
-    if not print_script:
-        raise UserError("gtl submit: only --print-script is implemented (pipe it to sbatch); "
-                        "`gtl run --executor slurm` submits and waits by itself")
+def submit(run_dir, config_path, k, print_script, partition, time_min, mem):
+    """Prepare an iteration's shards for a site's own batch tooling: creates the run from --config
+    if needed, writes the task shards and a plain sbatch array script (`gtl run --executor slurm`
+    submits and waits by itself)."""
     from orchestrator.submit import array_script, plan_iteration
+    from storage.atomic import atomic_write_bytes
 
-    with _lock_existing_run(run_dir):
-        plan = plan_iteration(run_dir, k, config_path)
-    flags = {key: v for key, v in (("partition", partition), ("time", time_min), ("mem", mem)) if v is not None}
-    click.echo(array_script(plan, flags), nl=False)
+    # a new run only from an explicit --config (validated, then created)
+    with _locked_run(run_dir, config_path, show_progress=False, create=config_path is not None) as r:
+        plan = plan_iteration(r, k)
+        flags = {key: v for key, v in (("partition", partition), ("time", time_min), ("mem", mem)) if v is not None}
+        script = array_script(plan, flags)
+        if not print_script:
+            path = r.rd.job_script_path(plan.iteration)
+            atomic_write_bytes(path, script.encode())
+    if print_script:
+        click.echo(script, nl=False)
+        return
+    click.echo(f"wrote {path} ({len(plan.shards)} shard(s) of iteration {plan.iteration}); submit it with "
+               f"`sbatch {path}`, then `gtl iteration --run-dir {r.rd.root}` trains on what the jobs recorded")
 
 
 if __name__ == "__main__":
