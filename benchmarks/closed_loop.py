@@ -1,7 +1,7 @@
 """Closed-loop walks in MuJoCo for several planners on the same task sequences (issue 17, item 3).
 
     python benchmarks/closed_loop.py compare --run-dir RUN [--walks 10 --steps 20 --seed 0
-        --repair-iterations 5 --out results.json --mcap walk.mcap --png strip.png]
+        --repair-iterations 5 --out results.json --cache DIR --mcap walk.mcap --png strip.png]
     python benchmarks/closed_loop.py fixture --config configs/talos_walk.yaml \
         --out tests/data/walk_centre_optimum.npz
 
@@ -90,7 +90,20 @@ def compare(args) -> None:
         rows, cache = [], {}
         t0 = time.perf_counter()
         for i, seq in enumerate(seqs):
-            log, m, sim = run_walk(seq, src, sim_cache=cache)
+            planned = None
+            if args.cache:
+                import pickle
+                import re
+
+                cpath = Path(args.cache) / f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_seed{args.seed}_walk{i}.pkl"
+                if cpath.is_file():
+                    planned = pickle.loads(cpath.read_bytes())
+                else:
+                    planned = [src(t) for t in seq]
+                    cpath.parent.mkdir(parents=True, exist_ok=True)
+                    cpath.write_bytes(pickle.dumps(planned))
+            step_source = src if planned is None else (lambda t, it=iter(planned): next(it))
+            log, m, sim = run_walk(seq, step_source, sim_cache=cache)
             m["walk"] = i
             rows.append(m)
             if i == 0 and args.mcap and name == "optimum":
@@ -138,6 +151,7 @@ def main(argv=None) -> None:
     c.add_argument("--repair-iterations", type=int, default=5)
     c.add_argument("--no-optimum", action="store_true")
     c.add_argument("--out")
+    c.add_argument("--cache", help="keep each walk's planned steps here (pickles): a rerun only re-simulates")
     c.add_argument("--mcap")
     c.add_argument("--png")
     f = sub.add_parser("fixture")

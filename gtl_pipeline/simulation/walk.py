@@ -6,7 +6,10 @@ wrench in the stance-sole frame. Step k of a walk is executed as planned for eve
 and through the left/right mirror map (`robots.mirror`) for odd k (right stance): the periodic gait
 of the problem, whose post-impact state mirrored is the next step's initial state.
 
-Steps switch by time (at T_k), as a joint-tracking exoskeleton controller does. Where two
+Steps switch by time, at T_k (the default), or at the swing foot's touchdown as an exoskeleton
+with sole sensors can: with `switch_on_contact` = f, once a fraction f of the step has elapsed the
+swing sole carrying `TOUCHDOWN_LOAD` of the weight starts the next step (measured on 6 optima:
+more falls than switching by time, docs/simulation.md). Where two
 successive plans do not meet (the tasks differ: another step length, duration...), the joint
 position reference is blended from where the previous plan ended to the new plan over the first
 `blend` fraction of the new step (a smoothstep); joint velocities jump as planned (the impact).
@@ -32,6 +35,7 @@ NJ = 12
 FALL_HEIGHT = 0.55  # m: the pelvis below this height above the lower sole is a fall
 FALL_TILT = 0.7  # rad: the pelvis z axis this far from the vertical is a fall
 CONTACT_MIN_FORCE = 20.0  # N: a sole carrying less is not in contact (no CoP)
+TOUCHDOWN_LOAD = 0.2  # fraction of the weight on the swing sole that counts as its touchdown
 
 
 @dataclass(frozen=True)
@@ -141,7 +145,8 @@ def _sole_cops(sim: SimModel, data, mujoco) -> tuple[np.ndarray, np.ndarray]:
 
 
 def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTracker | None = None, *,
-                  blend: float = 0.2, record_dt: float = 0.005, stop_on_fall: bool = True) -> WalkLog:
+                  blend: float = 0.2, record_dt: float = 0.005, stop_on_fall: bool = True,
+                  switch_on_contact: float | None = None) -> WalkLog:
     """Execute `steps` one after the other (mirrored on odd steps); see the module docstring."""
     import mujoco
 
@@ -178,9 +183,11 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
             db = np.where(tt < tb, 6 * x * (1 - x) / tb, 0.0)
             qr = qr + (1 - b)[:, None] * delta
             vr = vr - db[:, None] * delta
-        prev_end = q_plan[-1]
         ctrl = controller.controls(qr, vr, ur)
         starts.append(t_global)
+        swing = 1 - k % 2
+        weight = sim.mass * 9.81
+        i_end = n
         for i in range(n):
             d.ctrl[act] = ctrl[i]
             if i % every == 0:
@@ -202,10 +209,14 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                 if _fallen(sim, d):
                     fell, fall_time = True, t_global + i * dt
                     break
+                if switch_on_contact is not None and i >= switch_on_contact * n and fz[swing] > TOUCHDOWN_LOAD * weight:
+                    i_end = i  # the swing foot carries weight: touchdown, the next step starts now
+                    break
             mujoco.mj_step(m, d)
         if fell and stop_on_fall:
             break
-        t_global += n * dt
+        prev_end = q_plan[-1] if i_end == n else qr[i_end]  # where the reference was when the step ended
+        t_global += i_end * dt
         done += 1
         desired_distance += _step_length(step.tau)
         desired_time += step.T

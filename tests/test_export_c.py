@@ -1,0 +1,76 @@
+"""The C-callable predictor (gtl_pipeline/export_c.py): one self-contained C file, compiled with the
+machine's cc, gives the network's outputs to 1e-6 of each channel's amplitude, for both heads."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+from gtl_pipeline.config import NetworkConfig
+from gtl_pipeline.export_c import CExportError, CPredictor, c_source, compile_shared, export_c
+from gtl_pipeline.network import TrajectoryNet
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+
+
+def _net(head: str, **kw) -> TrajectoryNet:
+    torch.manual_seed(0)
+    cfg = NetworkConfig(n_hidden_layers=2, hidden_size=24, n_up=3, kernel_size=5, head=head, spline_intervals=6, **kw)
+    net = TrajectoryNet(m=3, p=8, L_T=30, config=cfg)
+    rng = np.random.default_rng(1)
+    tau = rng.uniform([0.1, -2.0, 5.0], [0.3, 2.0, 9.0], (50, 3))
+    X = rng.normal(0, 1, (50, 30, 8)) * np.linspace(0.1, 20, 8) + np.arange(8)
+    net.fit_normalisation(tau, X, rng.uniform(0.5, 1.5, 50))
+    return net.eval()
+
+
+@pytest.mark.parametrize("head,kw", [("deconv", {}), ("deconv", {"padding_mode": "zeros", "upsample_mode": "nearest",
+                                                                   "crop": "start", "activation": "tanh"}),
+                                     ("spline", {})])
+def test_the_c_file_reproduces_the_network(tmp_path, head, kw):
+    net = _net(head, **kw)
+    meta = {"param_names": ["a", "b", "c"], "param_low": [0.1, -2.0, 5.0], "param_high": [0.3, 2.0, 9.0]}
+    rec = export_c(net, tmp_path, meta=meta)
+    assert rec["scaled_error"]["X"] <= 1e-6 and rec["scaled_error"]["T"] <= 1e-6
+    header = (tmp_path / "gtl_predictor.h").read_text()
+    assert '#define GTL_PARAM_NAMES {"a", "b", "c"}' in header and "#define GTL_L_T 30" in header
+    # the files written compile on their own and give the network's outputs on new tasks
+    lib = compile_shared(tmp_path, "gtl", tmp_path / "libgtl.so")
+    cp = CPredictor(lib, 3, 8, 30, rec["workspace"])
+    tau = np.array([[0.2, 0.5, 6.0], [0.25, -1.0, 8.5]], np.float32)
+    X, T = cp.predict(tau)
+    with torch.inference_mode():
+        Xr, Tr = net.float()(torch.from_numpy(tau))
+    scale = np.maximum(1.0, np.abs(Xr.numpy()).max(axis=(0, 1)))
+    assert np.max(np.abs(X - Xr.numpy()) / scale) <= 1e-6 and np.max(np.abs(T - Tr.numpy())) <= 1e-6
+    with pytest.raises(CExportError, match="not finite"):
+        cp.predict(np.array([[np.nan, 0.0, 6.0]], np.float32))
+
+
+def test_a_c_program_links_it_without_python(tmp_path):
+    net = _net("spline")
+    export_c(net, tmp_path)
+    (tmp_path / "main.c").write_text(
+        '#include <stdio.h>\n#include "gtl_predictor.h"\n'
+        "int main(void) { float tau[GTL_M] = {0.2f, 0.5f, 6.0f}, X[GTL_L_T * GTL_P], T; static float w[GTL_WORKSPACE];\n"
+        '  if (gtl_predict(tau, X, &T, w)) return 1; printf("%.6f %.6f\\n", T, X[0]); return 0; }\n')
+    cc = shutil.which("cc") or shutil.which("gcc")
+    subprocess.run([cc, "-O2", "-std=c99", "-o", str(tmp_path / "main"), str(tmp_path / "main.c"),
+                    str(tmp_path / "gtl_predictor.c"), "-lm"], check=True)
+    out = subprocess.run([str(tmp_path / "main")], capture_output=True, text=True, check=True).stdout.split()
+    with torch.inference_mode():
+        X, T = net.float()(torch.tensor([[0.2, 0.5, 6.0]]))
+    assert float(out[0]) == pytest.approx(float(T[0]), abs=1e-5) and float(out[1]) == pytest.approx(float(X[0, 0, 0]), abs=1e-5)
+
+
+def test_unsupported_layers_are_refused_by_name():
+    net = _net("deconv")
+    object.__setattr__(net.config, "padding_mode", "circular")
+    with pytest.raises(CExportError, match="padding_mode 'circular'"):
+        c_source(net)
+    object.__setattr__(net.config, "activation", "swish")
+    with pytest.raises(CExportError, match="activation 'swish'"):
+        c_source(net)
