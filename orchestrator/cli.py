@@ -646,5 +646,12 @@ def submit(run_dir, config_path, k, print_script, partition, time_min, mem):
                f"`sbatch {path}`, then `gtl iteration --run-dir {r.rd.root}` trains on what the jobs recorded")
 
 
+# `gtl simulate`: closed-loop walks of planned steps (gtl_pipeline/simulation/command.py; MuJoCo is
+# imported only when the command runs)
+from gtl_pipeline.simulation.command import simulate  # noqa: E402
+
+main.add_command(simulate)
+
+
 if __name__ == "__main__":
     sys.exit(main())
