@@ -1,8 +1,9 @@
 """A real single-node Slurm and a real Dask scheduler for the tests (tests/test_real_slurm.py,
 tests/test_real_dask.py). Nothing is faked: without Slurm the Slurm tests skip and say why.
 
-The Slurm is the one `.ci/slurm-single-node` installs and starts (as root, with apt-get); the fixture
-runs that script too, so a developer's machine where it was installed once gets its daemons back.
+The Slurm is the one `.ci/slurm-single-node` installs and starts (as root, with apt-get; `.ci/run` runs
+it); the fixture runs that script too, without installing anything, so a machine where it was
+installed once gets its daemons back.
 The Dask cluster is `dask scheduler` and `dask worker` processes on 127.0.0.1 only.
 """
 from __future__ import annotations
@@ -126,7 +127,8 @@ def slurm():
     """A running single-node Slurm, or a skip with the reason."""
     reason = _slurm_up()
     if reason is not None and os.geteuid() == 0 and SLURM_SCRIPT.exists():
-        out = subprocess.run([str(SLURM_SCRIPT)], capture_output=True, text=True, timeout=300)
+        out = subprocess.run([str(SLURM_SCRIPT)], capture_output=True, text=True, timeout=120,
+                             env={**os.environ, "GTL_SLURM_NO_INSTALL": "1"})  # start an installed one only
         reason = _slurm_up()
         if reason is not None:
             reason += f" ({out.stdout.strip()})"
