@@ -34,7 +34,7 @@ from gtl_pipeline.problems.base import Problem, SolveResult
 from gtl_pipeline.problems.registry import make_problem
 from gtl_pipeline.problems.solver import Iterate, ProblemSolver
 from storage import (ShardError, ShardFolder, ShardMeta, TrajectoryBatch, read_task_shard, read_trajectory_shard,
-                     validate_task_batch, write_mcap_shard, write_trajectory_outputs)
+                     validate_task_batch, value_counts, write_mcap_shard, write_trajectory_outputs)
 from storage.iterates import iterate_path, write_iterates
 
 _SOLVERS: dict[str, tuple[Problem, ProblemSolver]] = {}
@@ -120,11 +120,6 @@ def _existing_output(out: Path, task_ids: np.ndarray) -> tuple[ShardMeta, Trajec
     raise ShardError(out, "exists but holds other tasks than its task shard; refusing to overwrite it")
 
 
-def counts_of(outcomes) -> dict:
-    vals, cnt = np.unique(np.asarray(outcomes, dtype=str), return_counts=True)
-    return {str(v): int(c) for v, c in zip(vals, cnt)}
-
-
 def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, problem_config: dict,
                 warm_from_targets: bool = True, write_mcap: bool = True, progress=None) -> ShardReport:
     """Solve every task of `task_shard`, write `output` (.parquet) and its .mcap sibling."""
@@ -136,7 +131,7 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
         meta, batch = existing
         if write_mcap and not ShardFolder.mcap_path_of(out).exists():
             write_mcap_shard(ShardFolder.mcap_path_of(out), meta, batch)
-        return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome), 0.0,
+        return ShardReport(str(task_shard), str(out), len(batch), value_counts(batch.outcome), 0.0,
                            time.perf_counter() - t_wall, 0.0, reused=True)
     problem, solver, build_s = solver_for(problem_config)
     if tmeta.param_names != problem.task_space.names:
@@ -182,6 +177,6 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
     if tmeta.keep_iterates:  # before the shard: a recorded shard then has its iterates (a hint, not verified)
         _write_iterates(out, tasks.task_id, results, solver)
     write_trajectory_outputs(out, meta, batch, write_mcap=write_mcap)
-    return ShardReport(str(task_shard), str(out), len(batch), counts_of(batch.outcome),
+    return ShardReport(str(task_shard), str(out), len(batch), value_counts(batch.outcome),
                        time.process_time() - t_cpu, time.perf_counter() - t_wall, build_s, first_solve_s=first_s,
                        later_solve_s=later_s, later_solves=len(tasks.task_id) - (1 if first_s else 0))
