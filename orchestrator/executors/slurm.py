@@ -229,7 +229,7 @@ class SubmititExecutor(Executor):
             elif isinstance(exc, (UncompletedJobError, FailedJobError)):  # no result, or out of requeues
                 lost = SlurmJobLost(f"job {job.job_id} ended without a result (state {job.state}); "
                                     f"logs: {job.paths.stdout}, {job.paths.stderr}")
-                print(f"slurm: {lost}: a worker loss, resent (execution.max_resends)", file=sys.stderr, flush=True)
+                print(f"slurm: {lost}: a worker loss, resent up to execution.max_resends times", file=sys.stderr, flush=True)
                 settle(fut.set_exception, lost)
             else:
                 settle(fut.set_exception, exc)
