@@ -101,6 +101,8 @@ def summarize(rows: list[dict]) -> dict:
         "validated": len(valid), "success_over_not_infeasible": len(valid) / (n - len(inf)) if n > len(inf) else None,
         "failed_checks": dict(Counter(c for r in conv for c in r.get("failed_checks", []))),
         "failed_statuses": dict(Counter(s for r in failed for s in r["statuses"])),
+        # failed tasks where some (not all) starts ended Infeasible_Problem_Detected: not called infeasible
+        "failed_with_some_infeasible_starts": sum("Infeasible_Problem_Detected" in r["statuses"] for r in failed),
         "first_start_converged": sum(math.isfinite(r["costs"][0]) for r in rows),
         "any_start_converged_first_did_not": sum(not math.isfinite(r["costs"][0]) for r in conv1),
         "first_start_statuses": dict(Counter(r["statuses"][0] for r in rows)),
