@@ -74,12 +74,14 @@ def compare(args) -> None:
     problem = first.problem
     seqs = walk_sequences(problem.task_space, args.walks, args.steps, args.seed,
                           vary=[v for v in args.vary.split(",") if v])
+    method = str(rd.config().get("gtl", {}).get("method", "")) if hasattr(rd, "config") else ""
+    method = {"gtl0": "GTL-0", "gtl": "full GTL", "regression": "Regression"}.get(method, method or "W")
     models = []
     if not args.no_optimum:
         models.append(("optimum", OptimumSource(problem)))
     for it in iterations:
         p = first if it == iterations[0] else Planner.load(args.run_dir, iteration=it, torch_threads=1)
-        label = "Regression W^0" if it == 0 else f"{p.meta.get('method', 'W')} W^{it}"
+        label = "Regression W^0" if it == 0 else f"{method} W^{it}"
         models.append((label, PlannerSource(p, name=label)))
     last = Planner.load(args.run_dir, iteration=iterations[-1], torch_threads=1)
     models.append((f"W^{iterations[-1]} repaired (K={args.repair_iterations})",

@@ -119,7 +119,7 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
     if plan_files:
         planned = [_load_plan_file(p) for p in plan_files]
         sequences = [[planned[i % len(planned)] for i in range(n_steps)] for _ in range(walks)]
-        source_name = "plan-file"
+        source_name = "plan-file " + ", ".join(Path(p).name for p in plan_files)
 
         def source_for(seq):
             it = iter(seq)

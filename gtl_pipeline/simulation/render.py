@@ -85,7 +85,7 @@ def write_strip(path: str | os.PathLike, sim: SimModel, log: WalkLog, n_frames: 
         for ax, img, i in zip(axes, frames, idx):
             ax.imshow(img)
             ax.set_axis_off()
-            ax.set_title(f"t={log.t[i]:.1f}s, step {int(log.step_index[i]) + 1}", fontsize=7)
+            ax.set_title(f"t={log.t[i]:.1f} s, step {int(log.step_index[i]) + 1}, x={log.base_q[i, 0]:.2f} m", fontsize=7)
     else:
         fig, ax = plt.subplots(figsize=(1.6 * n_frames, 2.3))
         for k, i in enumerate(idx):

@@ -23,14 +23,18 @@ class OptimumSource:
         self.problem = problem
         self._solver = None
         self.cpu_s: list[float] = []
+        self._memo: dict[tuple, PlannedStep] = {}  # a walk that repeats a task solves it once
 
     def __call__(self, task: Mapping[str, float]) -> PlannedStep:
         if self._solver is None:
             self._solver = self.problem.build()
         tau = np.array([float(task[n]) for n in self.problem.task_space.names])
-        res = self._solver.solve(tau)
-        self.cpu_s.append(res.solve_time_s)
-        return PlannedStep.from_solution(task, res, source=self.name)
+        key = tuple(tau.tolist())
+        if key not in self._memo:
+            res = self._solver.solve(tau)
+            self.cpu_s.append(res.solve_time_s)
+            self._memo[key] = PlannedStep.from_solution(task, res, source=self.name)
+        return self._memo[key]
 
 
 class PlannerSource:
