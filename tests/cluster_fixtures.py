@@ -213,6 +213,14 @@ class DaskCluster:
         with Client(self.address, timeout=20, set_as_default=False) as c:
             c.wait_for_workers(n, timeout=timeout)
 
+    def busy(self) -> list[int]:
+        """Indices (into self.workers) of the workers running a task right now."""
+        from distributed import Client
+
+        with Client(self.address, timeout=20, set_as_default=False) as c:
+            names = {a: w["name"] for a, w in c.scheduler_info()["workers"].items()}
+            return sorted(int(str(names[a])[1:]) for a, keys in c.processing().items() if keys and a in names)
+
     def stop(self, proc: subprocess.Popen | None, sig=signal.SIGKILL) -> None:
         """Signal the process (its own session: nothing else) and reap it; SIGKILL after 5 s."""
         if proc is not None and proc.poll() is None:

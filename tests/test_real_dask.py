@@ -38,8 +38,9 @@ def test_a_killed_worker_process_and_a_new_one_every_task_once(tmp_path, tiny_co
     with logs_on_failure(dask_cluster.folder):
         proc = _start("run", "--config", cfg_path, "--run-dir", run_dir, "--scheduler", dask_cluster.address,
                       "--no-progress")
-        wait_for(lambda: _recorded(run_dir) >= 1 or proc.poll() is not None, 120, "a first shard")
-        dask_cluster.stop(dask_cluster.workers[0])  # SIGKILL, no nanny: this worker is gone for good
+        busy = wait_for(lambda: dask_cluster.busy() or proc.poll() is not None, 120, "a worker running a shard")
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        dask_cluster.stop(dask_cluster.workers[busy[0]])  # SIGKILL mid-shard; no nanny: gone for good
         dask_cluster.start_worker()
         out, err = proc.communicate(timeout=240)
         assert proc.returncode == 0, err[-3000:]
@@ -53,8 +54,9 @@ def test_a_lost_scheduler_is_one_clear_error_and_a_new_one_resumes(tmp_path, tin
     old = dask_cluster.address
     with logs_on_failure(dask_cluster.folder):
         proc = _start("run", "--config", cfg_path, "--run-dir", run_dir, "--scheduler", old, "--no-progress")
-        wait_for(lambda: _recorded(run_dir) >= 1 or proc.poll() is not None, 120, "a first shard")
-        dask_cluster.stop(dask_cluster.scheduler)  # SIGKILL mid-run
+        wait_for(lambda: (_recorded(run_dir) >= 1 and dask_cluster.busy()) or proc.poll() is not None, 120,
+                 "a first shard recorded while others run")
+        dask_cluster.stop(dask_cluster.scheduler)  # SIGKILL mid-run, a shard in flight
         _, err = proc.communicate(timeout=60)
         assert proc.returncode != 0
         lines = [ln for ln in err.splitlines() if ln.strip()]
