@@ -61,13 +61,24 @@ def test_compiled_blocks_evaluate_the_same_nlp_as_the_inlined_graph(tmp_path):
     assert [n for n, _, _ in nlp.constraint_groups()] == ["defect", "circle", "mean"]
 
 
-def test_compiled_code_is_cached_by_digest(tmp_path):
+def test_compiled_code_is_cached_by_digest(tmp_path, monkeypatch):
     logs = []
     _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)
     assert len(logs) == 1 and "compiling" in logs[0]
     n_libs = len(list(tmp_path.glob("*.so")))
-    _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)  # same code: loaded, not compiled
+    with monkeypatch.context() as m:  # a hit: loaded, and nothing differentiated or generated
+        m.setattr(BlockKind, "derivatives", lambda self: pytest.fail("a cache hit differentiated a block"))
+        m.setattr(ca.CodeGenerator, "add", lambda self, f: pytest.fail(f"a cache hit generated {f.name()}"), raising=False)
+        lib = _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)
     assert len(logs) == 1 and len(list(tmp_path.glob("*.so"))) == n_libs
+    sp_files = sorted(tmp_path.glob("*.sparsity"))
+    assert len(sp_files) == len(lib["sparsity"])
+    for f in sp_files:
+        f.write_text("not a sparsity\n")  # corrupt: recomputed and rewritten, never trusted
+    again = _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)
+    assert [s.get_triplet() for pair in again["sparsity"] for s in pair] == \
+        [s.get_triplet() for pair in lib["sparsity"] for s in pair]
+    assert all("not a sparsity" not in f.read_text() for f in sp_files) and len(logs) == 1
     _toy(p_scale=2.0).library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)  # only the parameters changed
     assert len(logs) == 2 and "compiling 1 functions" in logs[1]
     assert not list(tmp_path.glob(".gen-*")), "temporary build folders are removed"

@@ -12,8 +12,8 @@ Two evaluations of the same NLP (`BlockNLP.sx()` and `BlockNLP.compiled()`):
 * ``sx``: the blocks inlined into one SX graph; CasADi derives everything. This is the reference,
   and the fallback when there is no C compiler.
 * ``compiled``: per block kind, its value, gradient, constraint Jacobian and Lagrangian Hessian are
-  generated as C once, compiled with gcc and cached on disk (storage is by digest of the C source,
-  the CasADi version and the flags, so one compile serves every worker sharing the cache
+  generated as C once, compiled with gcc and cached on disk (storage is by digest of the kind's
+  serialized Function, the CasADi version, the compiler and the flags, so one compile serves every worker sharing the cache
   directory); the NLP's grad_f / jac_g / hess_lag are assembled from `map` calls over them by
   constant sparse matrices. Code size is one block's derivatives per kind, not one per knot: the
   whole walking NLP inlined is 134 MB of C, its knot Hessian alone ~4 MB.
@@ -201,22 +201,59 @@ class BlockNLP:
             return self._lib
         if shutil.which(compiler) is None:
             raise CompileUnavailable(f"no C compiler '{compiler}' on PATH")
-        funcs, sparsity = [], []
+        root = cache_root(cache_dir)
+        units, sparsity = [], []
         for grp in self.groups:
-            k = grp.kind
-            gr, jc, hs, spJ, spH = k.derivatives()
+            units += self._kind_units(grp.kind)
+            sparsity.append(self._kind_sparsity(grp.kind, root))
+        params = ca.Function("block_params", [self.p], [grp.params for grp in self.groups])
+        units.append(LazyUnit("block_params", params.serialize().encode(), lambda: [params, params.reverse(1)]))
+        paths = compile_functions(units, cache_dir=root, flags=flags, compiler=compiler, log=log)
+        self._lib = {"paths": paths, "sparsity": sparsity,
+                     "ext": {name: ca.external(name, str(paths[name])) for name in (_unit_name(u) for u in units)}}
+        return self._lib
+
+    @staticmethod
+    def _kind_units(k: BlockKind) -> list:
+        """The kind's four compiled units (value + adj1, gradient, Jacobian, Hessian), keyed by the
+        kind's serialized Function: on a cache hit nothing is differentiated or generated."""
+        key = k.fn.serialize().encode()
+        memo = {}
+
+        def derivs():
+            if not memo:
+                memo["d"] = k.derivatives()
+            return memo["d"]
+
+        def val_unit():
             xs, ps = ca.SX.sym("x", k.nx), ca.SX.sym("p", k.np_)
             val = ca.Function(f"{k.name}_val", [xs, ps], list(k.fn(xs, ps)))
             # adj1_<name>: CasADi's External looks it up by name; nlpsol differentiates the NLP's
             # f and g once at set-up (the Lagrangian's gradient for the multipliers)
-            funcs += [[val, val.reverse(1)], [gr], [jc], [hs]]
-            sparsity.append((spJ, spH))
-        params = ca.Function("block_params", [self.p], [grp.params for grp in self.groups])
-        funcs.append([params, params.reverse(1)])
-        paths = compile_functions(funcs, cache_dir=cache_dir, flags=flags, compiler=compiler, log=log)
-        self._lib = {"paths": paths, "sparsity": sparsity,
-                     "ext": {u[0].name(): ca.external(u[0].name(), str(paths[u[0].name()])) for u in funcs}}
-        return self._lib
+            return [val, val.reverse(1)]
+
+        return [LazyUnit(f"{k.name}_val", key + b"|val", val_unit),
+                LazyUnit(f"{k.name}_grad", key + b"|grad", lambda: [derivs()[0]]),
+                LazyUnit(f"{k.name}_jac", key + b"|jac", lambda: [derivs()[1]]),
+                LazyUnit(f"{k.name}_hess", key + b"|hess", lambda: [derivs()[2]])]
+
+    @staticmethod
+    def _kind_sparsity(k: BlockKind, root: Path) -> tuple[ca.Sparsity, ca.Sparsity]:
+        """(Jacobian, Hessian) sparsity of a kind: from the cache beside its libraries (CasADi's
+        sparsity text, data only), else computed and written there (atomically)."""
+        path = root / f"{k.name}_{_digest(k.fn.serialize().encode() + b'|sparsity')}.sparsity"
+        try:
+            spJ, spH = (ca.Sparsity.deserialize(line) for line in path.read_text().splitlines())
+            if spJ.size() == (k.nc, k.nx) and spH.size() == (k.nx, k.nx):
+                return spJ, spH
+        except (OSError, ValueError, RuntimeError):
+            pass
+        _, _, _, spJ, spH = k.derivatives()
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        tmp.write_text(spJ.serialize() + "\n" + spH.serialize() + "\n")
+        os.replace(tmp, path)
+        return spJ, spH
 
     def compiled(self, extra=None, **library_kw) -> dict:
         """NLP dict (MX) and nlpsol options {grad_f, jac_g, hess_lag} over the compiled block code.
@@ -339,6 +376,24 @@ class CompileUnavailable(RuntimeError):
     pass
 
 
+@dataclass
+class LazyUnit:
+    """A compile unit known by name and key: its Functions are made (differentiated, generated)
+    only when the cache has no library for the key."""
+
+    name: str
+    key: bytes
+    make: object  # () -> list[ca.Function], the first one named `name`
+
+
+def _unit_name(unit) -> str:
+    return unit.name if isinstance(unit, LazyUnit) else unit[0].name()
+
+
+def _digest(key: bytes, compiler: str = "", flags=()) -> str:
+    return hashlib.sha256(key + ca.__version__.encode() + compiler.encode() + " ".join(flags).encode()).hexdigest()[:20]
+
+
 def cache_root(cache_dir=None) -> Path:
     """Where compiled libraries live: the argument, $GTL_CODEGEN_CACHE, or ~/.cache/gtl-pipeline/codegen."""
     if cache_dir is not None:
@@ -353,8 +408,11 @@ def compile_functions(units: list[list[ca.Function]], cache_dir=None, flags=DEFA
     as adj1_<name>) in its own C file, compiled to its own shared library once per digest, the
     compiles in parallel (`jobs`, default the CPU count); returns {function name: library path}.
 
-    The digest covers the C source, the CasADi version, the compiler and its flags, so a Function
-    that did not change (the knot block when only the number of knots did) is not compiled again.
+    A unit is a list of Functions, keyed by their C source, or a `LazyUnit`, keyed by what its
+    Functions are made from (a block kind's serialized Function): a cached one is then neither
+    differentiated nor generated, which is most of a cached build. Either digest also covers the
+    CasADi version, the compiler and its flags, so a Function that did not change (the knot block
+    when only the number of knots did) is not compiled again.
     Workers sharing the cache (a shared filesystem, several nodes): each library is compiled under
     an exclusive lock of its own (`<library>.lock`, flock: on NFS it needs a lock manager, as the
     manifest does), so one process compiles it and the others wait for that lock and then load the
@@ -367,24 +425,32 @@ def compile_functions(units: list[list[ca.Function]], cache_dir=None, flags=DEFA
     out: dict[str, Path] = {}
     todo = []
     with tempfile.TemporaryDirectory(dir=root, prefix=".gen-") as tmp:
+        gen = []  # (Functions of one C file, its library or None: keyed by the C source)
+        for unit in units:
+            if isinstance(unit, LazyUnit):  # keyed by what it is made from: generated only on a miss
+                lib = root / f"{unit.name}_{_digest(unit.key + b'|lazy', compiler, flags)}.so"
+                out[unit.name] = lib
+                if not lib.exists():
+                    gen.append((unit.make(), lib))
+            else:
+                gen.append((unit, None))
         cwd = os.getcwd()
         try:
             os.chdir(tmp)  # CasADi writes the file relative to the working directory
-            for unit in units:
-                cg = ca.CodeGenerator(f"{unit[0].name()}.c", {"with_header": False})
-                for f in unit:
+            for fns, _ in gen:
+                cg = ca.CodeGenerator(f"{fns[0].name()}.c", {"with_header": False})
+                for f in fns:
                     cg.add(f)
                 cg.generate()
         finally:
             os.chdir(cwd)
-        for unit in units:
-            name = unit[0].name()
-            src_path = Path(tmp, f"{name}.c")
+        for fns, lib in gen:
+            src_path = Path(tmp, f"{fns[0].name()}.c")
             src = src_path.read_bytes()
-            key = src + ca.__version__.encode() + compiler.encode() + " ".join(flags).encode()
-            lib = root / f"{name}_{hashlib.sha256(key).hexdigest()[:20]}.so"
-            for f in unit:
-                out[f.name()] = lib
+            if lib is None:
+                lib = root / f"{fns[0].name()}_{_digest(src, compiler, flags)}.so"
+                for f in fns:
+                    out[f.name()] = lib
             if not lib.exists():
                 todo.append((src_path, lib, len(src)))
 
