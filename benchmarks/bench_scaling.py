@@ -10,12 +10,23 @@ Prints
      100): scheduler overhead per shard and per task, and what recording in the manifest costs;
  (4) the manifest: cost of one update as the manifest grows (it is rewritten whole under flock).
 
+ (5) Slurm's job start latency (`--slurm-array N`): an array of N cheap shards (each job starts Python,
+     imports the worker module, writes its two files) on the Slurm of this machine; how long the
+     array takes against the jobs' own run time, i.e. what share is scheduling and job start.
+
+Backends (`--backends`, for (1) and (2)): `local` (process pool), `dask` (a LocalCluster started by the
+orchestrator), `dask-ext` (an external `dask scheduler` + `dask worker` processes on 127.0.0.1, as
+`gtl run --scheduler` uses), `slurm` (submitit job arrays on this machine's Slurm, `array_parallelism`
+= the worker count).
+
 Usage: python benchmarks/bench_scaling.py [--walk-tasks 16] [--swing-tasks 200] [--sim-workers 8]
-       [--sim-tasks 1000,10000,100000] [--skip walk,swing,sim,manifest]
+       [--sim-tasks 1000,10000,100000] [--backends local,dask-ext,slurm] [--slurm-array 100]
+       [--skip walk,swing,sim,manifest]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import tempfile
 import time
@@ -26,22 +37,26 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _config(path: Path, src: str, n_tasks: int, shard_size: int, executor: str, workers: int, **problem) -> Path:
+def _config(path: Path, src: str, n_tasks: int, shard_size: int, executor: str, workers: int, options=None,
+            **problem) -> Path:
     cfg = yaml.safe_load((ROOT / src).read_text())
     cfg["gtl"].update(n_tasks=n_tasks, shard_size=shard_size)
     cfg["problem"].update(problem)
-    cfg["execution"] = {"executor": executor, "workers": workers}
+    cfg["execution"] = {"executor": executor, "workers": workers, "options": dict(options or {})}
     path.write_text(yaml.safe_dump(cfg))
     return path
 
 
-def solve_iteration(src: str, n_tasks: int, shard_size: int, executor: str, workers: int, **problem) -> dict:
+def solve_iteration(src: str, n_tasks: int, shard_size: int, executor: str, workers: int, options=None,
+                    **problem) -> dict:
     """Write iteration 0's tasks and solve them (the solve stage of `gtl iteration`); times and reports."""
     from orchestrator.sampling import sample_tasks
-    from orchestrator.stages import TaskSet, open_run, solve_stage, write_tasks
+    from orchestrator.run import open_run
+    from orchestrator.solve import solve_stage
+    from orchestrator.tasks import TaskSet, write_tasks
 
     with tempfile.TemporaryDirectory() as tmp:
-        cfg_path = _config(Path(tmp) / "cfg.yaml", src, n_tasks, shard_size, executor, workers, **problem)
+        cfg_path = _config(Path(tmp) / "cfg.yaml", src, n_tasks, shard_size, executor, workers, options, **problem)
         ctx = open_run(Path(tmp) / "run", cfg_path, show_progress=False)
         tasks = TaskSet(*sample_tasks(ctx.problem.task_space, n_tasks, ctx.cfg.gtl.seed, 0))
         t0 = time.perf_counter()
@@ -52,32 +67,135 @@ def solve_iteration(src: str, n_tasks: int, shard_size: int, executor: str, work
     solve = float(batch.wall_time_s.sum())
     build = float(sum(r["build_s"] for r in reports))
     overhead = (wall * workers - solve - build) / n_tasks
+    first = [r["first_solve_s"] for r in reports if r.get("first_solve_s")]
     return {"wall": wall, "solve": solve, "build": build, "n": n_tasks, "workers": workers,
             "overhead_ms": overhead * 1e3, "solve_ms": solve / n_tasks * 1e3,
-            "ok": int((batch.outcome != "failed").sum())}
+            "ok": int((batch.outcome != "failed").sum()), "first_s": sum(first) / len(first) if first else 0.0}
+
+
+@contextlib.contextmanager
+def external_dask(workers: int):
+    """`dask scheduler` and `workers` single-threaded `dask worker` processes on 127.0.0.1 (what
+    `gtl run --scheduler` connects to); stopped afterwards."""
+    import socket
+    import subprocess
+    import sys
+
+    from distributed import Client
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    dask = str(Path(sys.executable).with_name("dask"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env, "cwd": ROOT}
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard",
+                               "--no-show"], **quiet)]
+    address = f"tcp://127.0.0.1:{port}"
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for i in range(workers):
+                procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--nworkers", "1",
+                                               "--host", "127.0.0.1", "--no-dashboard", "--local-directory",
+                                               f"{tmp}/w{i}"], **quiet))
+            deadline = time.time() + 60
+            while True:
+                try:
+                    with Client(address, timeout=5, set_as_default=False) as c:
+                        c.wait_for_workers(workers, timeout=60)
+                    break
+                except OSError:
+                    if time.time() > deadline:
+                        raise
+                    time.sleep(0.5)
+            yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def run_backend(backend: str, src: str, n: int, shard: int, workers: int, **problem) -> dict:
+    """solve_iteration on one of the --backends."""
+    if backend == "dask-ext":
+        with external_dask(workers) as address:
+            return solve_iteration(src, n, shard, "dask", workers, {"scheduler": address}, **problem)
+    if backend == "slurm":
+        return solve_iteration(src, n, shard, "slurm", workers, {"array_parallelism": workers, "poll_s": 0.5,
+                                                                  "time": 60}, **problem)
+    return solve_iteration(src, n, shard, backend, workers, **problem)
 
 
 def _line(name: str, r: dict) -> str:
     return (f"  {name:<22} wall {r['wall']:7.2f} s | solves {r['solve']:7.2f} s wall in workers, NLP builds "
             f"{r['build']:5.2f} s | {r['ok']}/{r['n']} solved | overhead {r['overhead_ms']:6.1f} ms/task = "
-            f"{r['overhead_ms'] / r['solve_ms']:.3f} x the mean solve ({r['solve_ms']:.0f} ms)")
+            f"{r['overhead_ms'] / r['solve_ms']:.3f} x the mean solve ({r['solve_ms']:.0f} ms); first solve "
+            f"on a fresh worker {r['first_s']:.2f} s; load {os.getloadavg()[0]:.1f}")
 
 
-def scaling(n_walk: int, n_swing: int, skip: set[str]) -> None:
-    if "walk" not in skip:
-        print(f"[scaling] walking (configs/talos_walk.yaml), {n_walk} tasks in shards of {max(1, n_walk // 4)}")
-        res = {}
-        for executor in ("local", "dask"):
+def scaling(n_walk: int, n_swing: int, skip: set[str], backends: list[str], walk_problem: dict) -> None:
+    for name, src, n, shard, key, problem in (
+            ("walking", "configs/talos_walk.yaml", n_walk, max(1, n_walk // 4), "walk", walk_problem),
+            ("swing-up", "configs/swingup.yaml", n_swing, max(1, n_swing // 4), "swing", {})):
+        if key in skip:
+            continue
+        print(f"[scaling] {name} ({src}{', problem ' + str(problem) if problem else ''}), {n} tasks in shards of {shard}")
+        for backend in backends:
+            res = {}
             for w in (1, 2):
-                res[executor, w] = r = solve_iteration("configs/talos_walk.yaml", n_walk, max(1, n_walk // 4),
-                                                       executor, w)
-                print(_line(f"{executor}, {w} worker(s)", r), flush=True)
-            t1, t2 = res[executor, 1]["wall"], res[executor, 2]["wall"]
-            print(f"  {executor}: efficiency T1 / (2 T2) = {t1:.1f} / (2 x {t2:.1f}) = {t1 / (2 * t2):.2f}")
-    if "swing" not in skip:
-        print(f"[overhead] swing-up (configs/swingup.yaml), {n_swing} tasks in shards of 50, 2 workers")
-        for executor in ("local", "dask"):
-            print(_line(executor, solve_iteration("configs/swingup.yaml", n_swing, 50, executor, 2)), flush=True)
+                res[w] = r = run_backend(backend, src, n, shard, w, **problem)
+                print(_line(f"{backend}, {w} worker(s)", r), flush=True)
+            t1, t2 = res[1]["wall"], res[2]["wall"]
+            print(f"  {backend}: efficiency T1 / (2 T2) = {t1:.1f} / (2 x {t2:.1f}) = {t1 / (2 * t2):.2f}", flush=True)
+
+
+def slurm_array(n_shards: int) -> None:
+    """An array of n cheap shards through the real dispatcher and submitit on this machine's Slurm."""
+    import re
+    import shutil
+
+    from gtl_pipeline.config import ExecutionConfig
+    from orchestrator.dispatch import ShardJob, dispatch_shards
+    from orchestrator.executors import make_backend
+
+    if shutil.which("sbatch") is None:
+        print("[slurm array] skipped: no sbatch here (.ci/slurm-single-node starts a single-node Slurm)")
+        return
+    cpus = int(os.popen("sinfo -h -o %C").read().strip().split("/")[-1] or 0)
+    print(f"[slurm array] {n_shards} cheap shards as one job array on {cpus} CPU(s) of this machine's Slurm")
+    with tempfile.TemporaryDirectory(dir=ROOT / ".pytest_cache" if (ROOT / ".pytest_cache").is_dir() else None) as tmp:
+        logs = Path(tmp) / "logs"
+        backend = make_backend(ExecutionConfig(executor="slurm", workers=1, options={
+            "poll_s": 0.5, "time": 10, "folder": str(logs)}))
+        jobs = [ShardJob(i, f"task_{i}", str(Path(tmp) / f"out_{i:05d}.parquet"), 1) for i in range(n_shards)]
+        cwd = os.getcwd()
+        os.chdir(ROOT)  # the jobs import benchmarks.bench_scaling from their working directory
+        try:
+            t0 = time.time()
+            dispatch_shards(backend, jobs, {"rows": 1}, None, show_progress=False, worker_fn=cheap_shard)
+            wall = time.time() - t0
+        finally:
+            os.chdir(cwd)
+        stamp = re.compile(r"\((\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d+)\) - (Starting with|Exiting after)")
+        runs, starts = [], []
+        for log in logs.glob("*_log.out"):
+            times = {}
+            for m in stamp.finditer(log.read_text()):
+                times[m.group(2)] = time.mktime(time.strptime(m.group(1).split(",")[0], "%Y-%m-%d %H:%M:%S")) + float(
+                    "0." + m.group(1).split(",")[1])
+            if len(times) == 2:
+                runs.append(times["Exiting after"] - times["Starting with"])
+                starts.append(times["Starting with"] - t0)
+    busy = sum(runs)
+    slots = max(cpus, 1)
+    print(f"  {n_shards} jobs in {wall:.1f} s = {wall / n_shards * slots:.2f} s per job per CPU slot; in-job time "
+          f"(Python start, worker imports, the shard) {busy / max(len(runs), 1):.2f} s mean; first job started "
+          f"{min(starts):.1f} s after submission; scheduling and job start {1 - busy / (wall * slots):.0%} of the "
+          f"{slots} slots' time", flush=True)
 
 
 # ------------------------------------------------------------------------------ simulated cluster
@@ -103,7 +221,7 @@ def simulated_cluster(n_workers: int, task_counts: list[int], shard_size: int = 
     from orchestrator.dispatch import ShardJob, dispatch_shards
     from orchestrator.executors import make_backend
     from orchestrator.executors.dask import DaskExecutor
-    from orchestrator.stages import record_solved
+    from orchestrator.solve import record_solved
     from storage import RunDir
 
     print(f"[simulated cluster] Dask LocalCluster, {n_workers} single-thread worker processes on "
@@ -237,11 +355,18 @@ if __name__ == "__main__":
     ap.add_argument("--sim-workers", type=int, default=8)
     ap.add_argument("--sim-tasks", default="1000,10000,100000")
     ap.add_argument("--skip", default="", help="comma-separated: walk, swing, sim, manifest")
+    ap.add_argument("--backends", default="local,dask-ext,slurm", help="comma-separated: local, dask, dask-ext, slurm")
+    ap.add_argument("--walk-single-start", action="store_true",
+                    help="walking without the config's multi-start (one solve per task: the per-solve figures)")
+    ap.add_argument("--slurm-array", type=int, default=0, help="shards of the Slurm start-latency array (0: skip)")
     args = ap.parse_args()
     skip = {s for s in args.skip.split(",") if s}
     t_start = time.perf_counter()
     print(f"# bench_scaling {time.strftime('%Y-%m-%d %H:%M')}; load average {os.getloadavg()}")
-    scaling(args.walk_tasks, args.swing_tasks, skip)
+    scaling(args.walk_tasks, args.swing_tasks, skip, [b for b in args.backends.split(",") if b],
+            {"multistart": None} if args.walk_single_start else {})
+    if args.slurm_array:
+        slurm_array(args.slurm_array)
     if "sim" not in skip:
         simulated_cluster(args.sim_workers, [int(x) for x in args.sim_tasks.split(",")])
     if "manifest" not in skip:
