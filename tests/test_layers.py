@@ -28,7 +28,7 @@ FLOORS = {
     "gtl_pipeline.network": 4,
     "gtl_pipeline.training": 5,
     "gtl_pipeline.planner": 6,
-    "gtl_pipeline.export": 7, "gtl_pipeline.simulation": 7,
+    "gtl_pipeline.export": 7, "gtl_pipeline.export_c": 7, "gtl_pipeline.simulation": 7,
     "workers": 8,
     "orchestrator": 9,  # the top floor: the `gtl` command (orchestrator/cli.py) imports everything
 }
