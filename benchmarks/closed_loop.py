@@ -97,7 +97,10 @@ def compare(args) -> None:
                 import pickle
                 import re
 
-                cpath = Path(args.cache) / f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_seed{args.seed}_walk{i}.pkl"
+                import hashlib
+
+                tasks_key = hashlib.sha256(json.dumps(seq, sort_keys=True).encode()).hexdigest()[:16]
+                cpath = Path(args.cache) / f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_{tasks_key}.pkl"  # the tasks' digest
                 if cpath.is_file():
                     planned = pickle.loads(cpath.read_bytes())
                 else:
