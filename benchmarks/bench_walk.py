@@ -206,6 +206,10 @@ LEVERS = [
     ("compiled, cold guess from inverse kinematics (initial_guess: ik)", {"initial_guess": "ik"}, "cold"),
     ("compiled, tol 1e-4 / acceptable 1e-3", {"solver": {"options": {"tol": 1e-4, "acceptable_tol": 1e-3}}}, "cold"),
     ("compiled, mu_strategy adaptive", {"solver": {"options": {"mu_strategy": "adaptive"}}}, "cold"),
+    ("compiled, MUMPS ordering AMD (mumps_pivot_order 0, not METIS)", {"solver": {"options": {"mumps_pivot_order": 0}}}, "cold"),
+    ("compiled, MUMPS ordering QAMD (mumps_pivot_order 6)", {"solver": {"options": {"mumps_pivot_order": 6}}}, "cold"),
+    ("compiled, L-BFGS Hessian (hessian_approximation limited-memory)",
+     {"solver": {"options": {"hessian_approximation": "limited-memory", "max_iter": 1000}}}, "cold"),
     ("sqpmethod + osqp (SX)", {"solver": {"backend": "sqpmethod", "codegen": "off", "options": None}}, "cold"),
     # fatrop takes no user derivative functions (grad_f / jac_g / hess_lag): the SX graph
     ("fatrop (SX), structure_detection auto", {"solver": {"backend": "fatrop", "codegen": "off", "options": None}}, "cold"),
