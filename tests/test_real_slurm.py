@@ -30,7 +30,7 @@ def _config(tiny_config, n_tasks=12, shard_size=4, execution=SLURM):
 
 
 def test_plain_submit_script_through_sbatch_completes_an_iteration(tmp_path, tiny_config, slurm):
-    cfg_path, _ = _config(tiny_config)
+    cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=6)  # two elements: one wave on the 2 CPUs
     run_dir = tmp_path / "run"
     with logs_on_failure(run_dir / "slurm_logs", *slurm):
         new = gtl("submit", "--config", cfg_path, "--run-dir", run_dir, "--print-script", "--time", 5, check=False)
@@ -108,7 +108,7 @@ def test_orchestrator_killed_while_jobs_run_resumes_without_duplicates(tmp_path,
     """`gtl iteration --executor slurm` submits one job array; SIGKILLed while its jobs run, the jobs
     go on; the next `gtl iteration` cancels them, solves what is not recorded as one new array, every
     task exactly once (this is also the test of `--executor slurm` completing an iteration)."""
-    cfg_path, _ = _config(tiny_config, n_tasks=24, shard_size=4)
+    cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=4)  # 3 elements: one waits while two run
     run_dir, logs = tmp_path / "run", tmp_path / "run" / "slurm_logs"
     with logs_on_failure(logs, *slurm):
         proc = subprocess.Popen([sys.executable, "-m", cli_module(), "iteration", "--config", str(cfg_path),
@@ -123,10 +123,10 @@ def test_orchestrator_killed_while_jobs_run_resumes_without_duplicates(tmp_path,
             if proc.poll() is None:
                 proc.kill()
         left = (logs / "jobs_in_flight.txt").read_text().split()
-        assert len(left) == 6 and len(list(logs.glob("*_submission.sh"))) == 1
+        assert len(left) == 3 and len(list(logs.glob("*_submission.sh"))) == 1
         resumed = gtl("iteration", "--config", cfg_path, "--run-dir", run_dir, "--executor", "slurm")
         assert "iteration 0" in resumed.stdout
-        assert check_run(run_dir).size == 24
+        assert check_run(run_dir).size == 12
         states = squeue_states()
         assert not [j for j in left if states.get(j) in ("RUNNING", "PENDING")]  # none outlived the resume
         if "cancelled" in resumed.stderr:  # some were still queued: cancelled, their shards solved again
@@ -135,5 +135,5 @@ def test_orchestrator_killed_while_jobs_run_resumes_without_duplicates(tmp_path,
         assert len(arrays) <= 2 and all("#SBATCH --array=0-" in a.read_text() or "--array" not in a.read_text()
                                         for a in arrays)
         assert "sacct" not in resumed.stderr  # no accounting on this node: states from squeue, quietly
-        assert re.search(r"iter 0 solve: 24/24 tasks .*; first solve on a fresh worker [\d.]+ s \(mean of \d+\), "
+        assert re.search(r"iter 0 solve: 12/12 tasks .*; first solve on a fresh worker [\d.]+ s \(mean of \d+\), "
                          r"the others [\d.]+ s", resumed.stderr), resumed.stderr[-2000:]
