@@ -52,7 +52,7 @@ problem:
     codegen: auto                # per-block C (-O1), compiled once and cached: 2.1x the SX interpreter
     warm_mu_init: 1.0e-3         # guided solves from a trajectory: 20 instead of 30 iterations (20/20 validated)
     options:
-      mumps_pivot_order: 5       # METIS ordering: 2-4x faster per iteration than the default
+      mumps_pivot_order: 0       # AMD: 1.17x METIS (5) on compiled solves, same X (README); both >> the default (7)
       tol: 1.0e-6                # 1e-4 moves the returned optimum by 0.035 rad (median): above the 0.01 rad target
       acceptable_tol: 1.0e-4
       max_iter: 500

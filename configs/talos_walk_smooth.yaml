@@ -19,7 +19,7 @@ problem:
     backend: ipopt
     codegen: auto                # per-block C, compiled once and cached (~/.cache/gtl-pipeline/codegen)
     options:
-      mumps_pivot_order: 5
+      mumps_pivot_order: 0
       tol: 1.0e-6
       acceptable_tol: 1.0e-4
       max_iter: 500

@@ -508,9 +508,10 @@ class TalosWalkProblem(Problem):
         vb, ab, f = self._lift_fn(q, v, a, ca.DM(tq["morph"]), ca.DM(tq["gravity"]))
         return np.asarray(vb), np.asarray(ab), np.asarray(f)
 
-    # mumps_pivot_order 5 (METIS): 2-4x faster per iteration than the default ordering (solver-notes).
+    # mumps_pivot_order 0 (AMD): 1.17x METIS (5) per compiled solve, same optimum (README); METIS was
+    # 2-4x faster than the default (7) with the SX interpreter (solver-notes).
     solver_defaults = {"ipopt": {"max_iter": 500, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
-                                 "mumps_pivot_order": 5, "linear_solver": "mumps"}}
+                                 "mumps_pivot_order": 0, "linear_solver": "mumps"}}
 
 
 def wm_scale(t: dict, seg: str) -> float:
