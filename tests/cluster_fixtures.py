@@ -163,7 +163,8 @@ def slow_first_attempt(task_shard, output, problem_config, warm_from_targets):
     marker = Path(output).with_name(f".{Path(output).name}.attempted")
     if name in os.environ.get("GTL_TEST_SLOW_SHARDS", "").split(",") and not marker.exists():
         marker.parent.mkdir(parents=True, exist_ok=True)
-        marker.write_text(str(os.getpid()))
+        job = os.environ.get("SLURM_ARRAY_JOB_ID"), os.environ.get("SLURM_ARRAY_TASK_ID")
+        marker.write_text(f"{job[0]}_{job[1]}" if all(job) else os.environ.get("SLURM_JOB_ID", str(os.getpid())))
         time.sleep(float(os.environ.get("GTL_TEST_SLOW_S", "120")))
     return solve_shard(task_shard, output, problem_config, warm_from_targets)
 

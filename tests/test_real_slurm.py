@@ -66,8 +66,9 @@ def test_a_cancelled_element_is_resent_and_a_timed_out_one_requeued(tmp_path, ti
 
     def cancel_shard_1():
         marker = out.path(1).with_name(f".{out.path(1).name}.attempted")
-        wait_for(marker.exists, 120, "shard 1's job to start")
-        job = next(j for j, s in squeue_states().items() if s == "RUNNING" and j.endswith("_1"))
+        wait_for(lambda: marker.exists() and marker.read_text(), 120, "shard 1's job to start")
+        job = marker.read_text().strip()  # the array element running shard 1 (it wrote its id there)
+        assert squeue_states().get(job) == "RUNNING", (job, squeue_states())
         subprocess.run(["scancel", job], check=True)
         cancelled.append(job)
 

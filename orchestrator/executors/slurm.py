@@ -99,9 +99,21 @@ def check_options(options: dict) -> None:
                   "must be one line without control characters (it becomes an #SBATCH line)")
 
 
+def signal_delay_s(time_min: int) -> int:
+    """Seconds before the time limit at which Slurm sends the USR2 warning that makes submitit requeue.
+
+    submitit's default is 90 s. slurmctld sends the warning at its first periodic check (every ~30 s)
+    within warning + 30 s of the end, so with `--time` of 1 minute a 90 s warning arrives at once,
+    possibly before the job's Python has installed submitit's handler: USR2's default action kills
+    the job (FAILED, never requeued). Keep the warning due no sooner than ~10 s after the start."""
+    return int(min(90, max(5, 60 * time_min - 40)))
+
+
 def sbatch_parameters(options: dict) -> dict:
     """submitit SlurmExecutor parameters of the options (what ends up as #SBATCH lines)."""
-    params = {"job_name": options.get("job_name", "gtl"), "time": int(options.get("time", DEFAULT_TIME_MIN)),
+    time_min = int(options.get("time", DEFAULT_TIME_MIN))
+    params = {"job_name": options.get("job_name", "gtl"), "time": time_min,
+              "signal_delay_s": signal_delay_s(time_min),
               "cpus_per_task": int(options.get("cpus_per_task", 1)), "nodes": 1, "ntasks_per_node": 1,
               "setup": [*(f"export {k}={v}" for k, v in WORKER_ENV.items()), *(options.get("setup") or [])]}
     for key in ("partition", "mem", "account", "qos"):
