@@ -294,7 +294,7 @@ def cancel_leftovers(folder: Path, timeout_s: float = 120.0) -> list[str]:
         return []
     from .slurm_state import queued
 
-    live = [j for j in ids if j in queued()]
+    live = sorted(set(ids) & queued(active_only=True))  # still pending or running
     if live:
         import subprocess
 
