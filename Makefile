@@ -24,9 +24,10 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# the edit-test loop: everything but the end-to-end runs and the walking solves (tests marked slow)
+# the edit-test loop: everything but the end-to-end runs and the walking solves (tests marked slow),
+# spread over two processes (pytest-xdist); `make test` stays the whole suite, in one process, as CI runs it
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n 2
 
 iteration: $(STAMP)
 	$(BIN)/gtl iteration --config $(CONFIG) --run-dir $(RUN_DIR)
