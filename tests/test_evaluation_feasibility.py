@@ -56,6 +56,7 @@ def test_failures_are_counted_not_dropped():
     assert clean["failed"] == 0 and clean["p95"] == pytest.approx(np.percentile([0.001, 0.02, 0.03], 95))
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_repair_budget_and_controls(run_dir):
     zero = evaluate_run(run_dir, control=False, show_progress=False, repair_iterations=0)
     assert zero["repair_iterations"] == 0 and zero["repaired_feasibility"] == {}
@@ -111,6 +112,7 @@ def test_repair_budget_and_controls(run_dir):
     assert "rho0_warm" in text and "guided_cold" in text and "failing checks by count" in text
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_failed_guided_solve_is_a_failure(run_dir, monkeypatch):
     """A guided solve that fails is an error of +inf in its row (n unchanged, counted in `failed`)."""
     from gtl_pipeline.problems.solver import ProblemSolver

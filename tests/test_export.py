@@ -64,6 +64,7 @@ def test_torchscript_gives_the_network_outputs(head, tmp_path):
         assert np.max(np.abs(X.numpy() - X_ref)) <= 1e-6 and np.max(np.abs(T.numpy() - T_ref)) <= 1e-6
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 @pytest.mark.parametrize("head", ["deconv", "spline"])
 def test_onnx_through_onnxruntime_gives_the_network_outputs(head, tmp_path):
     onnx = pytest.importorskip("onnx")

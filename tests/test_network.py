@@ -359,6 +359,7 @@ def _spline_family(n, seed, L_T=33):
     return np.column_stack([a, b]), np.concatenate([q, dq / T[:, None, None]], -1), T
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_spline_head_fits_a_smooth_trajectory_family():
     from gtl_pipeline.metrics import norm_inf_error
     from gtl_pipeline.training import TrainConfig, train

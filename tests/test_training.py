@@ -100,6 +100,7 @@ def test_r_gamma_loss_exact():
     assert r_gamma_loss(Xh, Th, X, T, gamma=0.5).item() == pytest.approx(5.5)  # gamma^2 * 4 / 2
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_training_fits_smooth_map(fitted):
     result, cfg = fitted
     h = result.history
@@ -159,6 +160,7 @@ def test_early_stopping_restores_best_epoch():
     assert _val_loss(r.net, tau, X, T, val_idx) == pytest.approx(r.best_val_loss, rel=1e-4)
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_warm_start_starts_lower_and_keeps_normalisation(fitted):
     prev, _ = fitted
     # next "iteration": new tasks from the same map, shifted a little
@@ -179,6 +181,7 @@ def test_warm_start_starts_lower_and_keeps_normalisation(fitted):
     assert warm.history[0]["val_loss"] == pytest.approx(_val_loss(prev.net, tau, X, T, val_idx), rel=1e-4)
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_warm_start_shape_mismatch_raises(fitted):
     prev, _ = fitted
     tau, X, T = smooth_map(20, 0)
@@ -214,6 +217,7 @@ def test_cuda_requested_without_cuda_raises():
     assert train(tau, X, T, TrainConfig(epochs=1, device="auto"), NET).device == "cpu"
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_checkpoint_round_trip_weights_only(tmp_path, fitted):
     result, _ = fitted
     path = tmp_path / "iter_000" / "checkpoint.pt"
@@ -291,6 +295,7 @@ def test_step_budget_and_cosine_schedule_with_warmup():
         assert all(np.isfinite(e[key]) for e in r.history)
 
 
+@pytest.mark.slow  # a training or a solve set: the full suite, not the fast lane (make test-fast)
 def test_selection_picks_the_step_with_the_best_validation_metric():
     tau, X, T = smooth_map(80, 0)
     # a large constant learning rate makes the validation metric bounce: the best is not the last
