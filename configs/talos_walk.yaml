@@ -58,7 +58,7 @@ problem:
       max_iter: 500
 gtl:
   method: gtl0
-  n_tasks: 200           # ~1 CPU s per cold solve (docs/walking.md): 200 tasks take ~2 min on 2 cores
+  n_tasks: 200           # multistart k = 3: ~8 CPU s per task median, p90 70 s (docs/walking.md): ~15-30 min on 2 cores
   shard_size: 25
   rho: 1.0
   gamma: 1.0
