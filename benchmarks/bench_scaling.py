@@ -70,7 +70,7 @@ def solve_iteration(src: str, n_tasks: int, shard_size: int, executor: str, work
     first = [r["first_solve_s"] for r in reports if r.get("first_solve_s")]
     return {"wall": wall, "solve": solve, "build": build, "n": n_tasks, "workers": workers,
             "overhead_ms": overhead * 1e3, "solve_ms": solve / n_tasks * 1e3,
-            "ok": int((batch.outcome != "failed").sum()), "first_s": sum(first) / len(first) if first else 0.0}
+            "ok": int((batch.converged).sum()), "first_s": sum(first) / len(first) if first else 0.0}
 
 
 @contextlib.contextmanager

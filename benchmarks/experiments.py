@@ -131,7 +131,7 @@ def _test_originals(ctx):
 
     orig = ctx.rd.evaluation_shards("originals", "trajectories", EV).read_trajectories()
     orig = orig.select(np.argsort(orig.task_id))
-    return orig, orig.outcome != "failed", ctx.bundle.error_indices(ctx.problem)
+    return orig, orig.converged, ctx.bundle.error_indices(ctx.problem)
 
 
 def _score(net_path, orig, ok, ch) -> dict:

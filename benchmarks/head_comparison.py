@@ -60,7 +60,7 @@ def main():
     ch = bundle.error_indices(pb)
     n_pos = pb.p // 2
     batch = rd.shards_of(0, "trajectories").read_trajectories()
-    ok = batch.outcome != "failed"
+    ok = batch.converged
     tau, X, T = batch.tau[ok], batch.X[ok], batch.T[ok]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

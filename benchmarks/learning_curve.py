@@ -90,7 +90,7 @@ def main(argv=None) -> dict:
         tc = dataclasses.replace(tc, num_threads=args.threads)
     tc = TrainConfig(**tc.to_dict())  # re-validated
     batch = rd.shards_of(0, "trajectories").read_trajectories()
-    ok = batch.outcome != "failed"
+    ok = batch.converged
     tau, X, T = batch.tau[ok], batch.X[ok], batch.T[ok]
     ch = bundle.error_indices(problem)
     load = os.getloadavg()

@@ -546,7 +546,7 @@ def _trajectory_figure(shard, task_id):
 
     verify_in_run(shard)
     meta, batch = read_trajectory_shard(shard)
-    ok = np.flatnonzero(batch.outcome != "failed")
+    ok = np.flatnonzero(batch.converged)
     if task_id is None:
         if not ok.size:
             raise UserError(f"{shard}: no solved trajectory")

@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Callable
 
 from orchestrator.executors import Backend
+from storage import OUTCOMES  # the progress line counts every outcome a shard records
 from workers.solve_shard import solve_shard
 
 TICK_S = 0.5  # how often the dispatcher looks at timeouts and prints progress while waiting
 PROGRESS_INTERVAL_S = 5.0
-OUTCOMES = ("solved", "acceptable", "failed")
 
 
 @dataclass(frozen=True)

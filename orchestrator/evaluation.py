@@ -177,7 +177,7 @@ def _mean_with_failures(e) -> float:
 def _errors_vs(Z_X, Z_T, ref, ch, failed_is_inf: bool) -> tuple[np.ndarray, np.ndarray]:
     """Norm-inf error of the predictions against the solutions `ref` (sorted like the tasks) and the
     error on T; a failed reference solve is +inf (the model's own solve) or NaN (no reference)."""
-    ok = ref.outcome != "failed"
+    ok = ref.converged
     bad = math.inf if failed_is_inf else math.nan
     return (np.where(ok, norm_inf_error(Z_X, ref.X, ch), bad), np.where(ok, np.abs(Z_T - ref.T), bad))
 
@@ -195,7 +195,7 @@ def _level_columns(prefix: str, levels: dict | None) -> dict:
 def _repair_summary(ctx: Run, tau, Z_X, repaired, ch, budget: int) -> dict:
     """What a `budget`-iteration repair of each prediction gives (module docstring)."""
     feas = validate_predictions(ctx.bundle, ctx.problem, tau, repaired.X, repaired.T, ctx.cfg.problem)
-    converged = repaired.outcome != "failed"
+    converged = repaired.converged
     iters = repaired.iterations[repaired.iterations >= 0]  # -1: the solver raised (no iterate)
     moved = norm_inf_error(repaired.X, Z_X, ch)  # NaN where the solver raised
     fin = moved[np.isfinite(moved)]
@@ -293,7 +293,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
                                       validation=method.validation_set(ctx))
         models.append((f"regression_control_{n_seen}tasks", path, None))
     ch = bundle.error_indices(problem)
-    ok_orig = originals.outcome != "failed"
+    ok_orig = originals.converged
     K = ev.repair_iterations if repair_iterations is None else check_int("repair_iterations", repair_iterations, 0)
     last = models[len(iterations) - 1][0]
 
@@ -304,7 +304,7 @@ def evaluate_run(run_dir, control: bool = True, show_progress: bool = True, spli
         # solves instead of silently reusing those of its predecessor.
         key = sha256_file(path)[:10]
         guided = solve_set(ctx, f"{prefix}guided_{name}_{key}", test, it, Z_X=Z_X, Z_T=Z_T, rho=rho)
-        ok_g = guided.outcome != "failed"
+        ok_g = guided.converged
         e_orig, eT_orig = _errors_vs(Z_X, Z_T, originals, ch, failed_is_inf=False)
         e_guided, eT_guided = _errors_vs(Z_X, Z_T, guided, ch, failed_is_inf=True)
         errors[name] = {"vs_original": e_orig, "vs_guided": e_guided, "T_vs_original": eT_orig,

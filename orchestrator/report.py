@@ -251,7 +251,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     ch = channels[0]
     ci = problem.state_names.index(ch)
     at = int(round(PHASE * (problem.L_T - 1)))
-    ok_o, ok_g = sw_orig.outcome != "failed", sw_guided.outcome != "failed"
+    ok_o, ok_g = sw_orig.converged, sw_guided.converged
     curves = {"original optima": np.where(ok_o, sw_orig.X[:, at, ci], np.nan),
               f"guided ({last_name})": np.where(ok_g, sw_guided.X[:, at, ci], np.nan)}
     for name, net in nets.items():

@@ -6,7 +6,7 @@ import numpy as np
 
 def guidance_stats(batch, cost_scale: float, rho: float) -> dict:
     """rho * D / (J / J0): how hard the guidance pulls against optimality (median over solved tasks)."""
-    ok = (batch.outcome != "failed") & np.isfinite(batch.guide_distance)
+    ok = (batch.converged) & np.isfinite(batch.guide_distance)
     if not ok.any() or rho == 0:
         return {}
     ratio = rho * batch.guide_distance[ok] / (batch.cost[ok] / cost_scale)

@@ -31,7 +31,7 @@ def fit_targets(batches: list[TrajectoryBatch], gamma: float = 1.0) -> tuple[np.
     The stored lam_T is in the guided penalty's units (gamma Lambda_T, see problems/solver.py), hence /gamma."""
     tau, X, T, n_failed = [], [], [], 0
     for data in batches:
-        ok = data.outcome != "failed"
+        ok = data.converged
         n_failed += int((~ok).sum())
         lam_X = data.lam_X[ok] if data.lam_X is not None else 0.0  # full GTL: fit the shifted solutions
         lam_T = data.lam_T[ok] / gamma if data.lam_T is not None else 0.0

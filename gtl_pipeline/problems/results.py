@@ -30,4 +30,4 @@ class SolveResult:
 
     @property
     def success(self) -> bool:
-        return self.outcome != "failed"
+        return self.outcome in ("solved", "acceptable")  # not "failed", not "infeasible" (a multi-start verdict)

@@ -163,7 +163,7 @@ class GTL(Method):
         n, L, p = len(base), ctx.problem.L_T, ctx.problem.p
         lam_X = batch.lam_X if batch.lam_X is not None else np.zeros((n, L, p))
         lam_T = batch.lam_T if batch.lam_T is not None else np.zeros(n)
-        ok = batch.outcome != "failed"
+        ok = batch.converged
         if k == 0:  # the paper: Lambda^0 = 0 (the first update follows iteration 1's solves)
             new_X, new_T = np.zeros((n, L, p)), np.zeros(n)
         else:
