@@ -23,7 +23,8 @@ from gtl_pipeline.checks import ConfigError
 from gtl_pipeline.config import ExecutionConfig, build_dataclass
 from orchestrator.dispatch import DispatchError, Progress, ShardJob, dispatch_shards
 from orchestrator.executors import check_execution, make_backend
-from storage import RunDir, read_task_shard, read_trajectory_shard, summarize
+from storage import RunDir
+from tests.cluster_fixtures import check_run
 from workers.solve_shard import ShardReport
 
 pytestmark = pytest.mark.slow
@@ -41,19 +42,7 @@ def _gtl(*args, check=True, env=None, timeout=240):
 
 def _check_run(run_dir: Path, k: int = 0) -> None:
     """The integration check every backend must pass: every task id exactly once, manifest consistent."""
-    rd = RunDir(run_dir)
-    task_ids = np.concatenate([read_task_shard(p)[1].task_id for p in sorted(rd.tasks_dir(k).glob("shard_*.parquet"))])
-    solved = np.concatenate([read_trajectory_shard(p)[1].task_id
-                             for p in sorted(rd.trajectories_dir(k).glob("shard_*.parquet"))])
-    assert len(solved) == len(task_ids) == len(np.unique(solved))
-    np.testing.assert_array_equal(np.sort(solved), np.sort(task_ids))
-    recorded = rd.shards(k, "trajectories")
-    assert len(recorded) == len(list(rd.trajectories_dir(k).glob("shard_*.parquet")))
-    assert len(rd.shards(k, "mcap")) == len(recorded)
-    for rel in recorded:
-        rd.verify(rd.root / rel)
-    checks = summarize(run_dir)["checksums"]
-    assert checks["mismatched"] == [] and checks["unrecorded"] == []
+    check_run(run_dir, k)
 
 
 def _free_port() -> int:
