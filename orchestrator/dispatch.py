@@ -154,13 +154,14 @@ def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict
     reports: list[dict] = []
     errors: dict[int, str] = {}
     losses: Counter = Counter()
+    alone: set[int] = set()  # shards lost beside another: resent one at a time to find which one kills
     queue = deque(jobs)
     if on_done_many is None:
         on_done_many = (lambda landed: [on_done(job, rep) for job, rep in landed]) if on_done else (lambda landed: None)
     try:
         while queue:
             _run_executor(backend, queue, (problem_config, warm_from_targets), worker_fn, on_done_many, retries,
-                          timeout, progress, reports, errors, losses)
+                          timeout, progress, reports, errors, losses, alone)
     finally:
         progress.close()
     if errors:
@@ -176,8 +177,12 @@ def dispatch_shards(backend: Backend, jobs: list[ShardJob], problem_config: dict
 
 
 def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, timeout, progress, reports, errors,
-                  losses) -> None:
-    """One executor's life: submit from `queue` until it is empty or the executor must be replaced."""
+                  losses, alone) -> None:
+    """One executor's life: submit from `queue` until it is empty or the executor must be replaced.
+
+    A broken pool fails every shard in flight, and nothing says which one killed it: when several
+    are lost at once (and resends are allowed) none is charged, and each is resent alone (`alone`),
+    so the one that kills its worker is charged and the ones that ran beside it land."""
     executor = backend.create()
     cap = backend.max_in_flight(timeout=bool(timeout))
     submit_many = getattr(executor, "submit_many", None) if cap is None else None
@@ -196,6 +201,8 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
                     futs = submit_many(worker_fn, [((j.task_shard, j.output, *common), {}) for j in batch])
                 in_flight.update({f: [j, None] for f, j in zip(futs, batch)})
             while queue and not replace and (cap is None or len(in_flight) < cap):
+                if in_flight and (queue[0].index in alone or any(e[0].index in alone for e in in_flight.values())):
+                    break  # a shard under suspicion runs with nothing beside it
                 job = queue.popleft()
                 try:
                     if timeout:
@@ -215,7 +222,7 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
             if not in_flight:
                 break
             done, _ = wait(list(in_flight), timeout=TICK_S, return_when=FIRST_COMPLETED)
-            landed = []
+            landed, lost_now = [], []
             for fut in done:
                 job, _started = in_flight.pop(fut)
                 if timeout:
@@ -229,16 +236,24 @@ def _run_executor(backend, queue, common, worker_fn, on_done_many, retries, time
                         # Only shards in flight get here, and the dispatcher keeps no more in flight than
                         # the backend runs at once (BackendSpec.in_flight): a shard still queued is never
                         # counted as lost when a worker dies.
-                        losses[job.index] += 1
-                        errors[job.index] = (f"worker lost {losses[job.index]} times (resent up to "
-                                             f"{retries}, execution.max_resends): {type(exc).__name__}")
-                        if losses[job.index] <= retries:
-                            queue.append(job)
+                        lost_now.append((job, type(exc).__name__))
                         replace = replace or backend.spec.recreate_on_loss
                     else:
                         errors[job.index] = f"{type(exc).__name__}: {exc}"
                     continue
                 landed.append((job, rep))
+            shared = len(lost_now) > 1 and retries > 0 and submit_many is None
+            for job, why in lost_now:
+                if shared and job.index not in alone:  # lost beside another: not charged, resent alone
+                    alone.add(job.index)
+                    errors[job.index] = f"worker lost beside another shard ({why}); resent alone"
+                    queue.append(job)
+                    continue
+                losses[job.index] += 1
+                errors[job.index] = (f"worker lost {losses[job.index]} times (resent up to "
+                                     f"{retries}, execution.max_resends): {why}")
+                if losses[job.index] <= retries:
+                    queue.append(job)
             if landed:
                 on_done_many(landed)  # recorded before anything else can fail
                 for job, rep in landed:

@@ -780,7 +780,9 @@ def killing_worker(task_shard, output, problem_config, warm_from_targets):
 @pytest.mark.parametrize("kills, max_resends, failed", [
     ({"shard_00003": 1, "shard_00011": 1}, 2, []),  # two kills (the old budget: the whole batch failed)
     ({"shard_00003": 2, "shard_00007": 1, "shard_00015": 2}, 2, []),
-    ({"shard_00005": 3}, 2, [5]),  # beyond the budget: only that shard fails
+    # beyond the budget: only that shard fails (a loss beside another shard is not charged: both are
+    # resent alone, so 4 deaths exceed 2 resends however the first one fell)
+    ({"shard_00005": 4}, 2, [5]),
     ({"shard_00005": 1}, 0, [5]),
 ])
 def test_worker_kills_lose_only_running_shards(tmp_path, kills, max_resends, failed):
