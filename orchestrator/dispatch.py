@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Callable
 
 from orchestrator.executors import Backend
-from storage import OUTCOMES  # the progress line counts every outcome a shard records
 from workers.solve_shard import solve_shard
 
+OUTCOMES = ("solved", "acceptable", "failed")  # always on the progress line; others ('infeasible') once seen
 TICK_S = 0.5  # how often the dispatcher looks at timeouts and prints progress while waiting
 PROGRESS_INTERVAL_S = 5.0
 
