@@ -204,8 +204,11 @@ class BlockNLP:
         root = cache_root(cache_dir)
         units, sparsity = [], []
         for grp in self.groups:
-            units += self._kind_units(grp.kind)
-            sparsity.append(self._kind_sparsity(grp.kind, root))
+            k = grp.kind
+            key = k.fn.serialize().encode()  # what every cached artefact of the kind is keyed by
+            derivs = _once(k.derivatives)  # differentiated at most once, and only on a miss
+            units += self._kind_units(k, key, derivs)
+            sparsity.append(self._kind_sparsity(k, key, derivs, root))
         params = ca.Function("block_params", [self.p], [grp.params for grp in self.groups])
         units.append(LazyUnit("block_params", params.serialize().encode(), lambda: [params, params.reverse(1)]))
         paths = compile_functions(units, cache_dir=root, flags=flags, compiler=compiler, log=log)
@@ -214,16 +217,9 @@ class BlockNLP:
         return self._lib
 
     @staticmethod
-    def _kind_units(k: BlockKind) -> list:
+    def _kind_units(k: BlockKind, key: bytes, derivs) -> list:
         """The kind's four compiled units (value + adj1, gradient, Jacobian, Hessian), keyed by the
         kind's serialized Function: on a cache hit nothing is differentiated or generated."""
-        key = k.fn.serialize().encode()
-        memo = {}
-
-        def derivs():
-            if not memo:
-                memo["d"] = k.derivatives()
-            return memo["d"]
 
         def val_unit():
             xs, ps = ca.SX.sym("x", k.nx), ca.SX.sym("p", k.np_)
@@ -238,17 +234,17 @@ class BlockNLP:
                 LazyUnit(f"{k.name}_hess", key + b"|hess", lambda: [derivs()[2]])]
 
     @staticmethod
-    def _kind_sparsity(k: BlockKind, root: Path) -> tuple[ca.Sparsity, ca.Sparsity]:
+    def _kind_sparsity(k: BlockKind, key: bytes, derivs, root: Path) -> tuple[ca.Sparsity, ca.Sparsity]:
         """(Jacobian, Hessian) sparsity of a kind: from the cache beside its libraries (CasADi's
         sparsity text, data only), else computed and written there (atomically)."""
-        path = root / f"{k.name}_{_digest(k.fn.serialize().encode() + b'|sparsity')}.sparsity"
+        path = root / f"{k.name}_{_digest(key + b'|sparsity')}.sparsity"
         try:
             spJ, spH = (ca.Sparsity.deserialize(line) for line in path.read_text().splitlines())
             if spJ.size() == (k.nc, k.nx) and spH.size() == (k.nx, k.nx):
                 return spJ, spH
         except (OSError, ValueError, RuntimeError):
             pass
-        _, _, _, spJ, spH = k.derivatives()
+        _, _, _, spJ, spH = derivs()
         root.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}")
         tmp.write_text(spJ.serialize() + "\n" + spH.serialize() + "\n")
@@ -384,6 +380,12 @@ class LazyUnit:
     name: str
     key: bytes
     make: object  # () -> list[ca.Function], the first one named `name`
+
+
+def _once(fn):
+    """fn() computed on the first call only."""
+    memo = []
+    return lambda: memo[0] if memo else memo.append(fn()) or memo[0]
 
 
 def _unit_name(unit) -> str:
