@@ -141,3 +141,50 @@ def step_figure(X, T, tau: Mapping[str, float] | None = None, model=None, U=None
 def trajectory_figure(X, T, tau: Mapping[str, float], U=None, extras=None) -> Figure:
     """The bundle's figure of one stored or predicted step (`gtl plot --shard`)."""
     return step_figure(X, T, tau, U=U, extras=extras)
+
+
+def _edge_segment(d, w, i, j, i2, j2):
+    """The cell edge between grid cells (i, j) and (i2, j2) of a map with rows d and columns w."""
+    if i2 > i:  # neighbours along d: a horizontal edge
+        y = 0.5 * (d[i] + d[i2])
+        dw = 0.5 * (w[1] - w[0]) if len(w) > 1 else 0.01
+        return [w[j] - dw, w[j] + dw], [y, y]
+    x = 0.5 * (w[j] + w[j2])
+    dd = 0.5 * (d[1] - d[0]) if len(d) > 1 else 0.01
+    return [x, x], [d[i] - dd, d[i] + dd]
+
+
+def plot_jump_map(ax: Axes, rows, cols, value, ok, jumps=(), unresolved=(), row_label="duration [s]",
+                  col_label="pelvis_sway", cmap="viridis"):
+    """A task-space map on ``ax``: ``value`` [len(rows), len(cols)] (cells without an optimum grey),
+    the discontinuities ``jumps`` [(i, j, i2, j2, ...)] as red cell edges and the ``unresolved``
+    candidates dashed orange (talos_walk/jumps.py). Returns the mappable (for a colorbar)."""
+    rows, cols = np.asarray(rows, float), np.asarray(cols, float)
+    img = np.where(np.asarray(ok, bool), np.asarray(value, float), np.nan)
+    m = ax.pcolormesh(cols, rows, img, shading="nearest", cmap=cmap)
+    ax.set_facecolor("0.8")
+    for e in jumps:
+        xs, ys = _edge_segment(rows, cols, *e[:4])
+        ax.plot(xs, ys, color="C3", lw=2.0)
+    for e in unresolved:
+        xs, ys = _edge_segment(rows, cols, *e[:4])
+        ax.plot(xs, ys, color="C1", lw=1.2, ls="--")
+    ax.set_xlabel(col_label)
+    ax.set_ylabel(row_label)
+    return m
+
+
+def plot_jump_sweep(ax: Axes, x, y, ok=None, jumps=(), xlabel="", ylabel="", **style):
+    """A 1-D sweep of an optimum's feature (the paper's Fig. 4): converged values as dots, the
+    non-converged ones as grey crosses on the axis, jumps as dashed red lines. Returns the Line2D."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(y) if ok is None else np.asarray(ok, bool)
+    line = ax.plot(x[ok], y[ok], ".", ms=4, color=style.pop("color", "C0"), **style)
+    if (~ok).any():
+        ax.plot(x[~ok], np.full((~ok).sum(), np.nanmin(y[ok]) if ok.any() else 0.0), "x", color="0.5", ms=4,
+                label="no optimum")
+    for xj in jumps:
+        ax.axvline(xj, color="C3", lw=0.8, ls="--")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    return line
