@@ -5,12 +5,23 @@
 writes ``DIR/<prefix>_predictor.c`` and ``DIR/<prefix>_predictor.h``: the weights as ``static const
 float`` arrays and the forward pass (normalisation, hidden layers, either head, denormalisation) in
 plain C99 with <math.h> only: no allocation, no threads, no library to link, so an embedded
-controller compiles it with its own toolchain (``cc -O2 -c gtl_predictor.c``). The call is
+controller compiles it with its own toolchain (``cc -O3 -c gtl_predictor.c``; ``-march=native`` or
+the target's ``-mcpu`` for its vector units). The call is
 
     #include "gtl_predictor.h"
     float tau[GTL_M], X[GTL_L_T * GTL_P], T;        // tau in predictor order, physical units
     static float work[GTL_WORKSPACE];               // caller-owned scratch, reused
     int rc = gtl_predict(tau, X, &T, work);          // 0, or -1 when tau or the output is not finite
+
+``gtl_predict_batch(n, tau, X, T, work)`` does n tasks (rows of tau and X) with the same workspace.
+
+Written for the compiler's vectoriser: dense layers keep their weights transposed and zero-padded
+([nin][nout_pad], contiguous, row-major) and accumulate tiles of 64 outputs in registers over the
+inputs (unit stride, no reduction, so no -ffast-math is needed), with the bias and the activation
+fused into the tile's store; the batch call pushes 8 tasks at a time through each weight row. The
+spline head's coefficient layer is reordered [k][channel] with each channel's std folded in, and
+each output sample reads only the 4 consecutive coefficient rows where its cubic B-spline basis is
+nonzero (the band is found from the basis; a basis that is not banded takes the dense sum).
 
 X is row-major [L_T, p] (sample i at t_i = i / (L_T - 1) * T), in the state order of the
 checkpoint (``GTL_STATE_NAMES``); ``GTL_PARAM_NAMES``, ``GTL_PARAM_LOW`` / ``GTL_PARAM_HIGH`` (the
@@ -61,6 +72,32 @@ def _t(x) -> np.ndarray:
     return x.detach().cpu().double().numpy()
 
 
+TILE = 64  # outputs accumulated in registers per tile of a dense layer (4 AVX-512 / 8 AVX2 registers)
+NB, BTILE = 8, 16  # the batch kernel: 8 tasks x 16 outputs per tile
+
+
+def _pad(n: int) -> int:
+    return -(-int(n) // TILE) * TILE
+
+
+def _banded(B: np.ndarray, D: np.ndarray, width: int):
+    """(k0 [L], B band [L, width], D band [L, width]) when every row of B and D is zero outside
+    columns k0 .. k0 + width - 1 (a B-spline basis), else None."""
+    L, K = B.shape
+    if K < width:
+        return None
+    k0 = np.zeros(L, int)
+    for l in range(L):
+        nz = np.nonzero((B[l] != 0) | (D[l] != 0))[0]
+        lo = int(nz[0]) if len(nz) else 0
+        lo = min(lo, K - width)
+        if len(nz) and nz[-1] >= lo + width:
+            return None
+        k0[l] = lo
+    idx = k0[:, None] + np.arange(width)
+    return k0, np.take_along_axis(B, idx, 1), np.take_along_axis(D, idx, 1)
+
+
 def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, str]:
     """(header, source) of the network's forward (see the module docstring)."""
     from torch import nn
@@ -77,49 +114,168 @@ def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, s
            _arr("tau_mean", _t(net.tau_mean)), _arr("tau_std", _t(net.tau_std)),
            _arr("x_mean", _t(net.x_mean)), _arr("x_std", _t(net.x_std)),
            _arr("t_mean", _t(net.t_mean)), _arr("t_std", _t(net.t_std))]
+    pads = {}
+
+    def wt(name, W, bias):  # W [nout, nin] -> transposed [nin][nout_pad] (zero columns), bias [nout_pad]
+        nout = W.shape[0]
+        npad = _pad(nout)
+        Wt = np.zeros((W.shape[1], npad))
+        Wt[:, :nout] = W.T
+        bp = np.zeros(npad)
+        bp[:nout] = bias
+        pads[name] = npad
+        return _arr(f"{name}_wt", Wt) + _arr(f"{name}_b", bp)
+
     for i, lin in enumerate(hidden):
-        src += [_arr(f"h{i}_w", _t(lin.weight)), _arr(f"h{i}_b", _t(lin.bias))]
+        src.append(wt(f"h{i}", _t(lin.weight), _t(lin.bias)))
     src.append(_arr("t_w", _t(net.t_head.weight)) + _arr("t_b", _t(net.t_head.bias)))
-    src.append("""
-static void linear(const float *w, const float *b, const float *x, float *y, int nin, int nout, int activate) {
-  for (int o = 0; o < nout; ++o) {
-    float s = b[o];
-    const float *row = w + (long)o * nin;
-    for (int i = 0; i < nin; ++i) s += row[i] * x[i];
-    y[o] = activate ? act(s) : s;
-  }
-}
+    src.append(f"""
+/* y = act(W x + b). W is stored transposed and zero-padded (wt [nin][nout_pad], nout_pad a multiple
+   of {TILE}); each tile of {TILE} outputs is accumulated in registers over the inputs (unit stride,
+   no reduction: -O3 vectorises it without -ffast-math). */
+static void dense(const float *restrict wt, const float *restrict b, const float *restrict x, float *restrict y,
+                  int nin, int nout_pad, int activate) {{
+  for (int o0 = 0; o0 < nout_pad; o0 += {TILE}) {{
+    float acc[{TILE}];
+    for (int j = 0; j < {TILE}; ++j) acc[j] = b[o0 + j];
+    for (int i = 0; i < nin; ++i) {{
+      const float xi = x[i];
+      const float *restrict w = wt + (long)i * nout_pad + o0;
+      for (int j = 0; j < {TILE}; ++j) acc[j] += w[j] * xi;
+    }}
+    if (activate) for (int j = 0; j < {TILE}; ++j) y[o0 + j] = act(acc[j]);
+    else for (int j = 0; j < {TILE}; ++j) y[o0 + j] = acc[j];
+  }}
+}}
+/* the same for {NB} tasks at once (x [{NB}][ldx], y [{NB}][ldy]): each weight row is read once for the
+   {NB} tasks, tiles of {NB} x {BTILE} accumulators */
+static void dense_nb(const float *restrict wt, const float *restrict b, const float *restrict x, int ldx,
+                     float *restrict y, int ldy, int nin, int nout_pad, int activate) {{
+  for (int o0 = 0; o0 < nout_pad; o0 += {BTILE}) {{
+    float acc[{NB}][{BTILE}];
+    for (int t = 0; t < {NB}; ++t) for (int j = 0; j < {BTILE}; ++j) acc[t][j] = b[o0 + j];
+    for (int i = 0; i < nin; ++i) {{
+      const float *restrict w = wt + (long)i * nout_pad + o0;
+      for (int t = 0; t < {NB}; ++t) {{
+        const float xt = x[t * ldx + i];
+        for (int j = 0; j < {BTILE}; ++j) acc[t][j] += w[j] * xt;
+      }}
+    }}
+    for (int t = 0; t < {NB}; ++t)
+      for (int j = 0; j < {BTILE}; ++j) y[t * ldy + o0 + j] = activate ? act(acc[t][j]) : acc[t][j];
+  }}
+}}
+static float dot(const float *restrict w, const float *restrict x, int n) {{
+  float s = 0.0f;
+  for (int i = 0; i < n; ++i) s += w[i] * x[i];
+  return s;
+}}
 """)
     width = hidden[-1].out_features if hidden else m
-    sizes = [m] + [lin.out_features for lin in hidden]
-    work = 2 * max(sizes)
-    body = ["  float *h = work, *g = work + %d;\n" % max(sizes),
-            "  for (int i = 0; i < %d; ++i) { if (!isfinite(tau[i])) return -1; h[i] = (tau[i] - tau_mean[i]) / tau_std[i]; }\n" % m]
+    HP = max([_pad(m)] + [pads[f"h{i}"] for i in range(len(hidden))])  # row stride of the hidden buffers
+    work = 2 * HP
+    body = [f"  float *h = work, *g = work + {HP};\n",
+            f"  for (int i = 0; i < {m}; ++i) {{ if (!isfinite(tau[i])) return -1; h[i] = (tau[i] - tau_mean[i]) / tau_std[i]; }}\n"]
     for i, lin in enumerate(hidden):
-        body.append(f"  linear(h{i}_w, h{i}_b, h, g, {lin.in_features}, {lin.out_features}, 1);\n"
+        body.append(f"  dense(h{i}_wt, h{i}_b, h, g, {lin.in_features}, {pads[f'h{i}']}, 1);\n"
                     f"  {{ float *s = h; h = g; g = s; }}\n")
-    body.append(f"  float Tn; linear(t_w, t_b, h, &Tn, {width}, 1, 0);\n"
+    body.append(f"  float Tn = t_b[0] + dot(t_w, h, {width});\n"
                 f"  float Tp = Tn * t_std[0] + t_mean[0];\n  *T = Tp;\n")
+    check_outputs = True
+    batch = None
     if net.head == "spline":
         n, K = net.n_positions, net.n_coefficients
-        src += [_arr("c_w", _t(net.coef_head.weight)), _arr("c_b", _t(net.coef_head.bias)),
-                _arr("basis", _t(net.spline_basis)), _arr("basis_ds", _t(net.spline_basis_ds))]
+        x_std = _t(net.x_std)[:n]
+        # coefficient head rows reordered [k][c] (c padded to NP, a multiple of 16: one AVX-512 register)
+        # and scaled by the channel's std (physical position units)
+        NP = -(-n // 16) * 16
+        Wc = _t(net.coef_head.weight).reshape(n, K, -1) * x_std[:, None, None]
+        bc = _t(net.coef_head.bias).reshape(n, K) * x_std[:, None]
+        Wp = np.zeros((K, NP, Wc.shape[2]))
+        Wp[:, :n] = Wc.transpose(1, 0, 2)
+        bp = np.zeros((K, NP))
+        bp[:, :n] = bc.T
+        Wc, bc = Wp.reshape(K * NP, -1), bp.reshape(-1)
+        mean_p = np.zeros(NP)
+        mean_p[:n] = _t(net.x_mean)[:n]
+        src.append(_arr("q_mean", mean_p))
+        B, D = _t(net.spline_basis).astype(np.float32), _t(net.spline_basis_ds).astype(np.float32)
+        src.append(wt("c", Wc, bc))
+        AP = pads["c"]
         fitted = bool(net.norm_fitted)
         floor = max(0.01 * abs(float(net.t_mean)) if fitted else 0.01, 1e-12)
-        body.append(f"  float *a = work + {work};\n  linear(c_w, c_b, h, a, {width}, {n * K}, 0);\n"
-                    f"  float Td = Tp > {floor:.9g}f ? Tp : {floor:.9g}f;\n"
-                    f"  for (int l = 0; l < {L_T}; ++l)\n    for (int c = 0; c < {n}; ++c) {{\n"
-                    f"      float q = 0.0f, d = 0.0f;\n"
-                    f"      for (int k = 0; k < {K}; ++k) {{ q += basis[l * {K} + k] * a[c * {K} + k]; "
-                    f"d += basis_ds[l * {K} + k] * a[c * {K} + k]; }}\n"
-                    f"      X[l * {p} + c] = q * x_std[c] + x_mean[c];\n"
-                    f"      X[l * {p} + {n} + c] = d * x_std[c] / Td;\n    }}\n")
-        work += n * K
+        out = [f"  for (int i = 0; i < {K * NP}; ++i) if (!(fabsf(a[i]) < 1e30f)) return -1;\n"
+               f"  if (!isfinite(Tp)) return -1;\n"
+               f"  float Td = Tp > {floor:.9g}f ? Tp : {floor:.9g}f, inv = 1.0f / Td;\n"]
+        support = _banded(B, D, 4)
+        if support is not None:
+            # a cubic B-spline sample has at most 4 nonzero basis functions: X row l is an affine
+            # combination of 4 consecutive coefficient rows (unit-stride over the channels)
+            k0, Bs, Ds = support
+            src += [f"static const int sp_k0[{len(k0)}] = {{{','.join(str(int(x)) for x in k0)}}};\n",
+                    _arr("sp_b", Bs), _arr("sp_d", Ds)]
+            # each row: q and v of the NP (padded) channels in registers, stored as two overlapping
+            # NP-wide writes (the padding lands in the velocity half, then in the next row, both
+            # overwritten after); the last rows, where a write would pass the end of X, channel by channel
+            tail = -(-(n + NP) // p) - 1
+            out.append(f"  for (int l = 0; l < {L_T}; ++l) {{\n"
+                       f"    const float *restrict A = a + sp_k0[l] * {NP};\n"
+                       f"    const float *bl = sp_b + 4 * l, *dl = sp_d + 4 * l;\n"
+                       f"    const float b0 = bl[0], b1 = bl[1], b2 = bl[2], b3 = bl[3];\n"
+                       f"    const float d0 = dl[0] * inv, d1 = dl[1] * inv, d2 = dl[2] * inv, d3 = dl[3] * inv;\n"
+                       f"    float q[{NP}], v[{NP}];\n"
+                       f"    for (int c = 0; c < {NP}; ++c) {{\n"
+                       f"      q[c] = q_mean[c] + (b0 * A[c] + b1 * A[{NP} + c] + b2 * A[{2 * NP} + c] + b3 * A[{3 * NP} + c]);\n"
+                       f"      v[c] = d0 * A[c] + d1 * A[{NP} + c] + d2 * A[{2 * NP} + c] + d3 * A[{3 * NP} + c];\n"
+                       f"    }}\n"
+                       f"    float *xr = X + l * {p};\n"
+                       f"    if (l + {tail} < {L_T}) {{\n"
+                       f"      for (int c = 0; c < {NP}; ++c) xr[c] = q[c];\n"
+                       f"      for (int c = 0; c < {NP}; ++c) xr[{n} + c] = v[c];\n"
+                       f"    }} else {{\n"
+                       f"      for (int c = 0; c < {n}; ++c) {{ xr[c] = q[c]; xr[{n} + c] = v[c]; }}\n"
+                       f"    }}\n"
+                       f"  }}\n  return 0;\n")
+        else:
+            src += [_arr("basis", B), _arr("basis_ds", D)]
+            out.append(f"  for (int l = 0; l < {L_T}; ++l)\n    for (int c = 0; c < {n}; ++c) {{\n"
+                       f"      float q = 0.0f, d = 0.0f;\n"
+                       f"      for (int k = 0; k < {K}; ++k) {{ q += basis[l * {K} + k] * a[k * {NP} + c]; "
+                       f"d += basis_ds[l * {K} + k] * a[k * {NP} + c]; }}\n"
+                       f"      X[l * {p} + c] = q + x_mean[c];\n"
+                       f"      X[l * {p} + {n} + c] = d * inv;\n    }}\n  return 0;\n")
+        src.append("\n/* coefficients a [K][n] (physical units less the mean) and T -> X; 0, or -1 when not finite */\n"
+                   "static int spline_out(const float *restrict a, float Tp, float *restrict X) {\n" + "".join(out) + "}\n")
+        body.append(f"  float *a = work + {work};\n"
+                    f"  dense(c_wt, c_b, h, a, {width}, {AP}, 0);\n"
+                    f"  return spline_out(a, Tp, X);\n")
+        work += AP
+        check_outputs = None  # returned above
+        # the batch: NB tasks at a time through the dense layers, then each task's spline
+        bb = [f"  int i = 0;\n  for (; i + {NB} <= n; i += {NB}) {{\n"
+              f"    float *h = work, *g = work + {NB * HP}, *a = work + {2 * NB * HP};\n"
+              f"    for (int t = 0; t < {NB}; ++t)\n"
+              f"      for (int j = 0; j < {m}; ++j) {{\n"
+              f"        const float v = tau[(long)(i + t) * {m} + j];\n"
+              f"        if (!isfinite(v)) return -(i + t + 1);\n"
+              f"        h[t * {HP} + j] = (v - tau_mean[j]) / tau_std[j];\n      }}\n"]
+        for i, lin in enumerate(hidden):
+            bb.append(f"    dense_nb(h{i}_wt, h{i}_b, h, {HP}, g, {HP}, {lin.in_features}, {pads[f'h{i}']}, 1);\n"
+                      f"    {{ float *s = h; h = g; g = s; }}\n")
+        bb.append(f"    dense_nb(c_wt, c_b, h, {HP}, a, {AP}, {width}, {AP}, 0);\n"
+                  f"    for (int t = 0; t < {NB}; ++t) {{\n"
+                  f"      float Tp = (t_b[0] + dot(t_w, h + t * {HP}, {width})) * t_std[0] + t_mean[0];\n"
+                  f"      T[i + t] = Tp;\n"
+                  f"      if (spline_out(a + t * {AP}, Tp, X + (long)(i + t) * {L_T * p})) return -(i + t + 1);\n"
+                  f"    }}\n  }}\n")
+        batch = "".join(bb)
+        work = max(work, 2 * NB * HP + NB * AP)
+        check_outputs = False  # finite coefficients and T: X is finite (affine combinations of them)
     else:
         if cfg.padding_mode not in ("zeros", "replicate"):
             raise CExportError(f"padding_mode {cfg.padding_mode!r}: no C version (supported: zeros, replicate)")
         proj = net.project[0]
-        src += [_arr("p_w", _t(proj.weight)), _arr("p_b", _t(proj.bias))]
+        src.append(wt("p", _t(proj.weight), _t(proj.bias)))
         C0, L0 = net.n_channels, net.L0
         chans, lens = [C0], [L0]
         convs = []
@@ -137,7 +293,7 @@ static void linear(const float *w, const float *b, const float *x, float *y, int
             lens.append(2 * lens[-1])
         big = max(c * l for c, l in zip(chans, lens))
         kmax = max(cv[4] for cv in convs)
-        big = max(big, max(c * (2 * l + kmax - 1) for c, l in zip(chans[:-1], lens[:-1])))
+        big = max(big, max(c * (2 * l + kmax - 1) for c, l in zip(chans[:-1], lens[:-1])), pads["p"])
         src.append(f"""
 /* x [C, L] -> y [C, 2L + K - 1]: upsampled x2 into the middle, 'same' padding (zeros or replicate) around it */
 static void upsample_pad(const float *x, float *y, int C, int L, int linear_mode, int K, int replicate) {{
@@ -178,7 +334,7 @@ static void conv_same(const float *w, const float *b, const float *xp, float *y,
 }}
 """)
         body.append(f"  float *z = work + {work}, *u = z + {big};\n"
-                    f"  linear(p_w, p_b, h, z, {width}, {C0 * L0}, 1);\n")
+                    f"  dense(p_wt, p_b, h, z, {width}, {pads['p']}, 1);\n")
         L = L0
         rep = int(cfg.padding_mode == "replicate")
         for b, mode, ci, co, K, activate in convs:
@@ -189,9 +345,19 @@ static void conv_same(const float *w, const float *b, const float *xp, float *y,
         body.append(f"  for (int l = 0; l < {L_T}; ++l)\n    for (int c = 0; c < {p}; ++c)\n"
                     f"      X[l * {p} + c] = z[c * {L} + {cs} + l] * x_std[c] + x_mean[c];\n")
         work += 2 * big
-    body.append(f"  for (int i = 0; i < {L_T * p}; ++i) if (!isfinite(X[i])) return -1;\n"
-                f"  return isfinite(*T) ? 0 : -1;\n")
+    if check_outputs is None:
+        pass
+    elif check_outputs:
+        body.append(f"  for (int i = 0; i < {L_T * p}; ++i) if (!isfinite(X[i])) return -1;\n"
+                    f"  return isfinite(*T) ? 0 : -1;\n")
+    else:
+        body.append("  return 0;\n")
     src.append(f"\nint {prefix}_predict(const float *tau, float *X, float *T, float *work) {{\n" + "".join(body) + "}\n")
+    src.append(f"\nint {prefix}_predict_batch(int n, const float *tau, float *X, float *T, float *work) {{\n"
+               + (batch or "  int i = 0;\n")
+               + f"  for (; i < n; ++i)\n"
+               f"    if ({prefix}_predict(tau + (long)i * {m}, X + (long)i * {L_T * p}, T + i, work)) return -(i + 1);\n"
+               f"  return 0;\n}}\n")
     names = meta.get("param_names") or [f"tau{i}" for i in range(m)]
     states = meta.get("state_names") or [f"x{i}" for i in range(p)]
 
@@ -210,16 +376,25 @@ static void conv_same(const float *w, const float *b, const float *xp, float *y,
               f"#ifdef __cplusplus\nextern \"C\" {{\n#endif\n"
               f"/* tau [M] physical units -> X [L_T * P] row-major, *T; work: {P}_WORKSPACE floats. 0 = ok, -1 = not finite */\n"
               f"int {prefix}_predict(const float *tau, float *X, float *T, float *work);\n"
+              f"/* n tasks: tau [n * M], X [n * L_T * P], T [n]; 0, or -(i + 1) when task i is not finite */\n"
+              f"int {prefix}_predict_batch(int n, const float *tau, float *X, float *T, float *work);\n"
               f"#ifdef __cplusplus\n}}\n#endif\n#endif\n")
     return header, "".join(src)
 
 
-def compile_shared(source_dir: Path, prefix: str, out: Path, opt: str = "-O2") -> Path:
+PORTABLE_FLAGS = ("-O3", "-std=c99")  # what the export's check compiles with (any x86-64 / arm64 target)
+NATIVE_FLAGS = ("-O3", "-march=native", "-std=c99")  # this machine's vector units (AVX-512 here): the fast build
+
+
+def compile_shared(source_dir: Path, prefix: str, out: Path, opt: str | tuple = PORTABLE_FLAGS) -> Path:
     """Compile the C file into a shared library with the machine's cc (for the check and for Python)."""
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise CExportError("no C compiler (cc / gcc) to check the exported file with")
-    cmd = [cc, opt, "-std=c99", "-shared", "-fPIC", "-o", str(out), str(source_dir / f"{prefix}_predictor.c"), "-lm"]
+    flags = [opt] if isinstance(opt, str) else list(opt)
+    if not any(f.startswith("-std=") for f in flags):
+        flags.append("-std=c99")
+    cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(out), str(source_dir / f"{prefix}_predictor.c"), "-lm"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise CExportError(f"{' '.join(cmd)} failed: {r.stderr.strip()[:400]}")
@@ -235,6 +410,10 @@ class CPredictor:
         fp = ctypes.POINTER(ctypes.c_float)
         self.fn.argtypes = [fp, fp, fp, fp]
         self.fn.restype = ctypes.c_int
+        self.batch_fn = getattr(self.lib, f"{prefix}_predict_batch", None)
+        if self.batch_fn is not None:
+            self.batch_fn.argtypes = [ctypes.c_int, fp, fp, fp, fp]
+            self.batch_fn.restype = ctypes.c_int
         self.m, self.p, self.L_T = m, p, L_T
         self.work = np.zeros(workspace, np.float32)
         self._fp = fp
@@ -253,6 +432,26 @@ class CPredictor:
             if rc != 0:
                 raise CExportError(f"task {i}: the C predictor returned {rc} (tau or the output not finite)")
             X[i], T[i] = x, t[0]
+        return X, T
+
+    def bound(self, tau_row: np.ndarray, X: np.ndarray, T: np.ndarray):
+        """A no-argument call of the predictor on these arrays (pointers made once: what a timing
+        loop or a controller's fixed buffers pay per call is the C call itself)."""
+        fp = self._fp
+        args = (tau_row.ctypes.data_as(fp), X.ctypes.data_as(fp), T.ctypes.data_as(fp), self.work.ctypes.data_as(fp))
+        fn = self.fn
+        return lambda: fn(*args)
+
+    def predict_batch(self, tau: np.ndarray, X: np.ndarray | None = None, T: np.ndarray | None = None):
+        """All rows of tau in one C call (`<prefix>_predict_batch`)."""
+        tau = np.ascontiguousarray(np.atleast_2d(tau), dtype=np.float32)
+        X = np.empty((len(tau), self.L_T, self.p), np.float32) if X is None else X
+        T = np.empty(len(tau), np.float32) if T is None else T
+        fp = self._fp
+        rc = self.batch_fn(len(tau), tau.ctypes.data_as(fp), X.ctypes.data_as(fp), T.ctypes.data_as(fp),
+                           self.work.ctypes.data_as(fp))
+        if rc != 0:
+            raise CExportError(f"task {-rc - 1}: the C predictor returned -1 (tau or the output not finite)")
         return X, T
 
 

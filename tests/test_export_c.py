@@ -74,3 +74,59 @@ def test_unsupported_layers_are_refused_by_name():
     object.__setattr__(net.config, "activation", "swish")
     with pytest.raises(CExportError, match="activation 'swish'"):
         c_source(net)
+
+
+def test_the_spline_head_reads_only_the_bases_band_and_falls_back_to_the_dense_sum(tmp_path, monkeypatch):
+    from gtl_pipeline import export_c as ec
+
+    net = _net("spline")
+    B, D = net.spline_basis.numpy(), net.spline_basis_ds.numpy()
+    k0, Bs, Ds = ec._banded(B, D, 4)
+    rebuilt = np.zeros_like(B)
+    np.put_along_axis(rebuilt, k0[:, None] + np.arange(4), Bs, 1)
+    np.testing.assert_array_equal(rebuilt, B)  # nothing of the basis is outside the band
+    assert ec._banded(np.ones((5, 9)), np.ones((5, 9)), 4) is None
+    assert "sp_k0" in c_source(net)[1]
+    dense = tmp_path / "dense"
+    monkeypatch.setattr(ec, "_banded", lambda *a: None)
+    assert "sp_k0" not in c_source(net)[1]
+    rec = export_c(net, dense)  # the dense sum still reproduces the network
+    assert rec["scaled_error"]["X"] <= 1e-6
+
+
+@pytest.mark.parametrize("head", ["spline", "deconv"])
+def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite(tmp_path, head):
+    from gtl_pipeline.export_c import NATIVE_FLAGS, PORTABLE_FLAGS
+
+    net = _net(head)
+    rec = export_c(net, tmp_path)
+    tau = np.random.default_rng(3).uniform([0.1, -2.0, 5.0], [0.3, 2.0, 9.0], (7, 3)).astype(np.float32)
+    outs = []
+    for i, flags in enumerate((PORTABLE_FLAGS, NATIVE_FLAGS)):
+        try:
+            lib = compile_shared(tmp_path, "gtl", tmp_path / f"lib{i}.so", flags)
+        except CExportError:
+            if flags is NATIVE_FLAGS:
+                continue  # a compiler without -march=native
+            raise
+        cp = CPredictor(lib, 3, 8, 30, rec["workspace"])
+        Xb, Tb = cp.predict_batch(tau)
+        Xs, Ts = cp.predict(tau)
+        np.testing.assert_array_equal(Xb, Xs)
+        np.testing.assert_array_equal(Tb, Ts)
+        guarded = np.full(30 * 8 + 64, 7.0, np.float32)  # the output and 64 floats past its end
+        X1, T1 = guarded[:240].reshape(30, 8), np.zeros(1, np.float32)
+        call = cp.bound(np.ascontiguousarray(tau[2]), X1, T1)
+        assert call() == 0
+        np.testing.assert_array_equal(X1, Xs[2])
+        assert np.all(guarded[240:] == 7.0)  # nothing written past X
+        bad = tau.copy()
+        bad[4, 1] = np.inf
+        with pytest.raises(CExportError, match="task 4"):
+            cp.predict_batch(bad)
+        outs.append(Xb)
+    with torch.inference_mode():
+        Xr, _ = net.float()(torch.from_numpy(tau))
+    scale = np.maximum(1.0, np.abs(Xr.numpy()).max(axis=(0, 1)))
+    for X in outs:  # both builds give the network's outputs (FMA contraction only moves the last bits)
+        assert np.max(np.abs(X - Xr.numpy()) / scale) <= 1e-6
