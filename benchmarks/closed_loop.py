@@ -4,6 +4,8 @@
         --repair-iterations 5 --out results.json --cache DIR --mcap walk.mcap --png strip.png]
     python benchmarks/closed_loop.py fixture --config configs/talos_walk.yaml \
         --out tests/data/walk_centre_optimum.npz
+    python benchmarks/closed_loop.py balance --config configs/talos_walk.yaml --walks 20 --steps 20 \
+        --seed 0 --plans DIR [--solve-only] [--controller NAME=SPEC ...] [--out results.json]
 
 compare: the optimum (each task solved cold by the run's problem), every recorded checkpoint of the
 run (iteration 0 = Regression W^0, then the method's W^k: GTL-0 for a gtl0 run), and the latest
@@ -11,6 +13,13 @@ checkpoint's predictions repaired with at most K iterations of the original NLP;
 model (walks without a fall, tracking p95, CoP beyond the margin, speed ratio) and the JSON of every
 walk. fixture: the optimum of the centre task on a flat floor (step_height = ground_slope = 0), in
 the file format of `gtl plan --out`, with the model mass it was solved for (the tests' fixture).
+balance: the optimum of each task (cold solves of the config's problem, kept in DIR: one pickle per
+walk, so that a rerun or another controller re-simulates the very same plans) executed by several
+controllers on the same walks: 'joint' (the joint tracker alone) and 'balance' (the tracker plus
+simulation/balance.py with its default gains) unless --controller NAME=SPEC gives others, SPEC
+'off', 'default' or 'key:value,...' over BalanceGains' fields. Prints every walk, one row per
+controller with the fall-free count and its 95% Clopper-Pearson interval, and the walks on which
+the controllers disagree.
 """
 from __future__ import annotations
 
@@ -144,6 +153,103 @@ def compare(args) -> None:
                                              else str(o)))
 
 
+def _gains(spec: str):
+    from gtl_pipeline.simulation.balance import BalanceGains
+
+    if spec == "off":
+        return BalanceGains.off()
+    if spec in ("", "default"):
+        return BalanceGains()
+    kw = {}
+    for part in spec.split(","):
+        k, v = part.split(":")
+        kw[k.strip()] = float(v)
+    return BalanceGains(**kw)
+
+
+def planned_walks(config: str, walks: int, steps: int, seed: int, plans_dir: Path, vary: str = "step_length,duration",
+                  log=print) -> list[dict]:
+    """The optimum's plans of each walk (solved once, kept in plans_dir): [{tasks, steps, cpu_s}]."""
+    import pickle
+
+    from gtl_pipeline.config import load_config
+    from gtl_pipeline.simulation.runner import walk_sequences
+    from gtl_pipeline.simulation.sources import OptimumSource
+
+    problem = load_config(config).make_problem()
+    seqs = walk_sequences(problem.task_space, walks, steps, seed, vary=[v for v in vary.split(",") if v])
+    plans_dir.mkdir(parents=True, exist_ok=True)
+    src, out = None, []
+    for i, seq in enumerate(seqs):
+        f = plans_dir / f"walk_seed{seed}_{i:03d}_steps{steps}.pkl"
+        if f.is_file():
+            rec = pickle.loads(f.read_bytes())
+            if rec["tasks"] != seq:
+                raise SystemExit(f"{f}: its tasks are not this walk's (another config or --vary?): remove it")
+        else:
+            src = src or OptimumSource(problem)
+            t0, n0 = time.perf_counter(), len(src.cpu_s)
+            planned = [src(t) for t in seq]
+            rec = {"tasks": seq, "steps": planned, "cpu_s": src.cpu_s[n0:]}
+            f.write_bytes(pickle.dumps(rec))
+            log(f"walk {i}: planned {sum(bool(s.converged) for s in planned)}/{len(planned)} converged, "
+                f"{time.perf_counter() - t0:.0f} s wall, load {os.getloadavg()[0]:.1f}", flush=True)
+        out.append(rec)
+    return out
+
+
+def balance(args) -> None:
+    from gtl_pipeline.simulation.balance import BalanceFeedback
+    from gtl_pipeline.simulation.metrics import summarise, walk_metrics
+    from gtl_pipeline.simulation.model import SimModel, morphology_of
+    from gtl_pipeline.simulation.walk import simulate_walk
+
+    recs = planned_walks(args.config, args.walks, args.steps, args.seed, Path(args.plans), args.vary)
+    if args.solve_only:
+        return
+    ctrls = [c.split("=", 1) for c in (args.controller or ["joint=off", "balance=default"])]
+    results, t_all = {}, time.perf_counter()
+    for name, spec in ctrls:
+        gains = _gains(spec)
+        rows = []
+        for i, rec in enumerate(recs):
+            sim = SimModel.build(morphology_of(rec["tasks"][0]))
+            c0 = time.process_time()
+            log = simulate_walk(sim, rec["steps"], balance=BalanceFeedback(sim, gains))
+            m = walk_metrics(log)
+            m.update(walk=i, steps_planned=len(rec["steps"]), sim_cpu_s=time.process_time() - c0,
+                     plans_converged=sum(bool(s.converged) for s in rec["steps"]),
+                     fell_in_step_converged=(bool(rec["steps"][m["steps_completed"]].converged)
+                                             if m["fell"] and m["steps_completed"] < len(rec["steps"]) else None))
+            rows.append(m)
+            print(f"{name} walk {i}: {'FELL in step ' + str(m['steps_completed'] + 1) if m['fell'] else 'walked'}; "
+                  f"tracking p95 {m['tracking_p95_rad']:.4f} rad (servo {m['servo_p95_rad']:.4f}, correction "
+                  f"{m['correction_p95_rad']:.4f}); CoP at the edge {100 * m['cop_at_edge']:.1f}%; speed ratio "
+                  f"{m['speed_ratio']:.3f}; plans converged {m['plans_converged']}/{len(rec['steps'])}", flush=True)
+        results[name] = {"spec": spec, "gains": vars(gains), "summary": summarise(rows), "walks": rows}
+    print(f"\n| controller | walks without a fall | 95% interval | tracking p95 vs plan [rad] (median) | "
+          "servo p95 [rad] | correction p95 [rad] | CoP at the edge (median) | speed ratio (median) | "
+          "walks within 5% |\n|---|---|---|---|---|---|---|---|---|")
+    for name, r in results.items():
+        s, w = r["summary"], r["walks"]
+        lo, hi = s["no_fall_interval_95"]
+        print(f"| {name} | {s['no_fall']}/{s['walks']} | {lo:.2f}-{hi:.2f} | {s['tracking_p95_rad_median']:.4f} | "
+              f"{np.median([x['servo_p95_rad'] for x in w]):.4f} | {s['correction_p95_rad_median']:.4f} | "
+              f"{100 * s['cop_at_edge_median']:.1f}% | {s['speed_ratio_median']:.3f} | {s['speed_within_5pct']:.2f} |")
+    names = list(results)
+    for i in range(len(recs)):
+        falls = {n: results[n]["walks"][i]["fell"] for n in names}
+        if len(set(falls.values())) > 1 or all(falls.values()):
+            print(f"walk {i}: " + ", ".join(f"{n} {'fell in step ' + str(results[n]['walks'][i]['steps_completed'] + 1) if f else 'walked'}"
+                                            f"{'' if not f else (' (its plan converged)' if results[n]['walks'][i]['fell_in_step_converged'] else ' (its plan did NOT converge)')}"
+                                            for n, f in falls.items()))
+    print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
+                                             default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
+                                             else str(o)))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -162,8 +268,18 @@ def main(argv=None) -> None:
     f = sub.add_parser("fixture")
     f.add_argument("--config", default="configs/talos_walk.yaml")
     f.add_argument("--out", default="tests/data/walk_centre_optimum.npz")
+    b = sub.add_parser("balance")
+    b.add_argument("--config", default="configs/talos_walk.yaml")
+    b.add_argument("--walks", type=int, default=20)
+    b.add_argument("--steps", type=int, default=20)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--vary", default="step_length,duration")
+    b.add_argument("--plans", required=True, help="folder of the solved walks (one pickle per walk)")
+    b.add_argument("--solve-only", action="store_true")
+    b.add_argument("--controller", action="append", help="NAME=off|default|key:value,... (repeatable)")
+    b.add_argument("--out")
     args = ap.parse_args(argv)
-    {"compare": compare, "fixture": fixture}[args.cmd](args)
+    {"compare": compare, "fixture": fixture, "balance": balance}[args.cmd](args)
 
 
 if __name__ == "__main__":

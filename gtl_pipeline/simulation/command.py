@@ -1,4 +1,5 @@
-"""`gtl simulate`: walks of planned steps in MuJoCo, tracked by the joint controller.
+"""`gtl simulate`: walks of planned steps in MuJoCo, tracked by the joint controller with balance
+feedback (simulation/balance.py; --no-balance: joint tracking alone).
 
 Where the steps come from (exactly one):
   --run-dir D [--iteration K] | --checkpoint F --config C   a planner: the network's predictions,
@@ -89,9 +90,12 @@ def _walk_line(i: int, m: dict) -> str:
               help="Write the first walk as MCAP (Foxglove 3D panel).")
 @click.option("--png", "png_path", type=click.Path(dir_okay=False), default=None,
               help="Write a strip of frames of the first walk.")
+@click.option("--balance/--no-balance", default=True, show_default=True,
+              help="Add the balance feedback (simulation/balance.py: pelvis attitude through the stance leg, "
+                   "swing-foot placement on the capture point) to the joint tracker.")
 @click.option("--json", "as_json", is_flag=True, help="Print every walk's metrics and the summary as JSON.")
 def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_iterations, walks, n_steps, seed, vary,
-             mcap_path, png_path, as_json):
+             mcap_path, png_path, balance, as_json):
     """Closed-loop walks in MuJoCo: falls, CoP, tracking error and speed (docs/simulation.md)."""
     sources = [bool(run_dir), bool(checkpoint), bool(plan_files)]
     if sum(sources) > 1:
@@ -113,6 +117,7 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
             raise SimulateError(f"{flag} {p}: no such {'directory' if flag == '--run-dir' else 'file'}")
     vary_names = [v.strip() for v in vary.split(",") if v.strip()]
 
+    from .balance import BalanceGains
     from .runner import run_walk, walk_sequences
 
     rows, first = [], None
@@ -137,7 +142,7 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
     for i, seq in enumerate(sequences):
         tasks, src = source_for(seq)
         try:
-            log, m, sim = run_walk(tasks, src, sim_cache=cache)
+            log, m, sim = run_walk(tasks, src, sim_cache=cache, balance=BalanceGains() if balance else None)
         except Exception as exc:
             from gtl_pipeline.planner import PlannerError
 
@@ -152,7 +157,7 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
             click.echo(_walk_line(i, m))
     from .metrics import summarise
 
-    summary = summarise(rows) | {"source": source_name}
+    summary = summarise(rows) | {"source": source_name, "controller": "joint PD + balance" if balance else "joint PD"}
     written = {}
     if first is not None and mcap_path:
         from .recording import write_walk
@@ -167,7 +172,9 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
         click.echo(json.dumps({"walks": rows, "summary": summary, "written": written}, indent=1,
                               default=lambda o: None if isinstance(o, float) and not math.isfinite(o) else str(o)))
         return
-    click.echo(f"{source_name}: {summary['no_fall']}/{summary['walks']} walks without a fall; tracking p95 median "
+    lo, hi = summary["no_fall_interval_95"]
+    click.echo(f"{source_name}, {summary['controller']}: {summary['no_fall']}/{summary['walks']} walks without a fall "
+               f"(95% interval {lo:.2f}-{hi:.2f}); tracking p95 median "
                f"{_fmt(summary['tracking_p95_rad_median'])} rad; speed ratio median {_fmt(summary['speed_ratio_median'], '.3f')}")
     for key, p in written.items():
         if key != "png_renderer":

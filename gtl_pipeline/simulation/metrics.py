@@ -7,7 +7,9 @@
   (`cop_outside_margin`: fraction of stance samples, `cop_excursion_m`: the largest distance past
   the margin rectangle) and at the very edge, where the foot starts to roll (`cop_at_edge`: within
   5 mm of it).
-- tracking error: |q - q_ref| over the 12 joints and all samples, p95 and max [rad].
+- tracking error: |q - q_ref| over the 12 joints and all samples, p95 and max [rad], q_ref being the
+  plan's reference (blended at the step switches); with balance feedback also against the commanded
+  target q_ref + dq (`servo_p95_rad`) and the size of the correction dq (`correction_p95_rad`).
 - speed: achieved = forward (world x) pelvis displacement / elapsed time; desired = sum of the
   executed steps' step lengths / sum of their durations (the footprints advance one step length per
   step). Only for walks that did not fall.
@@ -42,11 +44,14 @@ def walk_metrics(log: WalkLog, cop_margin: float = 0.02) -> dict:
     else:
         excursion = frac_out = frac_edge = math.nan
     err = np.abs(log.q - log.q_ref)
+    dq = log.correction if log.correction is not None and len(log.correction) == n else np.zeros_like(log.q)
     out = {
         "fell": bool(log.fell), "fall_time_s": log.fall_time, "steps_planned": None,
         "steps_completed": int(log.steps_completed),
         "tracking_p95_rad": float(np.percentile(err, 95)) if n else math.nan,
         "tracking_max_rad": float(err.max()) if n else math.nan,
+        "servo_p95_rad": float(np.percentile(np.abs(log.q - log.q_ref - dq), 95)) if n else math.nan,
+        "correction_p95_rad": float(np.percentile(np.abs(dq), 95)) if n else math.nan,
         "cop_outside_margin": frac_out, "cop_at_edge": frac_edge, "cop_excursion_m": excursion,
         "torque_saturated": float(np.mean(log.saturated > 0)) if n else math.nan,
         "achieved_speed": math.nan, "desired_speed": math.nan, "speed_ratio": math.nan,
@@ -81,4 +86,27 @@ def summarise(rows: list[dict]) -> dict:
         "speed_ratio_median": float(np.median(speed)) if len(speed) else math.nan,
         "speed_within_5pct": float(np.mean(np.abs(speed - 1) <= 0.05)) if len(speed) else math.nan,
         "torque_saturated_median": med("torque_saturated"),
+        "correction_p95_rad_median": med("correction_p95_rad") if "correction_p95_rad" in rows[0] else math.nan,
+        "no_fall_interval_95": binomial_interval(len(ok), len(rows)),
     }
+
+
+def binomial_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Clopper-Pearson (exact) interval of a rate k / n: the p where P(X >= k | p) or P(X <= k | p)
+    is (1 - confidence) / 2, by bisection on the binomial tail."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    a = (1.0 - confidence) / 2
+
+    def cdf(x: int, p: float) -> float:  # P(X <= x)
+        return sum(math.comb(n, i) * p ** i * (1 - p) ** (n - i) for i in range(0, x + 1))
+
+    def solve(f, lo=0.0, hi=1.0):  # f increasing in p, root of f(p) = 0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
+        return 0.5 * (lo + hi)
+
+    low = 0.0 if k == 0 else solve(lambda p: (1 - cdf(k - 1, p)) - a)
+    high = 1.0 if k == n else solve(lambda p: a - cdf(k, p))
+    return (low, high)

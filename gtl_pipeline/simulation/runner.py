@@ -6,6 +6,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .balance import BalanceFeedback, BalanceGains
 from .controller import JointTracker
 from .metrics import walk_metrics
 from .model import SimModel, morphology_of
@@ -19,8 +20,10 @@ def walk_sequences(task_space, n_walks: int, n_steps: int, seed: int, **kw) -> l
 
 
 def run_walk(tasks: Sequence[dict], source: Callable[[dict], PlannedStep], *, cop_margin: float = 0.02,
-             controller_gains: dict | None = None, sim_cache: dict | None = None) -> tuple[WalkLog, dict, SimModel]:
-    """Plan every step of one task sequence with `source`, then simulate the walk."""
+             controller_gains: dict | None = None, sim_cache: dict | None = None,
+             balance: BalanceGains | None = None) -> tuple[WalkLog, dict, SimModel]:
+    """Plan every step of one task sequence with `source`, then simulate the walk (joint tracking,
+    plus the balance feedback of `balance.py` with these gains unless None)."""
     t0 = time.perf_counter()
     steps = [source(t) for t in tasks]
     plan_s = time.perf_counter() - t0
@@ -35,7 +38,7 @@ def run_walk(tasks: Sequence[dict], source: Callable[[dict], PlannedStep], *, co
             sim_cache[key] = sim
     ctrl = JointTracker.default(sim, **(controller_gains or {}))
     t1 = time.perf_counter()
-    log = simulate_walk(sim, steps, ctrl)
+    log = simulate_walk(sim, steps, ctrl, balance=None if balance is None else BalanceFeedback(sim, balance))
     m = walk_metrics(log, cop_margin=cop_margin)
     m.update(steps_planned=len(steps), plan_wall_s=plan_s, sim_wall_s=time.perf_counter() - t1,
              plans_converged=[s.converged for s in steps])

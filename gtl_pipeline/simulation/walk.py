@@ -96,6 +96,7 @@ class WalkLog:
     steps_completed: int
     desired_distance: float  # m, sum of the executed steps' lengths (footprints advance L per step)
     desired_time: float
+    correction: np.ndarray | None = None  # [n, 12] balance feedback added to q_ref (zeros: joint tracking alone)
     joint_names: list[str] = field(default_factory=lambda: list(talos.LEG_JOINT_NAMES))
 
 
@@ -146,8 +147,14 @@ def _sole_cops(sim: SimModel, data, mujoco) -> tuple[np.ndarray, np.ndarray]:
 
 def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTracker | None = None, *,
                   blend: float = 0.2, record_dt: float = 0.005, stop_on_fall: bool = True,
-                  switch_on_contact: float | None = None) -> WalkLog:
-    """Execute `steps` one after the other (mirrored on odd steps); see the module docstring."""
+                  switch_on_contact: float | None = None, balance=None,
+                  push: tuple[float, float, float, float] | None = None) -> WalkLog:
+    """Execute `steps` one after the other (mirrored on odd steps); see the module docstring.
+
+    balance: a `balance.BalanceFeedback` whose joint-target corrections are added to the tracker's
+    position targets at every physics step (None or inactive gains: joint tracking alone).
+    push: (t0 [s], duration [s], fx, fy [N]): a horizontal force on the pelvis from t0 for duration
+    (a disturbance, for tests of the feedback)."""
     import mujoco
 
     if not steps:
@@ -160,7 +167,10 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     mujoco.mj_forward(m, d)
     dt = float(m.opt.timestep)
     every = max(1, int(round(record_dt / dt)))
-    rec: dict[str, list] = {k: [] for k in ("t", "k", "q", "v", "qr", "u", "sat", "bq", "cop", "fz", "st")}
+    rec: dict[str, list] = {k: [] for k in ("t", "k", "q", "v", "qr", "u", "sat", "bq", "cop", "fz", "st", "dq")}
+    if balance is not None and not balance.active:
+        balance = None
+    dq = np.zeros(NJ)
     t_global, fell, fall_time, prev_end, done = 0.0, False, None, None, 0
     starts = []
     desired_distance = desired_time = 0.0
@@ -184,12 +194,22 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
             qr = qr + (1 - b)[:, None] * delta
             vr = vr - db[:, None] * delta
         ctrl = controller.controls(qr, vr, ur)
+        if balance is not None:
+            ref = balance.prepare(q_plan, v_plan, stance=k % 2)
+            sample = np.minimum(np.rint(s).astype(int), L - 1)
         starts.append(t_global)
         swing = 1 - k % 2
         weight = sim.mass * 9.81
         i_end = n
         for i in range(n):
-            d.ctrl[act] = ctrl[i]
+            if push is not None:
+                tg = t_global + i * dt
+                d.xfrc_applied[1, :2] = push[2:4] if push[0] <= tg < push[0] + push[1] else 0.0
+            if balance is not None:
+                dq = balance.correction(d, ref, int(sample[i]), i / n)
+                d.ctrl[act] = ctrl[i] + dq
+            else:
+                d.ctrl[act] = ctrl[i]
             if i % every == 0:
                 mujoco.mj_forward(m, d)  # actuator forces and contacts of this state, for the log
                 cop, fz = _sole_cops(sim, d, mujoco)
@@ -206,6 +226,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                 rec["cop"].append(cop)
                 rec["fz"].append(fz)
                 rec["st"].append(k % 2)
+                rec["dq"].append(dq.copy())
                 if _fallen(sim, d):
                     fell, fall_time = True, t_global + i * dt
                     break
@@ -216,6 +237,8 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
         if fell and stop_on_fall:
             break
         prev_end = q_plan[-1] if i_end == n else qr[i_end]  # where the reference was when the step ended
+        if balance is not None:
+            prev_end = prev_end + dq  # the balance correction carries into the next step's blend
         t_global += i_end * dt
         done += 1
         desired_distance += _step_length(step.tau)
@@ -223,7 +246,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     arr = {k: np.asarray(v) for k, v in rec.items()}
     return WalkLog(t=arr["t"], step_index=arr["k"], q=arr["q"], v=arr["v"], q_ref=arr["qr"], torque=arr["u"],
                    saturated=arr["sat"], base_q=arr["bq"], cop=arr["cop"].reshape(-1, 2, 2),
-                   normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], steps=list(steps[:len(starts)]),
+                   normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], correction=arr["dq"].reshape(-1, NJ), steps=list(steps[:len(starts)]),
                    step_start=np.asarray(starts), fell=fell, fall_time=fall_time, steps_completed=done,
                    desired_distance=desired_distance, desired_time=desired_time)
 

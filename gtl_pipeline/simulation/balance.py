@@ -1,0 +1,210 @@
+"""Balance feedback on top of the joint tracker: what keeps a tracked gait up when its plan alone would not.
+
+Joint tracking makes the legs follow the plan; nothing in it reacts when the whole robot, joints
+tracked, rotates about the edge of its stance sole (the CoP saturates at the edge and the foot
+rolls), which is how the optimum's walks fell (docs/simulation.md). This module adds the two
+feedbacks of a walking controller of the SIMBICON family (Yin, Loken and van de Panne 2007; the
+capture point of Pratt et al. 2006 for the placement), acting only on simulated measurements:
+
+- **Pelvis (trunk) attitude through the stance leg** ("hip strategy"): the IMU's gravity direction
+  in the pelvis frame, against the one the plan has at the same instant with its stance sole flat,
+  gives the pelvis tilt error e (roll, pitch) and, from the gyro, its rate. The stance leg's joint
+  references are changed so that the stance sole's orientation in the pelvis frame turns by
+  ``torso_kp * e + torso_kd * de/dt``: the stance hip turns the pelvis and the upper body back
+  towards the planned attitude (the sole's position in the pelvis frame is kept).
+- **Swing foot placement on the capture point** ("stepping strategy"): the capture point
+  xi = c + c_dot / omega0 (c: the CoM relative to the stance sole, from the IMU and the joint
+  encoders: leg odometry, exact here while the sole does not slip; omega0 = sqrt(g / c_z)) against
+  the plan's at the same instant. The swing sole's target moves horizontally by
+  ``step_k * (xi - xi_plan)`` (clipped at ``max_shift``), faded in over the swing
+  (``placement_start`` .. ``placement_full`` of the step), and the swing sole is turned by
+  ``-level_k * e`` in the pelvis frame so that it lands flat on the ground although the pelvis is
+  tilted.
+
+Both corrections are small joint displacements dq from the damped least-squares inverse of each
+leg's sole Jacobian in the pelvis frame (6 x 6, at the plan's sample), added to the servos' position
+targets: the torque the servo applies is still Kp (q_ref + dq - q) + ..., clipped at the motors'
+torque limits. Nothing reads the plan's future: only the reference of the current instant, as the
+joint tracker does. At a step switch the last correction is carried into the next step's reference
+blend (walk.py), so the foot placed stays where it was put.
+
+The gains (defaults: `BalanceGains`) were chosen on walks of another seed than the ones the results
+are measured on (docs/simulation.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pinocchio as pin
+
+from gtl_pipeline.robots import talos
+
+GRAVITY = 9.81
+NJ = 12
+
+
+@dataclass(frozen=True)
+class BalanceGains:
+    torso_kp: float = 0.5  # rad of stance-leg correction per rad of pelvis tilt error
+    torso_kd: float = 0.02  # s
+    step_k: float = 0.5  # m of swing-sole shift per m of capture-point error
+    level_k: float = 1.0  # fraction of the pelvis tilt error the swing sole compensates
+    placement_start: float = 0.2  # fraction of the step where the placement correction starts to fade in
+    placement_full: float = 0.7  # ... and is complete
+    max_shift: float = 0.06  # m, the largest swing-sole shift
+    max_turn: float = 0.2  # rad, the largest correction of a sole's orientation
+    damping: float = 1e-3  # damped least squares: (J J^T + damping^2 I)
+
+    @classmethod
+    def off(cls) -> "BalanceGains":
+        return cls(torso_kp=0.0, torso_kd=0.0, step_k=0.0, level_k=0.0)
+
+    def with_(self, **kw) -> "BalanceGains":
+        return replace(self, **kw)
+
+
+def _dls(J: np.ndarray, lam: float) -> np.ndarray:
+    return J.T @ np.linalg.inv(J @ J.T + lam * lam * np.eye(J.shape[0]))
+
+
+@dataclass
+class StepReference:
+    """What the feedback needs of one step's plan, at its samples: the planned pelvis gravity
+    direction and angular velocity (pelvis frame), the planned capture point (stance-sole frame),
+    and each leg's inverse sole Jacobian (pelvis frame)."""
+
+    stance: int  # 0 left, 1 right
+    g_ref: np.ndarray  # [L, 3]
+    w_ref: np.ndarray  # [L, 3]
+    xi_ref: np.ndarray  # [L, 2]
+    inv_stance: np.ndarray  # [L, 6, 6]
+    inv_swing: np.ndarray  # [L, 6, 6]
+
+
+class BalanceFeedback:
+    """dq [12] to add to the joint position targets, from the measured state (see the module docstring)."""
+
+    def __init__(self, sim, gains: BalanceGains | None = None):
+        self.sim = sim
+        self.gains = gains or BalanceGains()
+        pm = sim.pin_model
+        self.model, self.data = pm, pm.createData()
+        jids = [pm.getJointId(n) for n in talos.LEG_JOINT_NAMES]
+        self.idx_q = np.array([pm.joints[j].idx_q for j in jids])
+        self.idx_v = np.array([pm.joints[j].idx_v for j in jids])
+        self.soles = (pm.getFrameId(talos.LEFT_SOLE_FRAME), pm.getFrameId(talos.RIGHT_SOLE_FRAME))
+        self.mass = float(sum(pm.inertias[i].mass for i in range(pm.njoints)))
+        m = sim.mj
+        self._root = 1  # MuJoCo body of the pelvis (the free joint's body): its subtree is the robot
+        self._ff_q = np.array([0, 0, 0, 0, 0, 0, 1.0])
+        import mujoco
+
+        self._mujoco = mujoco
+        assert m.body_jntadr[self._root] >= 0
+
+    @property
+    def active(self) -> bool:
+        g = self.gains
+        return any(x != 0 for x in (g.torso_kp, g.torso_kd, g.step_k, g.level_k))
+
+    def prepare(self, q_ref: np.ndarray, v_ref: np.ndarray, stance: int) -> StepReference:
+        """The plan's references at its L samples (q_ref, v_ref [L, 12], already mirrored for a right stance)."""
+        pm, data = self.model, self.data
+        L = len(q_ref)
+        g_ref, w_ref, xi_ref = np.zeros((L, 3)), np.zeros((L, 3)), np.zeros((L, 2))
+        inv_st, inv_sw = np.zeros((L, 6, 6)), np.zeros((L, 6, 6))
+        st_f, sw_f = self.soles[stance], self.soles[1 - stance]
+        cols = {0: self.idx_v[:6], 1: self.idx_v[6:]}
+        lam = self.gains.damping
+        for i in range(L):
+            q = np.zeros(pm.nq)
+            q[:7] = self._ff_q
+            q[self.idx_q] = q_ref[i]
+            pin.framesForwardKinematics(pm, data, q)
+            # pelvis pose with the stance sole flat at the origin
+            oMb = data.oMf[st_f].inverse()
+            q[:7] = pin.SE3ToXYZQUAT(oMb)
+            v = np.zeros(pm.nv)
+            v[self.idx_v] = v_ref[i]
+            pin.computeJointJacobians(pm, data, q)
+            pin.framesForwardKinematics(pm, data, q)
+            Jst = pin.getFrameJacobian(pm, data, st_f, pin.LOCAL)  # [6, nv]
+            # the stance sole does not move: base twist from the joints' velocities
+            vb = -np.linalg.solve(Jst[:, :6], Jst[:, 6:] @ v[6:])
+            v[:6] = vb
+            R = oMb.rotation
+            g_ref[i] = R.T @ np.array([0.0, 0.0, 1.0])
+            w_ref[i] = vb[3:]
+            c = pin.centerOfMass(pm, data, q, v)
+            vc = data.vcom[0]
+            # stance sole at the origin, flat: its frame is the world's
+            w0 = np.sqrt(GRAVITY / max(c[2], 0.3))
+            xi_ref[i] = c[:2] + vc[:2] / w0
+            # sole Jacobians in the pelvis frame (base at identity: world axes = pelvis axes)
+            qb = q.copy()
+            qb[:7] = self._ff_q
+            pin.computeJointJacobians(pm, data, qb)
+            pin.framesForwardKinematics(pm, data, qb)
+            for f, out in ((st_f, inv_st), (sw_f, inv_sw)):
+                J = pin.getFrameJacobian(pm, data, f, pin.LOCAL_WORLD_ALIGNED)
+                leg = 0 if f == self.soles[0] else 1
+                out[i] = _dls(J[:, cols[leg]], lam)
+        return StepReference(stance=stance, g_ref=g_ref, w_ref=w_ref, xi_ref=xi_ref, inv_stance=inv_st, inv_swing=inv_sw)
+
+    def measure(self, d, stance: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(gravity direction in the pelvis frame, pelvis angular velocity in the pelvis frame,
+        capture point relative to the stance sole in its heading frame [2])."""
+        mj = self._mujoco
+        R = d.xmat[self._root].reshape(3, 3)
+        g = R[2].copy()  # R^T e_z
+        w = d.qvel[3:6].copy()  # free joint: angular velocity in the body frame
+        mj.mj_subtreeVel(self.sim.mj, d)
+        c = d.subtree_com[self._root] - d.site_xpos[self.sim.sole_sites[stance]]
+        vc = d.subtree_linvel[self._root]
+        Rs = d.site_xmat[self.sim.sole_sites[stance]].reshape(3, 3)
+        yaw = np.arctan2(Rs[1, 0], Rs[0, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        Rz = np.array([[cy, -sy], [sy, cy]])
+        w0 = np.sqrt(GRAVITY / max(c[2], 0.3))
+        xi = Rz.T @ (c[:2] + vc[:2] / w0)
+        return g, w, xi
+
+    def correction(self, d, ref: StepReference, i: int, phase: float) -> np.ndarray:
+        """dq [12] at plan sample i, fraction `phase` of the step elapsed."""
+        gn = self.gains
+        g, w, xi = self.measure(d, ref.stance)
+        g_ref = ref.g_ref[i]
+        e = np.cross(g, g_ref)  # pelvis tilt error (pelvis frame): R = R_ref exp(e)
+        w_err = w - ref.w_ref[i]
+        w_err = w_err - g_ref * float(g_ref @ w_err)  # roll / pitch rate only (no yaw)
+        dq = np.zeros(NJ)
+        st = slice(0, 6) if ref.stance == 0 else slice(6, 12)
+        sw = slice(6, 12) if ref.stance == 0 else slice(0, 6)
+        turn = _clip_norm(gn.torso_kp * e + gn.torso_kd * w_err, gn.max_turn)
+        if np.any(turn):
+            dq[st] = ref.inv_stance[i] @ np.concatenate([np.zeros(3), turn])
+        fade = _smooth((phase - gn.placement_start) / max(gn.placement_full - gn.placement_start, 1e-9))
+        shift = np.zeros(3)
+        if gn.step_k and fade > 0:
+            Rp = d.xmat[self._root].reshape(3, 3)
+            Rs = d.site_xmat[self.sim.sole_sites[ref.stance]].reshape(3, 3)
+            yaw = np.arctan2(Rs[1, 0], Rs[0, 0])
+            dxy = _clip_norm(gn.step_k * (xi - ref.xi_ref[i]), gn.max_shift) * fade
+            world = np.array([np.cos(yaw) * dxy[0] - np.sin(yaw) * dxy[1],
+                              np.sin(yaw) * dxy[0] + np.cos(yaw) * dxy[1], 0.0])
+            shift = Rp.T @ world
+        level = _clip_norm(-gn.level_k * e, gn.max_turn)
+        if np.any(shift) or np.any(level):
+            dq[sw] = ref.inv_swing[i] @ np.concatenate([shift, level])
+        return dq
+
+
+def _smooth(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v if n <= limit or n == 0 else v * (limit / n)
