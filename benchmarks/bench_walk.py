@@ -202,6 +202,9 @@ LEVERS = [
     ("baseline: SX interpreter, Ipopt, tol 1e-6", {"solver": {"codegen": "off"}}, "cold"),
     ("compiled per-block C, -O1", {"solver": {"codegen": "on", "codegen_flags": ["-O1"]}}, "cold"),
     ("compiled, -O0", {"solver": {"codegen": "on", "codegen_flags": ["-O0"]}}, "cold"),
+    ("compiled, glibc's malloc thresholds (MUMPS' workspace handed back every iteration)",
+     {"_env": {"GTL_MALLOC_DEFAULTS": "1"}}, "cold"),
+    ("compiled, Ipopt budget max_iter 150 (a failing start stops sooner)", {"solver": {"options": {"max_iter": 150}}}, "cold"),
     ("compiled, linear solver SPRAL (instead of MUMPS)", {"solver": {"options": {"linear_solver": "spral"}}}, "cold"),
     ("compiled, cold guess from inverse kinematics (initial_guess: ik)", {"initial_guess": "ik"}, "cold"),
     ("compiled, tol 1e-4 / acceptable 1e-3", {"solver": {"options": {"tol": 1e-4, "acceptable_tol": 1e-3}}}, "cold"),
@@ -237,9 +240,11 @@ def _merge(section: dict, over: dict) -> dict:
     return out
 
 
-def _lever_solves(section, start, taus, taus2, base_results):
-    """Solve every task with one lever; returns per task (outcome, iterations, CPU s, X, validated)."""
+def _lever_solves(section, start, taus, taus2, base_results, env=None):
+    """Solve every task with one lever; returns per task (outcome, iterations, CPU s, X, validated).
+    env: variables set in this (fresh) process before the solver is built."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.update(env or {})
     from gtl_pipeline.problems.registry import get_bundle, make_problem
 
     c0 = time.process_time()
@@ -365,11 +370,12 @@ def levers(section: dict, n: int, seed: int) -> None:
     base_X = None
     table = []
     for name, over, start in LEVERS:
-        sec = _merge(section, over)
+        env = over.get("_env")
+        sec = _merge(section, {k: v for k, v in over.items() if k != "_env"})
         t0 = time.perf_counter()
         try:  # each lever in a fresh process: a backend that crashes (sqpmethod + osqp did) is recorded
             with ProcessPoolExecutor(1) as ex:
-                res = ex.submit(_lever_solves, sec, start, taus, taus2, base).result()
+                res = ex.submit(_lever_solves, sec, start, taus, taus2, base, env).result()
         except Exception as exc:  # BrokenProcessPool
             res = {"error": f"the solving process died ({type(exc).__name__})"}
         if "error" in res:
@@ -387,24 +393,30 @@ def levers(section: dict, n: int, seed: int) -> None:
         # how far the returned point moves from the baseline's (the noise floor a solver change adds)
         dq = [np.abs(r[3][:, :12] - base_X[i][:, :12]).max() for i, r in enumerate(rows)
               if r is not None and r[0] != "failed" and i in base_X and start == "cold"]
+        # optima per CPU hour: every solve's time, the failed ones' too, over the optima
+        per_opt = sum(r[2] for r in done) / len(ok) if ok else float("nan")
         entry = dict(name=name, n=len(done), solved=len(ok), valid=sum(r[4] for r in done), median=float(np.median(cpu)),
+                     per_optimum=per_opt,
                      p90=float(np.percentile(cpu, 90)), iters=float(np.median(it)), build=res["build"], mode=res["mode"],
                      dq=float(np.median(dq)) if dq else None, dq_max=float(np.max(dq)) if dq else None,
                      wall=time.perf_counter() - t0)
         table.append(entry)
         print(json.dumps(entry), flush=True)
     elim = elimination_counts(section)
-    b = table[0]["median"]
-    print(f"\nlevers on {n} tasks (seed {seed}), one process, CPU s of the solving process; ratio = baseline median / median")
-    print("| lever | solved | + validator | median CPU s | p90 | iterations | ratio | build CPU s | max dq vs baseline (median / max) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    b, bo = table[0]["median"], table[0]["per_optimum"]
+    print(f"\nlevers on {n} tasks (seed {seed}), one process, CPU s of the solving process; ratio = baseline median / median;"
+          " per optimum = all solves' CPU s (failed ones too) / optima")
+    print("| lever | solved | + validator | median CPU s | p90 | iterations | ratio | CPU s per optimum | ratio | build CPU s |"
+          " max dq vs baseline (median / max) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for e in table:
         if isinstance(e, tuple):
-            print(f"| {e[0]} | not run: {e[1]} | | | | | | | |")
+            print(f"| {e[0]} | not run: {e[1]} | | | | | | | | | |")
             continue
         dq = f"{e['dq']:.1e} / {e['dq_max']:.1e}" if e["dq"] is not None else "-"
         print(f"| {e['name']} | {e['solved']}/{e['n']} | {e['valid']}/{e['n']} | {e['median']:.3f} | {e['p90']:.3f} | "
-              f"{e['iters']:.0f} | {b / e['median']:.2f}x | {e['build']:.1f} | {dq} |")
+              f"{e['iters']:.0f} | {b / e['median']:.2f}x | {e['per_optimum']:.3f} | {bo / e['per_optimum']:.2f}x | "
+              f"{e['build']:.1f} | {dq} |")
     print("\nelimination of base twist / acceleration / stance wrench (not built): SX instructions per knot")
     for k, (nj, nh) in elim.items():
         print(f"  {k:26s} constraint Jacobian {nj:>8,d}   Lagrangian Hessian {nh:>8,d}")

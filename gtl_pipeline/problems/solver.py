@@ -29,6 +29,7 @@ import numpy as np
 
 from gtl_pipeline.problems.backends import get_backend
 from gtl_pipeline.problems.blocks import CompileUnavailable, warn
+from gtl_pipeline.problems.process_memory import keep_freed_memory
 from gtl_pipeline.problems.results import SolveResult
 
 if TYPE_CHECKING:  # annotations only: base.py builds this solver (Problem.build), it is not imported back
@@ -58,6 +59,7 @@ class ProblemSolver:
 
     def __init__(self, problem: Problem, spec: dict | None = None, log=None):
         t0 = time.perf_counter()
+        keep_freed_memory()  # MUMPS' per-iteration workspace stays in the heap (process_memory.py)
         self.problem = problem
         self.spec = spec if spec is not None else problem.solver_spec()
         self.backend = get_backend(self.spec["backend"])
