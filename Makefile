@@ -21,11 +21,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 setup: $(STAMP)
 
+# the whole suite on two processes (pytest-xdist): CI's machine has 2 cores, and one process left one idle
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 
 # the edit-test loop: everything but the end-to-end runs and the walking solves (tests marked slow),
-# spread over two processes (pytest-xdist); `make test` stays the whole suite, in one process, as CI runs it
+# spread over two processes (pytest-xdist); `make test` is the whole suite, as CI runs it
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" -n 2
 
