@@ -19,7 +19,9 @@ controllers on the same walks: 'joint' (the joint tracker alone) and 'balance' (
 simulation/balance.py with its default gains) unless --controller NAME=SPEC gives others, SPEC
 'off', 'default' or 'key:value,...' over BalanceGains' fields. Prints every walk, one row per
 controller with the fall-free count and its 95% Clopper-Pearson interval, and the walks on which
-the controllers disagree.
+the controllers disagree or all fall (with whether the plan of the step it fell in converged).
+--repeat-first executes each walk's first plan --steps times instead (the same solves, no task
+change): what the controller does with one periodic plan.
 """
 from __future__ import annotations
 
@@ -207,6 +209,8 @@ def balance(args) -> None:
     recs = planned_walks(args.config, args.walks, args.steps, args.seed, Path(args.plans), args.vary)
     if args.solve_only:
         return
+    if args.repeat_first:  # each walk's first plan, repeated: the same solves, no task change
+        recs = [dict(r, steps=[r["steps"][0]] * len(r["steps"]), tasks=[r["tasks"][0]] * len(r["tasks"])) for r in recs]
     ctrls = [c.split("=", 1) for c in (args.controller or ["joint=off", "balance=default"])]
     results, t_all = {}, time.perf_counter()
     for name, spec in ctrls:
@@ -276,6 +280,8 @@ def main(argv=None) -> None:
     b.add_argument("--vary", default="step_length,duration")
     b.add_argument("--plans", required=True, help="folder of the solved walks (one pickle per walk)")
     b.add_argument("--solve-only", action="store_true")
+    b.add_argument("--repeat-first", action="store_true",
+                   help="execute each walk's first plan --steps times (no task change; the same solves)")
     b.add_argument("--controller", action="append", help="NAME=off|default|key:value,... (repeatable)")
     b.add_argument("--out")
     args = ap.parse_args(argv)

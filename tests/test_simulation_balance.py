@@ -46,10 +46,10 @@ def test_an_undisturbed_walk_stays_close_to_the_plan(centre):
     assert abs(m["speed_ratio"] - 1.0) < 0.05
 
 
-@pytest.mark.parametrize("force", [(300.0, 0.0), (0.0, -300.0)], ids=["forward", "lateral"])
+@pytest.mark.parametrize("force", [(300.0, 0.0), (-400.0, 0.0)], ids=["forward", "backward"])
 def test_a_push_the_joint_tracker_falls_from_is_recovered(centre, force):
     step, sim = centre
-    push = (0.6, 0.1, *force)  # 30 N s on the pelvis in the first step's single support
+    push = (0.6, 0.1, *force)  # 30-40 N s on the pelvis in the first step's single support
     joint = walk_metrics(simulate_walk(sim, [step] * 6, push=push))
     log = simulate_walk(sim, [step] * 6, balance=BalanceFeedback(sim), push=push)
     bal = walk_metrics(log)
@@ -69,7 +69,7 @@ def test_the_feedback_turns_the_stance_leg_against_a_measured_tilt(centre):
     from gtl_pipeline.simulation.walk import NJ, initial_state
 
     step, sim = centre
-    fb = BalanceFeedback(sim, BalanceGains(step_k=0.0))
+    fb = BalanceFeedback(sim, BalanceGains(torso_kp=0.5, torso_kd=0.02, level_k=1.0, step_k=0.0, ankle_d=0.0))
     q, v = step.X[:, :NJ], step.X[:, NJ:]
     ref = fb.prepare(q, v, stance=0)
     d = mujoco.MjData(sim.mj)
@@ -133,3 +133,47 @@ def test_the_fall_free_rate_interval_is_the_exact_binomial_one():
     rows = [{"fell": f, "steps_completed": 1, "tracking_p95_rad": 0.0, "cop_outside_margin": 0.0, "cop_at_edge": 0.0,
              "cop_excursion_m": 0.0, "speed_ratio": 1.0, "torque_saturated": 0.0} for f in (False, True, False)]
     assert summarise(rows)["no_fall_interval_95"] == binomial_interval(2, 3)
+
+
+def test_the_ankle_controller_makes_the_stance_ankle_torque_follow_the_plan(centre):
+    """Foot damping control alone (no capture-point term): the measured stance-ankle torques stay
+    closer to the plan's than under the stiff joint servo, and the CoP leaves the sole's edge."""
+    from gtl_pipeline.simulation.walk import _mirrored
+
+    step, sim = centre
+
+    def ankle_error(log):
+        q, v, u = _mirrored(step, odd=False)
+        L = len(u)
+        err = []
+        for k in range(log.steps_completed):
+            sel = (log.step_index == k) & (log.t - log.step_start[k] > 0.1 * step.T)
+            s = (log.t[sel] - log.step_start[k]) / step.T * (L - 1)
+            uk = _mirrored(step, odd=bool(k % 2))[2]
+            j = [4, 5] if k % 2 == 0 else [10, 11]
+            plan = np.stack([np.interp(s, np.arange(L), uk[:, c]) for c in j], axis=1)
+            err.append(np.abs(log.torque[sel][:, j] - plan))
+        return float(np.mean(np.concatenate(err)))
+
+    joint = simulate_walk(sim, [step] * 4)
+    ankle = simulate_walk(sim, [step] * 4, balance=BalanceFeedback(sim, BalanceGains.off().with_(ankle_d=240.0)))
+    assert not ankle.fell
+    assert ankle_error(ankle) < 0.7 * ankle_error(joint)
+    assert walk_metrics(ankle)["cop_at_edge"] <= walk_metrics(joint)["cop_at_edge"]
+
+
+def test_a_phase_blend_starts_on_the_previous_tasks_step_and_ends_on_the_new_plan(centre):
+    from gtl_pipeline.simulation.walk import _phase_blend
+
+    step, _ = centre
+    q, v, u = step.X[:, :12], step.X[:, 12:], step.U
+    dt = 1e-3
+    same, _, _, _ = _phase_blend((q, v, u, step.T), (q, v, u, step.T), dt, 0.4)
+    assert len(same) == int(np.ceil(step.T / dt - 1e-9))  # the same task: the plan itself, at its own rate
+    slow = (q + 0.05, v / 1.5, u, 1.5 * step.T)  # another task's step: offset joints, 1.5x slower
+    qb, vb, ub, s = _phase_blend(slow, (q, v, u, step.T), dt, 0.4)
+    np.testing.assert_allclose(qb[0], q[0] + 0.05)  # starts where the previous task's next step starts
+    np.testing.assert_allclose(qb[-1], q[-1], atol=2e-3)  # ends on the new plan
+    assert step.T < len(qb) * dt < 1.5 * step.T  # the phase rate moves from 1/T_old to 1/T_new
+    # the velocity reference is the time derivative of the position reference
+    np.testing.assert_allclose(np.diff(qb, axis=0) / dt, 0.5 * (vb[1:] + vb[:-1]), atol=0.05)

@@ -48,17 +48,24 @@ NJ = 12
 class BalanceGains:
     torso_kp: float = 0.5  # rad of stance-leg correction per rad of pelvis tilt error
     torso_kd: float = 0.02  # s
-    step_k: float = 0.5  # m of swing-sole shift per m of capture-point error
-    level_k: float = 1.0  # fraction of the pelvis tilt error the swing sole compensates
+    step_k: float = 0.0  # m of swing-sole shift per m of capture-point error (tried 0.2-1.0: no gain or worse)
+    level_k: float = 0.0  # fraction of the pelvis tilt error the swing sole compensates
     placement_start: float = 0.2  # fraction of the step where the placement correction starts to fade in
     placement_full: float = 0.7  # ... and is complete
     max_shift: float = 0.06  # m, the largest swing-sole shift
     max_turn: float = 0.2  # rad, the largest correction of a sole's orientation
-    damping: float = 1e-3  # damped least squares: (J J^T + damping^2 I)
+    damping: float = 0.03  # damped least squares: (J J^T + damping^2 I) (m, rad: near a straight knee)
+    max_joint: float = 0.15  # rad, the largest correction of one joint (placement and attitude parts)
+    ankle_d: float = 240.0  # N m s/rad: stance-ankle damping control on the measured torque (0: off)
+    ankle_t: float = 0.5  # s: its offset returns to the plan's angle with this time constant
+    ankle_max: float = 0.1  # rad, the largest ankle offset
+    cop_k: float = 2.0  # CoP shift per m of capture-point error (the ankle strategy, through ankle_d)
+    cop_edge: float = 0.01  # m, the commanded CoP stays this far inside the sole
+    clearance: float = 0.0  # m, extra swing-sole height at mid-swing (clearance * sin(pi * phase))
 
     @classmethod
     def off(cls) -> "BalanceGains":
-        return cls(torso_kp=0.0, torso_kd=0.0, step_k=0.0, level_k=0.0)
+        return cls(torso_kp=0.0, torso_kd=0.0, step_k=0.0, level_k=0.0, ankle_d=0.0)
 
     def with_(self, **kw) -> "BalanceGains":
         return replace(self, **kw)
@@ -102,11 +109,15 @@ class BalanceFeedback:
 
         self._mujoco = mujoco
         assert m.body_jntadr[self._root] >= 0
+        self.dt = float(m.opt.timestep)
+        self.ankle = np.zeros(NJ)  # the ankle damping controller's state (joint offsets)
+        self._f6 = np.zeros(6)
+        self._ankle_joints = {0: np.array([4, 5]), 1: np.array([10, 11])}  # ankle pitch, roll of each leg
 
     @property
     def active(self) -> bool:
         g = self.gains
-        return any(x != 0 for x in (g.torso_kp, g.torso_kd, g.step_k, g.level_k))
+        return any(x != 0 for x in (g.torso_kp, g.torso_kd, g.step_k, g.level_k, g.ankle_d, g.clearance))
 
     def prepare(self, q_ref: np.ndarray, v_ref: np.ndarray, stance: int) -> StepReference:
         """The plan's references at its L samples (q_ref, v_ref [L, 12], already mirrored for a right stance)."""
@@ -152,6 +163,24 @@ class BalanceFeedback:
                 out[i] = _dls(J[:, cols[leg]], lam)
         return StepReference(stance=stance, g_ref=g_ref, w_ref=w_ref, xi_ref=xi_ref, inv_stance=inv_st, inv_swing=inv_sw)
 
+    def _stance_force(self, d, stance: int) -> float:
+        """Normal force on the stance sole [N] (the sole's force sensor), from MuJoCo's contacts."""
+        mj = self._mujoco
+        g = self.sim.sole_geoms[stance]
+        f6 = self._f6
+        total = 0.0
+        for c in range(d.ncon):
+            con = d.contact[c]
+            if con.geom1 == g or con.geom2 == g:
+                mj.mj_contactForce(self.sim.mj, d, c, f6)
+                total += abs(f6[0])  # the contact frame's normal (the ground's z)
+        return total
+
+    def carried(self, dq: np.ndarray) -> np.ndarray:
+        """The part of a correction that the next step's reference blend takes over (the ankle
+        controller's offsets stay in its own state)."""
+        return dq - self.ankle
+
     def measure(self, d, stance: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(gravity direction in the pelvis frame, pelvis angular velocity in the pelvis frame,
         capture point relative to the stance sole in its heading frame [2])."""
@@ -170,10 +199,12 @@ class BalanceFeedback:
         xi = Rz.T @ (c[:2] + vc[:2] / w0)
         return g, w, xi
 
-    def correction(self, d, ref: StepReference, i: int, phase: float) -> np.ndarray:
-        """dq [12] at plan sample i, fraction `phase` of the step elapsed."""
+    def correction(self, d, ref: StepReference, i: int, phase: float, u_ref: np.ndarray | None = None) -> np.ndarray:
+        """dq [12] at plan sample i, fraction `phase` of the step elapsed; u_ref [12] the plan's torques
+        now (for the ankle damping control)."""
         gn = self.gains
         g, w, xi = self.measure(d, ref.stance)
+        dxi = xi - ref.xi_ref[i]
         g_ref = ref.g_ref[i]
         e = np.cross(g, g_ref)  # pelvis tilt error (pelvis frame): R = R_ref exp(e)
         w_err = w - ref.w_ref[i]
@@ -190,14 +221,64 @@ class BalanceFeedback:
             Rp = d.xmat[self._root].reshape(3, 3)
             Rs = d.site_xmat[self.sim.sole_sites[ref.stance]].reshape(3, 3)
             yaw = np.arctan2(Rs[1, 0], Rs[0, 0])
-            dxy = _clip_norm(gn.step_k * (xi - ref.xi_ref[i]), gn.max_shift) * fade
+            dxy = _clip_norm(gn.step_k * dxi, gn.max_shift) * fade
             world = np.array([np.cos(yaw) * dxy[0] - np.sin(yaw) * dxy[1],
                               np.sin(yaw) * dxy[0] + np.cos(yaw) * dxy[1], 0.0])
             shift = Rp.T @ world
         level = _clip_norm(-gn.level_k * e, gn.max_turn)
+        if gn.clearance and 0.0 < phase < 1.0:  # lift the swing sole a little more than planned (pelvis z)
+            shift = shift + np.array([0.0, 0.0, gn.clearance * np.sin(np.pi * phase)])
         if np.any(shift) or np.any(level):
             dq[sw] = ref.inv_swing[i] @ np.concatenate([shift, level])
+        np.clip(dq, -gn.max_joint, gn.max_joint, out=dq)
+        if gn.ankle_d > 0 and u_ref is not None:
+            # foot damping control: the stance ankle's reference yields to the difference between the
+            # measured joint torque (the servo's output) and the plan's, so the ankle torque, hence the
+            # CoP, follows the plan's; the offset returns to the plan's angle over ankle_t
+            a = self.ankle
+            j = self._ankle_joints[ref.stance]
+            tau = d.actuator_force[self.sim.act[j]]
+            target = u_ref[j].copy()
+            if gn.cop_k:
+                # ankle strategy on the capture point: the CoP moves by cop_k * dxi (sole frame), i.e. the
+                # ankle torques by (pitch, roll) = fz * (dp_x, -dp_y), the CoP kept cop_edge inside the sole
+                fz = self._stance_force(d, ref.stance)
+                if fz > 50.0:
+                    p_plan = np.array([target[0] / fz, -target[1] / fz])
+                    lim = np.array([talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH]) - gn.cop_edge
+                    p_cmd = np.clip(p_plan + gn.cop_k * dxi, -lim, lim)
+                    target = np.array([fz * p_cmd[0], -fz * p_cmd[1]])
+            a[j] += self.dt * (-(tau - target) / gn.ankle_d)
+            a -= self.dt / gn.ankle_t * a
+            np.clip(a, -gn.ankle_max, gn.ankle_max, out=a)
+            dq = dq + a
         return dq
+
+
+def sole_jacobian_inverse(pm: pin.Model, data, q12: np.ndarray, foot: int, damping: float = 0.03) -> np.ndarray:
+    """Damped least-squares inverse [6, 6] of a leg's sole Jacobian in the pelvis frame (base at the
+    identity: world axes are the pelvis axes), w.r.t. that leg's 6 joints; foot 0 left, 1 right."""
+    jids = [pm.getJointId(n) for n in talos.LEG_JOINT_NAMES]
+    q = np.zeros(pm.nq)
+    q[6] = 1.0
+    q[[pm.joints[j].idx_q for j in jids]] = q12
+    idx_v = np.array([pm.joints[j].idx_v for j in jids])
+    f = pm.getFrameId((talos.LEFT_SOLE_FRAME, talos.RIGHT_SOLE_FRAME)[foot])
+    pin.computeJointJacobians(pm, data, q)
+    pin.framesForwardKinematics(pm, data, q)
+    J = pin.getFrameJacobian(pm, data, f, pin.LOCAL_WORLD_ALIGNED)
+    return _dls(J[:, idx_v[6 * foot: 6 * foot + 6]], damping)
+
+
+def swing_descent(sim, q12: np.ndarray, stance: int) -> np.ndarray:
+    """Joint motion [12] per metre of vertical descent of the swing sole (pelvis z), the sole's
+    orientation kept: what extends a late swing towards the ground."""
+    pm = sim.pin_model
+    inv = sole_jacobian_inverse(pm, pm.createData(), q12, 1 - stance)
+    out = np.zeros(NJ)
+    sw = slice(6, 12) if stance == 0 else slice(0, 6)
+    out[sw] = inv @ np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0])
+    return out
 
 
 def _smooth(x: float) -> float:

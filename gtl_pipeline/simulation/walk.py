@@ -148,13 +148,24 @@ def _sole_cops(sim: SimModel, data, mujoco) -> tuple[np.ndarray, np.ndarray]:
 def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTracker | None = None, *,
                   blend: float = 0.2, record_dt: float = 0.005, stop_on_fall: bool = True,
                   switch_on_contact: float | None = None, balance=None,
-                  push: tuple[float, float, float, float] | None = None) -> WalkLog:
+                  push: tuple[float, float, float, float] | None = None, late_touchdown: float = 0.0,
+                  descent_speed: float = 0.15, transition: str = "position",
+                  touchdown_load: float = TOUCHDOWN_LOAD) -> WalkLog:
     """Execute `steps` one after the other (mirrored on odd steps); see the module docstring.
 
     balance: a `balance.BalanceFeedback` whose joint-target corrections are added to the tracker's
     position targets at every physics step (None or inactive gains: joint tracking alone).
     push: (t0 [s], duration [s], fx, fy [N]): a horizontal force on the pelvis from t0 for duration
-    (a disturbance, for tests of the feedback)."""
+    (a disturbance, for tests of the feedback).
+    late_touchdown: with `switch_on_contact`, a swing foot that has not landed at T keeps going for at
+    most this long [s]: the references continue at the plan's final velocities and the swing sole
+    descends at `descent_speed` [m/s] (through the swing leg's Jacobian) until it carries
+    `TOUCHDOWN_LOAD` of the weight; then the next step starts (0: switch at T).
+    transition: 'position' (default) blends only the joint positions over `blend` of the new step;
+    'phase' blends each step in from the previous task's own next step (its periodic continuation,
+    which meets where the last step ended) over the first `blend` of the phase: positions,
+    velocities, torques and the phase rate (1/T_old -> 1/T_new) alike (no better on the tuning
+    walks, docs/simulation.md)."""
     import mujoco
 
     if not steps:
@@ -178,14 +189,24 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     for k, step in enumerate(steps):
         q_plan, v_plan, u_plan = _mirrored(step, odd=bool(k % 2))
         L = q_plan.shape[0]
-        n = max(1, int(round(step.T / dt)))
-        s = np.arange(n) * dt / step.T * (L - 1)
         grid = np.arange(L)
-        qr = np.stack([np.interp(s, grid, q_plan[:, j]) for j in range(NJ)], axis=1)
-        vr = np.stack([np.interp(s, grid, v_plan[:, j]) for j in range(NJ)], axis=1)
-        ur = np.stack([np.interp(s, grid, u_plan[:, j]) for j in range(NJ)], axis=1)
+        old = None
+        if transition == "phase" and k > 0 and blend > 0:
+            prev = steps[k - 1]
+            old = _mirrored(prev, odd=bool(k % 2)) + (prev.T,)  # the previous task's own next step
+        if old is None:
+            n = max(1, int(round(step.T / dt)))
+            s = np.arange(n) * dt / step.T * (L - 1)
+            qr = np.stack([np.interp(s, grid, q_plan[:, j]) for j in range(NJ)], axis=1)
+            vr = np.stack([np.interp(s, grid, v_plan[:, j]) for j in range(NJ)], axis=1)
+            ur = np.stack([np.interp(s, grid, u_plan[:, j]) for j in range(NJ)], axis=1)
+            ref_start = q_plan[0]
+        else:
+            qr, vr, ur, s = _phase_blend(old, (q_plan, v_plan, u_plan, step.T), dt, blend)
+            n = len(qr)
+            ref_start = qr[0].copy()
         if prev_end is not None and blend > 0:
-            delta = prev_end - q_plan[0]
+            delta = prev_end - ref_start  # where the last step's reference ended vs where this one starts
             tb = blend * step.T
             tt = np.arange(n) * dt
             x = np.clip(tt / tb, 0.0, 1.0)
@@ -193,10 +214,27 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
             db = np.where(tt < tb, 6 * x * (1 - x) / tb, 0.0)
             qr = qr + (1 - b)[:, None] * delta
             vr = vr - db[:, None] * delta
+        n_plan = n
+        if switch_on_contact is not None and late_touchdown > 0:
+            from .balance import swing_descent
+
+            n_ext = int(round(late_touchdown / dt))
+            te = (np.arange(n_ext) + 1) * dt
+            down = swing_descent(sim, q_plan[-1], stance=k % 2)  # joint motion per m of sole descent
+            qr = np.vstack([qr, q_plan[-1] + np.outer(te, v_plan[-1]) + np.outer(descent_speed * te, down)])
+            vr = np.vstack([vr, np.tile(v_plan[-1] + descent_speed * down, (n_ext, 1))])
+            ur = np.vstack([ur, np.tile(u_plan[-1], (n_ext, 1))])
+            n += n_ext
+            s = np.concatenate([s, np.full(n_ext, L - 1.0)])
         ctrl = controller.controls(qr, vr, ur)
         if balance is not None:
-            ref = balance.prepare(q_plan, v_plan, stance=k % 2)
-            sample = np.minimum(np.rint(s).astype(int), L - 1)
+            if old is None:
+                ref = balance.prepare(q_plan, v_plan, stance=k % 2)
+                sample = np.minimum(np.rint(s).astype(int), L - 1)
+            else:  # the blended reference, every 5 ms: what the feedback compares the measurements with
+                sub = np.arange(0, n, 5)
+                ref = balance.prepare(qr[sub], vr[sub], stance=k % 2)
+                sample = np.minimum(np.arange(n) // 5, len(sub) - 1)
         starts.append(t_global)
         swing = 1 - k % 2
         weight = sim.mass * 9.81
@@ -206,7 +244,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                 tg = t_global + i * dt
                 d.xfrc_applied[1, :2] = push[2:4] if push[0] <= tg < push[0] + push[1] else 0.0
             if balance is not None:
-                dq = balance.correction(d, ref, int(sample[i]), i / n)
+                dq = balance.correction(d, ref, int(sample[i]), i / n_plan, ur[i])
                 d.ctrl[act] = ctrl[i] + dq
             else:
                 d.ctrl[act] = ctrl[i]
@@ -230,15 +268,17 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                 if _fallen(sim, d):
                     fell, fall_time = True, t_global + i * dt
                     break
-                if switch_on_contact is not None and i >= switch_on_contact * n and fz[swing] > TOUCHDOWN_LOAD * weight:
+                if switch_on_contact is not None and i >= switch_on_contact * n_plan and fz[swing] > touchdown_load * weight:
                     i_end = i  # the swing foot carries weight: touchdown, the next step starts now
                     break
             mujoco.mj_step(m, d)
         if fell and stop_on_fall:
             break
+        if i_end == n and n > n_plan:
+            i_end = n - 1  # the extension ran out without a touchdown: switch anyway
         prev_end = q_plan[-1] if i_end == n else qr[i_end]  # where the reference was when the step ended
         if balance is not None:
-            prev_end = prev_end + dq  # the balance correction carries into the next step's blend
+            prev_end = prev_end + balance.carried(dq)  # the balance correction carries into the next step's blend
         t_global += i_end * dt
         done += 1
         desired_distance += _step_length(step.tau)
@@ -249,6 +289,39 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                    normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], correction=arr["dq"].reshape(-1, NJ), steps=list(steps[:len(starts)]),
                    step_start=np.asarray(starts), fell=fell, fall_time=fall_time, steps_completed=done,
                    desired_distance=desired_distance, desired_time=desired_time)
+
+
+def _phase_blend(old, new, dt: float, blend: float):
+    """References per physics step that start as the previous task's next step and end as the new
+    plan: phase s in [0, 1] advances at (1 - b)/T_old + b/T_new, b = smoothstep(s / blend), and
+    q = (1 - b) q_old(s) + b q_new(s), v its time derivative, u the same mix of torques.
+    Returns (q [n, 12], v [n, 12], u [n, 12], s * (L - 1) [n])."""
+    (q0, v0, u0, T0), (q1, v1, u1, T1) = old, new
+    L = q1.shape[0]
+    grid = np.linspace(0.0, 1.0, L)
+    ss, bb, rates = [], [], []
+    x = 0.0
+    while x < 1.0 - 1e-12:
+        z = min(x / blend, 1.0)
+        b = z * z * (3 - 2 * z)
+        rate = (1 - b) / T0 + b / T1
+        ss.append(x)
+        bb.append(b)
+        rates.append(rate)
+        x += dt * rate
+    s, b, rate = np.array(ss), np.array(bb), np.array(rates)
+    z = np.clip(s / blend, 0.0, 1.0)
+    db_ds = np.where(s < blend, 6 * z * (1 - z) / blend, 0.0)
+
+    def at(a):
+        return np.stack([np.interp(s, grid, a[:, j]) for j in range(a.shape[1])], axis=1)
+
+    qa, qb, va, vb, ua, ub = at(q0), at(q1), at(v0), at(v1), at(u0), at(u1)
+    bc = b[:, None]
+    q = (1 - bc) * qa + bc * qb
+    v = (1 - bc) * va * (rate * T0)[:, None] + bc * vb * (rate * T1)[:, None] + (db_ds * rate)[:, None] * (qb - qa)
+    u = (1 - bc) * ua + bc * ub
+    return q, v, u, s * (L - 1)
 
 
 def _step_length(tau: Mapping[str, float]) -> float:
