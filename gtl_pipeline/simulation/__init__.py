@@ -2,6 +2,7 @@
 
 model.py      the MuJoCo model of one morphology, built from the Pinocchio model the NLP uses
 controller.py joint PD + planned torques as feed-forward, within the torque limits
+balance.py    balance feedback on the joint targets (ankle strategy on the capture point, pelvis attitude)
 walk.py       chaining steps (mirrored on odd steps), the simulation loop and its log
 tasks.py      task sequences that change from step to step
 metrics.py    falls, CoP excursions, tracking error, achieved vs desired speed

@@ -1,35 +1,39 @@
 """Balance feedback on top of the joint tracker: what keeps a tracked gait up when its plan alone would not.
 
-Joint tracking makes the legs follow the plan; nothing in it reacts when the whole robot, joints
-tracked, rotates about the edge of its stance sole (the CoP saturates at the edge and the foot
-rolls), which is how the optimum's walks fell (docs/simulation.md). This module adds the two
-feedbacks of a walking controller of the SIMBICON family (Yin, Loken and van de Panne 2007; the
-capture point of Pratt et al. 2006 for the placement), acting only on simulated measurements:
+Joint tracking makes the legs follow the plan; nothing in it reacts when the closed loop drifts
+from the plan. With a stiff ankle servo a few mrad of ankle error are tens of N m of ankle torque,
+i.e. centimetres of CoP: the CoP reaches the sole's edge, the foot rolls and the whole robot,
+joints tracked, rotates about that edge (docs/simulation.md). This module adds the feedbacks of a
+walking controller, acting only on simulated sensor readings (IMU, joint encoders and torques, sole
+forces) and the plan's reference of the current instant, never the plan's future:
 
-- **Pelvis (trunk) attitude through the stance leg** ("hip strategy"): the IMU's gravity direction
-  in the pelvis frame, against the one the plan has at the same instant with its stance sole flat,
-  gives the pelvis tilt error e (roll, pitch) and, from the gyro, its rate. The stance leg's joint
-  references are changed so that the stance sole's orientation in the pelvis frame turns by
-  ``torso_kp * e + torso_kd * de/dt``: the stance hip turns the pelvis and the upper body back
-  towards the planned attitude (the sole's position in the pelvis frame is kept).
-- **Swing foot placement on the capture point** ("stepping strategy"): the capture point
-  xi = c + c_dot / omega0 (c: the CoM relative to the stance sole, from the IMU and the joint
-  encoders: leg odometry, exact here while the sole does not slip; omega0 = sqrt(g / c_z)) against
-  the plan's at the same instant. The swing sole's target moves horizontally by
-  ``step_k * (xi - xi_plan)`` (clipped at ``max_shift``), faded in over the swing
-  (``placement_start`` .. ``placement_full`` of the step), and the swing sole is turned by
-  ``-level_k * e`` in the pelvis frame so that it lands flat on the ground although the pelvis is
-  tilted.
+- **Ankle strategy** (on by default): foot damping control of the stance ankle on the measured
+  joint torque (Kajita et al., IROS 2010): the pitch and roll targets move by
+  ``d(dq)/dt = -(tau_meas - tau_target) / ankle_d - dq / ankle_t``, so that the ankle torque, hence
+  the CoP, follows the target instead of the stiff servo's; the target is the plan's ankle torque
+  with the CoP moved by ``cop_k * (xi - xi_plan)`` (the capture-point CoP law of Englsberger et
+  al., IROS 2011; kept ``cop_edge`` inside the sole), xi = c + c_dot / omega0 the capture point of
+  the CoM relative to the stance sole (leg odometry: IMU and encoders, exact while the sole does not
+  slip), xi_plan the plan's at the same instant.
+- **Pelvis attitude through the stance leg** (on by default; the hip strategy of SIMBICON, Yin,
+  Loken and van de Panne 2007): the IMU's gravity direction in the pelvis frame against the plan's
+  gives the tilt error e (roll, pitch), the gyro its rate; the stance leg's joints turn the stance
+  sole, seen from the pelvis, by ``torso_kp * e + torso_kd * de/dt`` (the sole's position in the
+  pelvis frame kept).
+- Off by default (no gain on the tuning walks): swing-foot placement on the capture point
+  (``step_k``, faded in over ``placement_start`` .. ``placement_full`` of the step, at most
+  ``max_shift``), the swing sole levelled against the pelvis tilt (``level_k``), extra swing
+  clearance (``clearance * sin(pi * phase)`` on the swing sole's height).
 
-Both corrections are small joint displacements dq from the damped least-squares inverse of each
-leg's sole Jacobian in the pelvis frame (6 x 6, at the plan's sample), added to the servos' position
-targets: the torque the servo applies is still Kp (q_ref + dq - q) + ..., clipped at the motors'
-torque limits. Nothing reads the plan's future: only the reference of the current instant, as the
-joint tracker does. At a step switch the last correction is carried into the next step's reference
-blend (walk.py), so the foot placed stays where it was put.
+The leg corrections are joint displacements dq from the damped least-squares inverse of each leg's
+sole Jacobian in the pelvis frame (6 x 6, at the plan's sample), each joint's share clipped at
+``max_joint``; all are added to the servos' position targets, so the torque applied is still
+Kp (q_ref + dq - q) + ..., clipped at the motors' torque limits. At a step switch the leg
+corrections are carried into the next step's reference blend (walk.py, `carried`); the ankle
+offsets stay in this object's state.
 
-The gains (defaults: `BalanceGains`) were chosen on walks of another seed than the ones the results
-are measured on (docs/simulation.md).
+The defaults (`BalanceGains`) were chosen on walks of seeds 1 and 2, never on seed 0, the one the
+results are measured on (docs/simulation.md).
 """
 from __future__ import annotations
 

@@ -9,8 +9,9 @@ limit. The law is the one above, evaluated at every physics step (1 kHz) on the 
 and the damping term is integrated implicitly (`implicitfast`), which lets the stiff gains of a
 position-controlled exoskeleton run at a 1 ms step.
 
-No base or balance feedback: as on Atalante, the joints follow the plan, and the plan's own
-dynamics (CoP inside the sole, friction) are what keep the robot up. Gains are per joint of one
+Alone it has no base or balance feedback: the joints follow the plan, and the plan's own
+dynamics (CoP inside the sole, friction) are what keep the robot up. `balance.BalanceFeedback`
+adds that feedback as offsets to the position targets (on by default in `gtl simulate`). Gains are per joint of one
 leg (hip yaw, hip roll, hip pitch, knee, ankle pitch, ankle roll), the same for both legs.
 """
 from __future__ import annotations
