@@ -28,7 +28,8 @@ problem:
   effort_coefficient: 0.01       # W/(N m)^2 = 1/K^2 at a 160 N m joint: Joule losses = 0.01 * integral sum_j (w_j u_j)^2 dt
   motor_constants: effort_limit  # K_j proportional to the URDF effort limit (w_j = 160 / tau_max_j; robots/talos.py)
   touchdown: bound               # landing normal speed <= touchdown_speed: the impact loss decides the landing
-  multistart: {k: 3}             # original solves: best of 3 starts (half-sitting, IK, nearest solved neighbour)
+  multistart: {k: 3}             # original solves: best of 3 starts (half-sitting, IK, nearest solved neighbour); where
+                                 # none converges, a continuation from the nearest solved task (multistart.DEFAULTS: 6 solves)
   impact_weight: 1.0             # impact loss 1/2 dv^T M dv [J]
   friction_mu: 0.6               # inscribed pyramid |f_x|, |f_y| <= mu f_z / sqrt 2 (wrench and impulse)
   yaw_torque_mu: 0.02            # m, |t_z| <= 0.02 f_z (and for the impulse)
@@ -41,6 +42,8 @@ problem:
   max_landing_speed: 1.0         # m/s per axis (a safety bound: the impact loss keeps the landing soft)
   max_landing_angular_speed: 3.0 # rad/s per axis
   limit_margin: 0.97             # fraction of the URDF velocity / torque limits used in the NLP
+  interior_wrench: true          # stance wrench (normal force, friction, CoP, yaw torque) also at the interval midpoints,
+  interior_torque: true          # and the joint torque limits: the validator's between-knot failures of fast steps (docs/walking.md)
   position_limit_margin: 0.005   # rad, URDF joint range shrunk at both ends (the samples between knots stay inside)
   posture_weight: 1.0e-3         # regularisers (<= 5 % of J at the median task, docs/walking.md)
   jerk_weight: 2.0e-6
@@ -56,6 +59,9 @@ problem:
       tol: 1.0e-6                # 1e-4 moves the returned optimum by 0.035 rad (median): above the 0.01 rad target
       acceptable_tol: 1.0e-4
       max_iter: 500
+      expect_infeasible_problem: "yes"  # restoration as soon as the violation stalls: the short / low-sway corner, where
+                                 # 3 starts ran to the limit, ends Infeasible_Problem_Detected in 230-330 iterations;
+                                 # feasible tasks reach the same optima (docs/walking.md)
 gtl:
   method: gtl0
   n_tasks: 200           # multistart k = 3: ~8 CPU s per task median, p90 70 s (docs/walking.md): ~15-30 min on 2 cores

@@ -268,3 +268,54 @@ def test_worker_multistart_keeps_the_best_and_records_the_spread(tmp_path):
     assert np.all(b.scalars["ms_distinct"] >= 1) and np.all(b.start == "cold")
     g = b.scalars["ms_first_gap"]
     assert np.all(g[np.isfinite(g)] >= -1e-12)  # the first start never beats the kept optimum
+
+
+def test_midpoint_torque_and_wrench_rows_are_the_validators_inverse_dynamics():
+    """interior_torque / interior_wrench: at each interval midpoint the NLP bounds the torques and the
+    stance wrench of the interpolant's whole-body inverse dynamics, the quantities the validator
+    checks between knots (recomputed here with Pinocchio from q, v, a of the interpolant)."""
+    from gtl_pipeline.problems.schemes import get_scheme
+    from gtl_pipeline.robots.legs_model import base_pose_from_stance
+    from tests.walking_reference import contact_split
+
+    cfg = {**CONFIG, "knots": 4, "solver": {"codegen": "off"}}
+    pb = TalosWalkProblem(cfg)
+    assert pb.opts["interior_torque"] and pb.opts["interior_wrench"]  # the energy preset
+    t, tau = _centre(pb, ground_slope=0.0)
+    tr = pb.transcribe()
+    groups = {n: (a, b) for n, a, b in tr.constraint_groups if n.endswith("_midpoint")}
+    rows = {n: [] for n in ("torque_limit_midpoint", "wrench_midpoint")}
+    for n, a, b in tr.constraint_groups:
+        if n in rows:
+            rows[n].append((a, b))
+    assert len(rows["torque_limit_midpoint"]) == pb.N and all(b - a == 12 for a, b in rows["torque_limit_midpoint"])
+    w0 = pb.initial_guess(tau, kind="ik")  # moving joints: nonzero v and a at the midpoints
+    g = np.asarray(ca.Function("g", [tr.w, tr.tau], [tr.g])(w0, tau)).ravel()
+    V = pb.split_numeric(w0)
+    wm = VALIDATOR.model_cache.get(**morphology(t))
+    wm.model.gravity = pin.Motion(np.array([0.0, 0.0, -talos.GRAVITY]), np.zeros(3))
+    h = t["duration"] / pb.N
+    sch = get_scheme("linear_acceleration")
+    lim = talos.joint_limits()["tau_max"]
+    for k, ((a, b), (c, d)) in enumerate(zip(rows["torque_limit_midpoint"], rows["wrench_midpoint"])):
+        qm, vm, am = (np.asarray(x, float).ravel() for x in sch.interp(
+            V["q"][:, k], V["v"][:, k], V["a"][:, k], V["q"][:, k + 1], V["v"][:, k + 1], V["a"][:, k + 1], h, 0.5))
+        qf = wm.full_q(base_pose_from_stance(wm, qm), qm)
+        J = pin.computeFrameJacobian(wm.model, wm.data, qf, wm.left, pin.LOCAL)
+        vf = wm.full_v(-np.linalg.solve(J[:, :6], J[:, wm.idx_v] @ vm), vm)
+        pin.forwardKinematics(wm.model, wm.data, qf, vf, np.zeros(wm.model.nv))
+        drift = pin.getFrameAcceleration(wm.model, wm.data, wm.left, pin.LOCAL).vector
+        af = wm.full_v(-np.linalg.solve(J[:, :6], J[:, wm.idx_v] @ am + drift), am)
+        u, f = contact_split(wm, qf, vf, af)
+        assert np.abs(u).max() > 1.0  # a real load, not zeros
+        np.testing.assert_allclose(g[a:b], u, atol=1e-6 * np.abs(u).max())
+        # the wrench rows: friction, CoP, yaw (>= 0) of that wrench
+        np.testing.assert_allclose(g[c:d], np.asarray(pb.wrench_constraints(ca.DM(f))).ravel(), atol=1e-6 * np.abs(f).max())
+    # the rows' bounds are the torque limits with the NLP's margin
+    _, _, lbg, ubg = tr.bounds(tau)
+    a, b = rows["torque_limit_midpoint"][0]
+    np.testing.assert_allclose(ubg[a:b], lim * pb.opts["limit_margin"])
+    assert "torque_limit_midpoint" in groups
+    # off: no such rows
+    off = TalosWalkProblem({**cfg, "interior_torque": False}).transcribe()
+    assert not any(n == "torque_limit_midpoint" for n, _, _ in off.constraint_groups)

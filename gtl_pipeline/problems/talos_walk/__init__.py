@@ -17,7 +17,8 @@ BUNDLE = ProblemBundle(
     # tests/test_solver_layer.py; SX here spares the suite one more compile). sqpmethod (osqp crashes
     # the process, qrqp does not finish) and fatrop (the NLP is not in stage order) are not
     # compatible: benchmarks/bench_walk.py --levers records them.
-    solver_variants=({}, {"scheme": "trapezoidal", "interior_wrench": False, "solver": {"codegen": "off"}}),
+    solver_variants=({}, {"scheme": "trapezoidal", "interior_wrench": False, "interior_torque": False,
+                          "solver": {"codegen": "off"}}),
     doc=__doc__,
 )
 

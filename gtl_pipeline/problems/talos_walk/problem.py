@@ -117,6 +117,8 @@ OPTIONS = {
     "max_landing_angular_speed": None,  # rad/s per axis, swing sole angular velocity before impact
     "interior_points": None,     # bool: swing-foot path constraints also at the interval midpoints
     "interior_wrench": None,     # bool: stance wrench constraints also at the interval midpoints
+    "interior_torque": None,     # bool: joint torque limits also at the interval midpoints (the whole-body
+                                 # inverse dynamics of the interpolant, as the validator computes it)
     "limit_margin": 0.97,        # fraction of the URDF velocity / torque limits used in the NLP
     "position_limit_margin": None,  # rad, the NLP's joint range is the URDF one shrunk by this at both ends
     "posture_weight": None,      # posture regulariser towards half-sitting (units of effort * torque_ref^2)
@@ -141,12 +143,12 @@ VARIANTS = {
     "energy": {"scheme": "linear_acceleration", "tasks": "gait16", "cost": "energy", "effort_coefficient": 0.01, "impact_weight": 1.0,
                "friction_model": "inscribed", "yaw_torque_mu": 0.02, "min_impulse": 0.0, "impulse_cop": True,
                "max_landing_speed": 1.0, "max_landing_angular_speed": 3.0, "interior_points": True,
-               "interior_wrench": False, "position_limit_margin": 0.005, "posture_weight": 1e-3, "accel_weight": 0.0, "jerk_weight": 2e-6,
+               "interior_wrench": True, "interior_torque": True, "position_limit_margin": 0.005, "posture_weight": 1e-3, "accel_weight": 0.0, "jerk_weight": 2e-6,
                "cost_scale": 100.0, "motor_constants": "effort_limit", "touchdown": "bound"},
     "smooth": {"scheme": "trapezoidal", "tasks": "legacy8", "cost": "smooth", "effort_coefficient": 1.0, "impact_weight": 0.0,
                "friction_model": "pyramid", "yaw_torque_mu": None, "min_impulse": 0.0, "impulse_cop": False,
                "max_landing_speed": 0.3, "max_landing_angular_speed": 1.0, "interior_points": False,
-               "interior_wrench": False, "position_limit_margin": 0.0, "posture_weight": 0.1, "accel_weight": 1e-4, "jerk_weight": 0.0,
+               "interior_wrench": False, "interior_torque": False, "position_limit_margin": 0.0, "posture_weight": 0.1, "accel_weight": 1e-4, "jerk_weight": 0.0,
                "cost_scale": 1600.0, "motor_constants": "uniform", "touchdown": "equality"},
 }
 COST_TERMS = ["effort", "impact_loss", "posture_reg", "accel_reg", "jerk_reg", "total"]
@@ -204,7 +206,7 @@ class TalosWalkProblem(Problem):
                     "position_limit_margin"):
             _positive(opts, key, allow_zero=True)
         _positive(opts, "yaw_torque_mu", allow_none=True)
-        for key in ("impulse_cop", "interior_points", "interior_wrench", "store_cost_terms"):
+        for key in ("impulse_cop", "interior_points", "interior_wrench", "interior_torque", "store_cost_terms"):
             check(isinstance(opts[key], bool), f"problem.{key}", "must be true or false")
         check(opts["cop_margin"] < min(talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH), "problem.cop_margin",
               "must be smaller than the sole half-width")
@@ -469,12 +471,16 @@ class TalosWalkProblem(Problem):
         sway = t.get("pelvis_sway", 0.25)
         q = wm.full_q(np.array([0.0, 0.0, base_z, 0, 0, 0, 1]), self.q_reference())
         out = np.zeros((NJ, self.N + 1))
+        periodic = getattr(self, "_ik_lateral", "periodic") == "periodic"
         for k, s in enumerate(np.linspace(0.0, 1.0, self.N + 1)):
             line, req = swing_profile(np.array(s), t["clearance"], h, t.get("apex_timing", 0.5))
             b = 3 * s ** 2 - 2 * s ** 3
             target = pin.SE3(np.eye(3), np.array([-L + 2 * L * b, -W, float(req) + 0.005 * (0 < s < 1)]))
+            # lateral COM: mirror-periodic (y(0) = y(T) = -W/2, the mid-point of the two feet) with the
+            # task's mean -sway W: -W/2 + W (1/2 - sway) (pi/2) sin(pi s); 'constant': -sway W throughout
+            com_y = -W / 2 + W * (0.5 - sway) * 0.5 * math.pi * math.sin(math.pi * s) if periodic else -sway * W
             try:
-                q = stance_ik(wm, q, target, base_z, np.array([-L / 2 + L * s, -sway * W]), iters=30, tol=1e-8)
+                q = stance_ik(wm, q, target, base_z, np.array([-L / 2 + L * s, com_y]), iters=30, tol=1e-8)
             except (RuntimeError, np.linalg.LinAlgError):
                 return None
             out[:, k] = q[wm.idx_q]

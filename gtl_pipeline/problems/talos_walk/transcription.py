@@ -114,14 +114,17 @@ def transcribe(pb) -> Transcription:
     h_i = zi[6 * NJ] / N if var_T else h_s
     dq, dv = scheme.defects(q0, v0, a0, q1, v1, a1, h_i)
     parts = [("defect_q", dq), ("defect_v", dv)]
-    if o["interior_points"] or o["interior_wrench"]:
+    if o["interior_points"] or o["interior_wrench"] or o["interior_torque"]:
         qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_i, 0.5)
         if o["interior_points"]:
             prm, czm, Rbm = fns["swing"](qm, m_s)
             parts += [("q_mid", qm), ("v_mid", vm_)] + swing_rows(prm, czm, line_m, req_m) + pelvis_rows(Rbm, up_s)
-        if o["interior_wrench"]:
-            _, _, _, fm = fns["sample"](qm, vm_, am, m_s, g_s)
-            parts += [("normal_force_mid", fm[2]), ("wrench_mid", pb.wrench_constraints(fm))]
+        if o["interior_wrench"] or o["interior_torque"]:
+            _, _, um, fm = fns["sample"](qm, vm_, am, m_s, g_s)  # whole-body inverse dynamics of the interpolant
+            if o["interior_wrench"]:
+                parts += [("normal_force_mid", fm[2]), ("wrench_mid", pb.wrench_constraints(fm))]
+            if o["interior_torque"]:
+                parts += [("torque_mid", um)]
     c_int, seg_i = _segments(parts)
     f_int = c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(a1 - a0) / h_i / pb.cost_scale
     int_kind = BlockKind("walk_interval", ca.Function("walk_interval", [zi, pi_], [f_int, c_int]), seg_i)
@@ -239,6 +242,8 @@ def transcribe(pb) -> Transcription:
         if o["interior_wrench"]:
             R("normal_force_mid", mu_rows, inf, "min_normal_force_midpoint")
             R("wrench_mid", 0, inf, "wrench_midpoint")
+        if o["interior_torque"]:
+            R("torque_mid", -tau_max, tau_max, "torque_limit_midpoint")
 
     f_sx, g_sx = nlp.sx(w)
     outputs = _outputs(pb, w, tau, tq, fns, scheme)
