@@ -23,7 +23,14 @@ def test_parse():
             ms.parse(bad)
     with pytest.raises(ConfigError, match="problem.multistart"):
         ms.parse([3])
-    assert ms.scalar_names(2) == ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap", "ms_cost_0", "ms_cost_1"]
+    assert ms.scalar_names(2) == ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap", "ms_reach",
+                                  "ms_cost_0", "ms_cost_1"]
+    assert ms.parse({"continuation": 0})["continuation"] == 0
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="problem.multistart.continuation"):
+            ms.parse({"continuation": bad})
+    with pytest.raises(ConfigError, match="problem.multistart.step_iter"):
+        ms.parse({"step_iter": 0})
 
 
 def test_nearest_is_measured_in_normalised_task_space():
@@ -62,6 +69,15 @@ def test_distinct_optima_and_spread():
     # one start that merely ran out of iterations: failed, not infeasible
     assert not ms.MultiStart(["a", "b"], [math.nan] * 2, ["Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded"],
                              [], -1).infeasible
+    # ... unless the rule reads only the verdicts: two infeasible ones and a start at the limit
+    st = ["Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded", "Infeasible_Problem_Detected"]
+    assert ms.MultiStart(list("abc"), [math.nan] * 3, st, [], -1, rule="verdicts").infeasible
+    assert not ms.MultiStart(list("abc"), [math.nan] * 3, st, [], -1).infeasible
+    assert not ms.MultiStart(list("ab"), [math.nan] * 2, st[:2], [], -1, rule="verdicts").infeasible  # one verdict
+    assert not ms.MultiStart(list("abc"), [math.nan] * 3, st[:2] + ["Restoration_Failed"], [], -1,
+                             rule="verdicts").infeasible
+    with pytest.raises(ConfigError, match="problem.multistart.infeasible"):
+        ms.parse({"infeasible": "some"})
 
 
 @pytest.fixture(scope="module")
@@ -94,3 +110,70 @@ def test_infeasible_task_is_recorded_not_failed(swingup):
     assert m.statuses == ["Infeasible_Problem_Detected"] * 2
     assert res.outcome == "infeasible" and not np.isfinite(res.X).any() and math.isnan(res.cost)
     assert res.scalars["ms_converged"] == 0 and res.w is None
+
+
+class _TS:
+    names = ["a", "b"]
+    low, high = np.array([0.0, 0.0]), np.array([1.0, 1.0])
+
+
+class _StubProblem:
+    """A 2-parameter task space whose feasible set ends at a = LIMIT; cold starts converge near the
+    centre only, a primal-dual warm start within 0.3 of the task it came from."""
+
+    p, task_space = 4, _TS()
+    LIMIT = 0.9
+
+    def initial_guesses(self, tau):
+        return {"half_sitting": np.zeros(3), "ik": np.ones(3)}
+
+    def guess_from_trajectory(self, tau, X, T):
+        return np.full(3, 2.0)
+
+
+class _StubSolver:
+    def __init__(self):
+        self.problem, self.calls, self.budgets = _StubProblem(), [], []
+
+    def solve(self, tau, x0=None, warm=None, warm_duals=False, start=None, max_iter=None):
+        tau = np.asarray(tau, float)
+        self.calls.append((tau.copy(), start, warm is not None))
+        self.budgets.append(max_iter)
+        if tau[0] > self.problem.LIMIT:
+            return _res(math.nan, 0.0, "failed", "Infeasible_Problem_Detected")
+        near = warm is not None and np.max(np.abs(tau - warm.tau)) <= 0.3
+        if near or (warm is None and abs(tau[0] - 0.5) < 0.1):
+            r = _res(1.0 + tau[0], tau[0])
+            r.tau = tau
+            return r
+        return _res(math.nan, 0.0, "failed", "Maximum_Iterations_Exceeded")
+
+
+def test_continuation_reaches_a_task_no_start_converges_on():
+    solver = _StubSolver()
+    tau = np.array([0.85, 0.5])
+    res, m = ms.solve_multistart(solver, tau, {**ms.DEFAULTS, "k": 3, "continuation": 6})
+    assert m.starts[:3] == ["cold:half_sitting", "cold:ik", "perturbed"] and m.starts[3:] == ["continuation"]
+    assert res.outcome == "solved" and res.start == "cold" and m.reach == 1.0
+    assert res.cost == pytest.approx(1.85) and res.scalars["ms_reach"] == 1.0
+    cont = [c for c in solver.calls if c[1] == "continuation"]
+    np.testing.assert_allclose(cont[0][0], 0.5)  # no neighbours: from the centre, solved cold
+    assert all(w for _, _, w in cont[1:])  # then primal-dual steps
+    # the intermediate steps have a bounded budget, the attempt at the task the solver's own
+    steps = [(c[0], b) for c, b in zip(solver.calls, solver.budgets) if c[1] == "continuation" and c[2]]
+    assert all((b is None) == np.allclose(t, tau) for t, b in steps) and steps[-1][1] is None
+    assert res.solve_time_s == len(solver.calls)  # every solve is paid for, the intermediate ones too
+    # off: the same task fails
+    res0, m0 = ms.solve_multistart(_StubSolver(), tau, {**ms.DEFAULTS, "k": 3, "continuation": 0})
+    assert res0.outcome == "failed" and math.isnan(m0.reach) and len(m0.starts) == 3
+
+
+def test_continuation_that_stops_short_records_how_far_it_got():
+    solver = _StubSolver()
+    tau = np.array([1.0, 0.5])  # beyond the feasible set (a <= 0.9): every start says infeasible
+    res, m = ms.solve_multistart(solver, tau, {**ms.DEFAULTS, "k": 2, "continuation": 8})
+    assert 0.5 < m.reach < 0.9  # the segment from the centre, solved up to a = 0.5 + 0.5 reach <= 0.9
+    assert 0.5 + 0.5 * m.reach <= _StubProblem.LIMIT
+    # the attempts at the task itself are starts (all infeasible), the intermediate tasks are not
+    assert all(s == "Infeasible_Problem_Detected" for s in m.statuses) and len(m.statuses) == len(m.starts)
+    assert res.outcome == "infeasible"

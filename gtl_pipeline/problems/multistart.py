@@ -16,9 +16,25 @@ samples above ``x_tol`` rad, or relative cost difference above ``cost_tol``); th
 target. The spread (per-start costs, number of distinct optima, the first start's gap to the best)
 goes into the result's scalars (`SCALARS`).
 
+Continuation (``continuation``: at most that many solves; 0 turns it off): where none of the k
+starts converged, the task is approached from a solved one (the nearest neighbour, else the centre
+of the task space solved cold) along the straight segment between the two in the task space, each
+step warm-started with the previous step's primal-dual iterate; a step that fails is halved
+(`continuation_path`). The fraction of the segment that was solved is recorded (``ms_reach``: 1
+when the task itself was reached, NaN where no continuation ran): where it stops short, the
+optimum's branch ends between the last solved point and the next (a fold, or the edge of the
+feasible set), within half a step.
+
+``infeasible: verdicts`` (default ``all``) reads the rule below as "every start that ended with a
+verdict, at least two": a start stopped by the iteration limit says nothing either way.
+``start_iter`` (default None: the solver's budget) bounds the iterations of each of the k starts
+(a start stopped by it is not a verdict on the task).
+
 A task none of whose starts converged, every one of them with a local-infeasibility status of the
 solver (`INFEASIBLE_STATUSES`), is recorded as outcome 'infeasible' (X NaN, task kept): Ipopt's
 verdict that the constraint violation could not be reduced from any of k diverse starts, not a proof.
+The continuation's attempts at the task itself count as starts there; its intermediate points
+(other tasks) do not.
 """
 from __future__ import annotations
 
@@ -31,13 +47,15 @@ from gtl_pipeline.checks import ConfigError
 
 # Ipopt's statuses that say the constraints could not be satisfied (from where it got to)
 INFEASIBLE_STATUSES = ("Infeasible_Problem_Detected",)
-DEFAULTS = {"k": 3, "x_tol": 0.05, "cost_tol": 1e-3, "perturbation": 0.05, "seed": 0}
+DEFAULTS = {"k": 3, "x_tol": 0.05, "cost_tol": 1e-3, "perturbation": 0.05, "seed": 0, "continuation": 6,
+            "step_iter": 100, "start_iter": None, "infeasible": "all"}
+INFEASIBLE_RULES = ("all", "verdicts")
 MAX_K = 8
 
 
 def scalar_names(k: int) -> list[str]:
     """Per-trajectory scalars the policy records (NaN where a row was not multi-started)."""
-    return ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap"] + [f"ms_cost_{i}" for i in range(k)]
+    return ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap", "ms_reach"] + [f"ms_cost_{i}" for i in range(k)]
 
 
 def parse(section) -> dict | None:
@@ -59,8 +77,16 @@ def parse(section) -> dict | None:
         v = out[key]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"problem.multistart.{key}: must be a number >= 0, got {v!r}")
-    if isinstance(out["seed"], bool) or not isinstance(out["seed"], int):
-        raise ConfigError(f"problem.multistart.seed: must be an integer, got {out['seed']!r}")
+    if out["infeasible"] not in INFEASIBLE_RULES:
+        raise ConfigError(f"problem.multistart.infeasible: must be one of {', '.join(INFEASIBLE_RULES)}, "
+                          f"got {out['infeasible']!r}")
+    for key, low in (("seed", None), ("continuation", 0), ("step_iter", 1), ("start_iter", 1)):
+        v = out[key]
+        if key == "start_iter" and v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or (low is not None and v < low):
+            raise ConfigError(f"problem.multistart.{key}: must be an integer{f' >= {low}' if low is not None else ''}, "
+                              f"got {v!r}")
     return out
 
 
@@ -73,6 +99,9 @@ class MultiStart:
     statuses: list[str]
     distinct: list[float]  # best cost of each distinct optimum, ascending
     best: int  # index of the kept start (-1: none converged)
+    reach: float = math.nan  # fraction of the continuation segment solved (NaN: no continuation ran)
+    iterations: list[int] | None = None  # per start
+    rule: str = "all"  # INFEASIBLE_RULES: when a task with no converged start is 'infeasible'
 
     @property
     def converged(self) -> int:
@@ -80,7 +109,14 @@ class MultiStart:
 
     @property
     def infeasible(self) -> bool:
-        return self.converged == 0 and all(s in INFEASIBLE_STATUSES for s in self.statuses)
+        """No start converged and 'all': every start ended infeasible; 'verdicts': every start that
+        ended with a verdict did (the ones stopped by the iteration limit gave none), at least two."""
+        if self.converged != 0 or not self.statuses:
+            return False
+        if self.rule == "verdicts":
+            verdicts = [s for s in self.statuses if s != "Maximum_Iterations_Exceeded"]
+            return len(verdicts) >= 2 and all(s in INFEASIBLE_STATUSES for s in verdicts)
+        return all(s in INFEASIBLE_STATUSES for s in self.statuses)
 
     @property
     def first_gap(self) -> float:
@@ -92,7 +128,7 @@ class MultiStart:
 
     def scalars(self, k: int) -> dict[str, float]:
         d = {"ms_starts": float(len(self.starts)), "ms_converged": float(self.converged),
-             "ms_distinct": float(len(self.distinct)), "ms_first_gap": self.first_gap}
+             "ms_distinct": float(len(self.distinct)), "ms_first_gap": self.first_gap, "ms_reach": self.reach}
         d.update({f"ms_cost_{i}": (self.costs[i] if i < len(self.costs) else math.nan) for i in range(k)})
         return d
 
@@ -145,6 +181,44 @@ def distinct_optima(problem, results, x_tol: float, cost_tol: float) -> list[flo
     return [float(r.cost) for r in reps]
 
 
+def continuation_path(solver, tau, anchor, max_solves: int, min_step: float = 1 / 16, step_iter: int | None = None):
+    """Solve tau by continuation from a solved anchor (tau_a, X_a, T_a), or from None (the centre of
+    the task space, solved cold). tau(alpha) = tau_a + alpha (tau - tau_a); each step starts from the
+    previous converged step's primal-dual iterate; a failed step is halved, a converged one grows by
+    half (at most to the task). At most ``max_solves`` solves, the anchor's included. ``step_iter``
+    bounds the iterations of the intermediate steps (a warm step converges in 10-20; one that needs
+    more is a step too long); the attempts at the task itself have the solver's full budget, so
+    their status is a verdict on the task.
+
+    Returns (attempts at the task itself, alpha reached, every result): the last attempt converged
+    when alpha reached is 1."""
+    pb = solver.problem
+    ts = pb.task_space
+    tau = np.asarray(tau, float)
+    if anchor is None:
+        tau_a = 0.5 * (np.asarray(ts.low, float) + np.asarray(ts.high, float))
+        prev = solver.solve(tau_a, start="continuation")
+    else:
+        tau_a = np.asarray(anchor[0], float)
+        prev = solver.solve(tau_a, x0=pb.guess_from_trajectory(tau_a, anchor[1], anchor[2]), start="continuation")
+    every, at_task = [prev], []
+    if not prev.success:
+        return at_task, math.nan, every
+    alpha, step = 0.0, 0.5
+    while len(every) < max_solves and alpha < 1.0 and step >= min_step:
+        a = min(1.0, alpha + step)
+        budget = {} if a == 1.0 or step_iter is None else {"max_iter": int(step_iter)}
+        r = solver.solve(tau_a + a * (tau - tau_a), warm=prev, warm_duals=True, start="continuation", **budget)
+        every.append(r)
+        if a == 1.0:
+            at_task.append(r)
+        if r.success:
+            alpha, prev, step = a, r, step * 1.5
+        else:
+            step /= 2
+    return at_task, alpha, every
+
+
 def solve_multistart(solver, tau, spec: dict, neighbours=()):
     """k starts of the original NLP for one task: (kept SolveResult, MultiStart).
 
@@ -153,15 +227,27 @@ def solve_multistart(solver, tau, spec: dict, neighbours=()):
     converged: the last result, outcome 'infeasible' (X NaN) when every start ended infeasible."""
     pb = solver.problem
     starts = start_points(pb, tau, int(spec["k"]), neighbours, float(spec["perturbation"]), int(spec["seed"]))
-    results = [solver.solve(tau, x0=x0, start="cold") for _, x0 in starts]
+    budget = {} if spec.get("start_iter") is None else {"max_iter": int(spec["start_iter"])}
+    results = [solver.solve(tau, x0=x0, start="cold", **budget) for _, x0 in starts]
+    names = [n for n, _ in starts]
+    reach, spent = math.nan, []
+    n_cont = int(spec.get("continuation", 0))
+    if n_cont > 0 and not any(r.success for r in results):  # none converged: approach it from a solved task
+        near = nearest(tau, list(neighbours), pb.task_space.low, pb.task_space.high, 1)
+        at_task, reach, every = continuation_path(solver, tau, near[0] if near else None, n_cont,
+                                                  step_iter=spec.get("step_iter"))
+        spent = [r for r in every if not any(r is a for a in at_task)]
+        results += at_task
+        names += ["continuation"] * len(at_task)
     costs = [float(r.cost) if r.success and math.isfinite(r.cost) else math.nan for r in results]
     finite = [i for i, c in enumerate(costs) if math.isfinite(c)]
     best = min(finite, key=lambda i: costs[i]) if finite else -1
-    ms = MultiStart([n for n, _ in starts], costs, [r.status for r in results],
-                    distinct_optima(pb, results, float(spec["x_tol"]), float(spec["cost_tol"])), best)
+    ms = MultiStart(names, costs, [r.status for r in results],
+                    distinct_optima(pb, results, float(spec["x_tol"]), float(spec["cost_tol"])), best, reach,
+                    [int(r.iterations) for r in results], str(spec.get("infeasible", "all")))
     kept = results[best] if best >= 0 else results[-1]
-    kept = replace(kept, solve_time_s=sum(r.solve_time_s for r in results),
-                   wall_time_s=sum(r.wall_time_s for r in results),
+    kept = replace(kept, start="cold", solve_time_s=sum(r.solve_time_s for r in results + spent),
+                   wall_time_s=sum(r.wall_time_s for r in results + spent),
                    scalars={**kept.scalars, **ms.scalars(int(spec["k"]))})
     if ms.infeasible:
         kept = replace(kept, outcome="infeasible", X=np.full_like(kept.X, np.nan), U=np.full_like(kept.U, np.nan),
