@@ -2,13 +2,15 @@
 
     .venv/bin/python benchmarks/walk_space.py [--config configs/talos_walk.yaml] [--n 150] [--k 3]
         [--seed 0] [--workers 1] [--out /tmp/walk_space] [--set key=value ...] [--summary-only]
+        [--resume] [--continuation 6]
 
 Samples ``--n`` tasks uniformly over the config's task space (`TaskSpace.sample`, the pipeline's
 sampler) and solves each with the multi-start policy (problems/multistart.py, ``--k`` starts: the
 half-sitting guess, the IK guess, the nearest task this process solved before), keeping the best.
 The kept optimum is re-checked by the Pinocchio validator (the config's tolerances). Per task one
-JSON line in ``<out>/tasks.jsonl`` (written as it goes: an interrupted run keeps what it did), then
-``<out>/summary.json``:
+JSON line in ``<out>/tasks.jsonl`` (written as it goes: an interrupted run keeps what it did;
+``--resume`` appends the tasks of the same sample that are not there yet, so a run grows towards
+``--n`` in pieces), then ``<out>/summary.json``:
 
 * outcomes: converged (some start converged) / infeasible (every start Infeasible_Problem_Detected)
   / failed (the rest); feasible fraction = converged / n (infeasible tasks are the declared space's
@@ -34,13 +36,14 @@ import yaml
 _S: dict = {}
 
 
-def _init(section, k):
+def _init(section, k, continuation=0):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from gtl_pipeline.problems.registry import make_problem
     from gtl_pipeline.problems.talos_walk.validator import VALIDATOR
 
     pb = make_problem(section)
-    _S.update(pb=pb, solver=pb.build(), tol=VALIDATOR.tolerances(section), k=k, solved=[], validator=VALIDATOR)
+    _S.update(pb=pb, solver=pb.build(), tol=VALIDATOR.tolerances(section), k=k, solved=[], validator=VALIDATOR,
+              continuation=continuation)
 
 
 def _job(args):
@@ -51,15 +54,17 @@ def _job(args):
     pb, solver = _S["pb"], _S["solver"]
     tau = np.asarray(tau, float)
     t0 = time.process_time()
-    res, m = ms.solve_multistart(solver, tau, {**ms.DEFAULTS, "k": _S["k"]}, neighbours=_S["solved"])
+    spec = {**ms.DEFAULTS, "k": _S["k"], "continuation": _S["continuation"]}
+    res, m = ms.solve_multistart(solver, tau, spec, neighbours=_S["solved"])
     row = {"i": i, "tau": tau.tolist(), "outcome": res.outcome, "starts": m.starts, "costs": m.costs,
            "statuses": m.statuses, "distinct": m.distinct, "best": m.best, "cpu": time.process_time() - t0,
-           "iterations": res.iterations}
+           "iterations": res.iterations, "reach": m.reach, "start_iterations": m.iterations}
     if res.outcome in ("solved", "acceptable"):
         _S["solved"].append((tau, res.X, res.T))
         t = dict(zip(pb.task_space.names, tau))
         rep = _S["validator"].check(t, res.X, res.T, res.U, res.extras, tol=_S["tol"])
         row.update(valid=bool(rep.passed), failed_checks=list(rep.failed_checks), cost=res.cost,
+                   violations={c: [rep.violations[c], rep.limits[c]] for c in rep.failed_checks},
                    split=cost_split(res.extras["cost_terms"]))
         # the landing sole's normal velocity before impact (the knot function's swing sole velocity, LOCAL)
         V = pb.split_numeric(res.w)
@@ -116,7 +121,57 @@ def summarize(rows: list[dict]) -> dict:
         "impact_share_max": max((r["split"]["impact_loss"] / r["split"]["total"] for r in conv), default=None),
         "touchdown_bound_active": f"{len(active)}/{len(land)}",
         "median_cpu_s_per_task": float(np.median([r["cpu"] for r in rows])) if rows else None,
+        "p90_cpu_s_per_task": float(np.percentile([r["cpu"] for r in rows], 90)) if rows else None,
+        "continuation_ran": sum(math.isfinite(r.get("reach", math.nan)) for r in rows),
+        "continuation_reached_task": sum(r.get("reach") == 1.0 for r in rows),
+        "success_wilson95": _wilson(len(valid), n - len(inf)),
+        "feasible_wilson95": _wilson(len(conv), n),
+        # the statuses of the non-converged tasks: every start (continuation attempts at the task
+        # included) infeasible is the policy's verdict; 'no start converged and every start that ended
+        # with a verdict (not at the iteration limit) says infeasible, at least two' is a looser reading
+        "failed_all_verdicts_infeasible": sum(
+            sum(s == "Infeasible_Problem_Detected" for s in r["statuses"]) >= 2
+            and all(s in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded") for s in r["statuses"])
+            for r in failed),
+        "failed_reach": sorted(round(r.get("reach", math.nan), 3) for r in failed),
+        "where_not_success": _where(rows),
     }
+
+
+def _where(rows: list[dict]) -> dict:
+    """Tasks that are not a success (failed, infeasible, or converged and rejected) by duration x
+    pelvis_sway bin (the corner of issue 16): 'bin': [not success, tasks]."""
+    from gtl_pipeline.problems.talos_walk.problem import GAIT16_TASK_SPACE
+
+    names = list(GAIT16_TASK_SPACE)
+    if not rows or len(rows[0]["tau"]) != len(names):
+        return {}
+    pd, ps = names.index("duration"), names.index("pelvis_sway")
+    out: dict = {}
+    for r in rows:
+        d, w = r["tau"][pd], r["tau"][ps]
+        key = f"duration {'<0.7' if d < 0.7 else '0.7-1.0' if d < 1.0 else '>=1.0'}, sway {'<0.1' if w < 0.1 else '>=0.1'}"
+        bad = not (r["outcome"] in ("solved", "acceptable") and r.get("valid"))
+        v = out.setdefault(key, [0, 0])
+        v[0] += int(bad)
+        v[1] += 1
+    return dict(sorted(out.items()))
+
+
+def _wilson(k: int, n: int, z: float = 1.96):
+    """95 % Wilson score interval of a proportion k / n."""
+    if n == 0:
+        return None
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [c - h, c + h]
+
+
+def ms_default_continuation() -> int:
+    from gtl_pipeline.problems.multistart import DEFAULTS
+
+    return int(DEFAULTS["continuation"])
 
 
 def main():
@@ -129,6 +184,9 @@ def main():
     ap.add_argument("--out", default="/tmp/walk_space")
     ap.add_argument("--set", nargs="*", default=[], help="problem.key=value (YAML value)")
     ap.add_argument("--summary-only", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="append the sample's tasks not yet in tasks.jsonl")
+    ap.add_argument("--continuation", type=int, default=ms_default_continuation(),
+                    help="solves of the continuation where no start converged (0: off)")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "tasks.jsonl")
@@ -139,8 +197,11 @@ def main():
             section[key] = yaml.safe_load(val)
         from gtl_pipeline.problems.registry import make_problem
         taus = make_problem(section).task_space.sample(a.n, a.seed)
-        with open(path, "w") as f, ProcessPoolExecutor(a.workers, initializer=_init, initargs=(section, a.k)) as ex:
-            for row in ex.map(_job, list(enumerate(taus.tolist()))):
+        done = {json.loads(x)["i"] for x in open(path)} if a.resume and os.path.exists(path) else set()
+        jobs = [(i, t) for i, t in enumerate(taus.tolist()) if i not in done]
+        with open(path, "a" if a.resume else "w") as f, \
+                ProcessPoolExecutor(a.workers, initializer=_init, initargs=(section, a.k, a.continuation)) as ex:
+            for row in ex.map(_job, jobs):
                 f.write(json.dumps(row) + "\n")
                 f.flush()
     rows = [json.loads(x) for x in open(path)]

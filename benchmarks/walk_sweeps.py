@@ -13,11 +13,19 @@
   > 0.01 rad.  Every solve is cold (the problem's initial guess), so a jump is a change of the
   optimum found, not a continuation artefact.
 * Map (``--only map2d``, issue 16 item 4): a ``--grid`` x ``--grid`` grid over duration x
-  pelvis_sway, the other parameters at the centre; a discontinuity is a pair of adjacent cells
-  (along either axis) whose joint-position samples differ by > 0.01 rad (norm-inf). ``--k`` > 1
-  solves each cell with the multi-start policy (best of k, problems/multistart.py) instead of one
-  cold start. Figure ``--figure-map``: the stance ankle pitch at 20 % of the step per cell, the jumps
-  as red edges, the cells without a converged optimum grey.
+  pelvis_sway, the other parameters at the centre; ``--k`` > 1 solves each cell with the
+  multi-start policy (best of k with the continuation rescue, problems/multistart.py; the
+  neighbour start is the nearest cell this worker solved). The discontinuities are counted by
+  `talos_walk/jumps.py: map_jumps` (the plain rule, adjacent cells > 0.01 rad norm-inf apart, and
+  the jumps: differences the trend of the grid line does not explain). ``<out>/map2d.npz`` keeps
+  the optima (joint positions per cell).
+* Line (``--only line``): a fine 1-D sweep of ``--line-param`` over ``--line-range`` with
+  ``--n-line`` values, the other map parameter at ``--line-at`` (the rest at the centre), same
+  solves as the map: the paper's Fig. 4 analogue across a jump (the plain 0.01 rad rule applies at
+  this spacing). Figure ``--figure-map``: the map (the stance ankle pitch at 20 % of the step per
+  cell, jumps red, cells without an optimum grey) and, when ``<out>/line.jsonl`` exists, the sweep
+  (the joint and time where its largest jump is), drawn by `talos_walk/figures.py:
+  plot_jump_map`, `plot_jump_sweep` on given Axes.
 """
 from __future__ import annotations
 
@@ -34,20 +42,25 @@ JOINT = "leg_left_5_joint"
 JUMP = 0.01  # rad
 
 
-def _init(section, k=1):
+def _init(section, k=1, start_iter=None):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from gtl_pipeline.problems.registry import make_problem
 
     pb = make_problem(section)
-    _S["pb"], _S["solver"], _S["k"] = pb, pb.build(), k
+    _S["pb"], _S["solver"], _S["k"], _S["solved"], _S["start_iter"] = pb, pb.build(), k, [], start_iter
 
 
 def _job(args):
     tag, i, tau = args
+    statuses, reach = None, None
     if _S.get("k", 1) > 1:
         from gtl_pipeline.problems import multistart as ms
 
-        r, _ = ms.solve_multistart(_S["solver"], np.asarray(tau), {**ms.DEFAULTS, "k": _S["k"]})
+        r, m = ms.solve_multistart(_S["solver"], np.asarray(tau),
+                                   {**ms.DEFAULTS, "k": _S["k"], "start_iter": _S["start_iter"]}, neighbours=_S["solved"])
+        statuses, reach = m.statuses, m.reach
+        if r.outcome in ("solved", "acceptable"):
+            _S["solved"].append((np.asarray(tau, float), r.X, r.T))
     else:
         r = _S["solver"].solve(np.asarray(tau))
     pb = _S["pb"]
@@ -57,7 +70,7 @@ def _job(args):
     j = pb.state_names.index(JOINT)
     q20 = float(np.interp(0.2, s, r.X[:, j])) if ok else float("nan")
     return {"tag": tag, "i": i, "tau": list(map(float, tau)), "ok": ok, "status": r.status, "outcome": r.outcome,
-            "cpu": r.solve_time_s, "q20": q20, "q": q.tolist(), "cost": r.cost}
+            "cpu": r.solve_time_s, "q20": q20, "q": q.tolist(), "cost": r.cost, "statuses": statuses, "reach": reach}
 
 
 def _pick(names, *cands):
@@ -77,9 +90,14 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--figure", default=os.path.join(os.path.dirname(__file__), "..", "docs", "img", "talos_walk_jumps.png"))
     ap.add_argument("--set", nargs="*", default=[])
-    ap.add_argument("--only", choices=["sens", "jumps", "map2d"], default=None)
+    ap.add_argument("--only", choices=["sens", "jumps", "map2d", "line"], default=None)
+    ap.add_argument("--line-param", default="pelvis_sway", help="the parameter of the 1-D sweep (--only line)")
+    ap.add_argument("--line-at", type=float, default=None, help="the other map parameter's value on the line")
+    ap.add_argument("--line-range", type=float, nargs=2, default=None, help="the swept range (default: all of it)")
+    ap.add_argument("--n-line", type=int, default=60)
     ap.add_argument("--grid", type=int, default=15, help="cells per axis of the duration x pelvis_sway map")
     ap.add_argument("--k", type=int, default=1, help="starts per solve (> 1: the multi-start policy)")
+    ap.add_argument("--start-iter", type=int, default=None, help="iteration budget of each of the k starts (default: the solver's)")
     ap.add_argument("--figure-map", default=os.path.join(os.path.dirname(__file__), "..", "docs", "img",
                                                          "talos_walk_map2d.png"))
     ap.add_argument("--summary-only", action="store_true")
@@ -94,7 +112,17 @@ def main():
     sweeps = {"jumps": [_pick(names, "step_length"), _pick(names, "duration", "T_min"),
                         _pick(names, "thigh_length", "thigh_scale")]}
     jobs = []
-    if a.only == "map2d":
+    if a.only == "line":
+        pl = names.index(a.line_param)
+        other = names.index("duration" if a.line_param == "pelvis_sway" else "pelvis_sway")
+        r0, r1 = a.line_range if a.line_range is not None else (lo[pl], hi[pl])
+        for i, x in enumerate(np.linspace(r0, r1, a.n_line)):
+            t = centre.copy()
+            t[pl] = x
+            if a.line_at is not None:
+                t[other] = a.line_at
+            jobs.append(("line", i, t))
+    elif a.only == "map2d":
         pd, ps = names.index("duration"), names.index("pelvis_sway")
         for i, d in enumerate(np.linspace(lo[pd], hi[pd], a.grid)):
             for j, w in enumerate(np.linspace(lo[ps], hi[ps], a.grid)):
@@ -108,7 +136,7 @@ def main():
                 t = centre.copy()
                 t[p] = x
                 jobs.append((f"sens:{n}", i, t))
-    if a.only not in ("sens", "map2d"):
+    if a.only not in ("sens", "map2d", "line"):
         for j, n in enumerate(sweeps["jumps"]):
             p = names.index(n)
             count = a.n_sweep if j == 0 or a.n_sweep_other is None else a.n_sweep_other
@@ -117,9 +145,9 @@ def main():
                 t[p] = x
                 jobs.append((f"jump:{n}", i, t))
     os.makedirs(a.out, exist_ok=True)
-    path = os.path.join(a.out, "sweeps.jsonl")
+    path = os.path.join(a.out, {"line": "line.jsonl", "map2d": "map2d.jsonl"}.get(a.only, "sweeps.jsonl"))
     if not a.summary_only:
-        with open(path, "w") as f, ProcessPoolExecutor(a.workers, initializer=_init, initargs=(section, a.k)) as ex:
+        with open(path, "w") as f, ProcessPoolExecutor(a.workers, initializer=_init, initargs=(section, a.k, a.start_iter)) as ex:
             for r in ex.map(_job, jobs, chunksize=2):
                 f.write(json.dumps(r) + "\n")
                 f.flush()
@@ -130,7 +158,8 @@ def main():
     for v in by.values():
         v.sort(key=lambda r: r["i"])
     ok = [r for r in res if r["ok"]]
-    print(f"{len(res)} cold solves, {len(ok)} converged; CPU s median {np.median([r['cpu'] for r in ok]):.2f}")
+    print(f"{len(res)} tasks ({'best of %d starts' % a.k if a.k > 1 else 'cold solves'}), {len(ok)} converged; "
+          f"CPU s per task median {np.median([r['cpu'] for r in res]):.2f}")
     out = {}
     if "centre" in by:
         X0 = np.asarray(by["centre"][0]["q"])
@@ -159,55 +188,97 @@ def main():
             print(f"  {n:14s} {len(rows)} values: {len(where)} jumps {np.round(where, 4).tolist()}; "
                   f"adjacent |dq| median {np.nanmedian(dy):.2e}, max {np.nanmax(dy):.2e}; failed {jumps[n]['failed']}")
         _figure(jumps, a.figure, section)
-    map2d = _map2d(by["map2d"], names, a.grid, a.figure_map, section) if "map2d" in by else None
-    json.dump({"map2d": map2d, "sensitivity": out, "jumps": {k: {kk: vv for kk, vv in v.items() if kk in ("jumps", "max_adjacent", "median_adjacent", "failed")}
-                                             for k, v in jumps.items()}}, open(os.path.join(a.out, "summary.json"), "w"), indent=1)
+    map2d = line = None
+    if a.only in ("map2d", "line"):
+        mp, lp = os.path.join(a.out, "map2d.jsonl"), os.path.join(a.out, "line.jsonl")
+        map_rows = [json.loads(x) for x in open(mp)] if os.path.exists(mp) else None
+        line_rows = [json.loads(x) for x in open(lp)] if os.path.exists(lp) else None
+        map2d, line = _map_and_line(map_rows, line_rows, names, a.figure_map, a.out, a.line_param)
+    json.dump({"map2d": map2d, "line": line, "sensitivity": out, "jumps": {k: {kk: vv for kk, vv in v.items() if kk in ("jumps", "max_adjacent", "median_adjacent", "failed")}
+                                             for k, v in jumps.items()}}, open(os.path.join(a.out, f"summary_{a.only or 'all'}.json"), "w"), indent=1)
 
 
-def _map2d(rows, names, G, path, section):
-    """Discontinuities of the optima on the duration x pelvis_sway grid: adjacent cells > JUMP apart."""
-    rows = sorted(rows, key=lambda r: r["i"])
-    pd, ps = names.index("duration"), names.index("pelvis_sway")
-    Q = np.array([np.asarray(r["q"], float) for r in rows]).reshape(G, G, *np.asarray(rows[0]["q"]).shape)
-    d = np.array([r["tau"][pd] for r in rows]).reshape(G, G)[:, 0]
-    w = np.array([r["tau"][ps] for r in rows]).reshape(G, G)[0, :]
-    ok = np.array([r["ok"] for r in rows]).reshape(G, G)
-    q20 = np.array([r["q20"] for r in rows]).reshape(G, G)
-    edges = []  # ((i, j), (i2, j2), distance) of adjacent converged cells
-    for i in range(G):
-        for j in range(G):
-            for i2, j2 in ((i + 1, j), (i, j + 1)):
-                if i2 < G and j2 < G and ok[i, j] and ok[i2, j2]:
-                    edges.append(((i, j), (i2, j2), float(np.max(np.abs(Q[i, j] - Q[i2, j2])))))
-    jumps = [e for e in edges if e[2] > JUMP]
-    print(f"\nmap duration x pelvis_sway ({G} x {G}, others at the centre): {int(ok.sum())}/{G * G} converged, "
-          f"{len(jumps)} of {len(edges)} adjacent pairs differ by > {JUMP} rad (norm-inf of the joint positions)")
-    for (i, j), (i2, j2), dist in sorted(jumps, key=lambda e: -e[2])[:10]:
-        print(f"  duration {d[i]:.3f}-{d[i2]:.3f} s, sway {w[j]:.3f}-{w[j2]:.3f}: {dist:.3f} rad")
+def _map_and_line(map_rows, line_rows, names, path, out_dir, line_param):
+    """Discontinuities on the duration x pelvis_sway grid (jumps.map_jumps) and along the line
+    (jumps.sweep_jumps), and the figure: the map and the sweep side by side (figures.py)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.4, 5.0), layout="constrained")
-    ax = fig.subplots()
-    img = np.where(ok, np.degrees(q20), np.nan)
-    m = ax.pcolormesh(w, d, img, shading="nearest", cmap="viridis")
-    ax.set_facecolor("0.8")
-    for (i, j), (i2, j2), _ in jumps:  # the edge between the two cells
-        if i2 > i:
-            y = 0.5 * (d[i] + d[i2])
-            dw = 0.5 * (w[1] - w[0]) if G > 1 else 0.01
-            ax.plot([w[j] - dw, w[j] + dw], [y, y], color="C3", lw=1.5)
+    from gtl_pipeline.problems.talos_walk.figures import plot_jump_map, plot_jump_sweep
+    from gtl_pipeline.problems.talos_walk.jumps import JUMP as THR
+    from gtl_pipeline.problems.talos_walk.jumps import largest_change, map_jumps, sweep_jumps
+
+    pd, ps = names.index("duration"), names.index("pelvis_sway")
+    fig = Figure(figsize=(11.5 if line_rows else 6.4, 4.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, 2 if line_rows and map_rows else 1))
+    summary_map = summary_line = None
+    if map_rows:
+        rows = sorted(map_rows, key=lambda r: r["i"])
+        G = int(round(len(rows) ** 0.5))
+        Q = np.array([np.asarray(r["q"], float) for r in rows]).reshape(G, G, *np.asarray(rows[0]["q"]).shape)
+        d = np.array([r["tau"][pd] for r in rows]).reshape(G, G)[:, 0]
+        w = np.array([r["tau"][ps] for r in rows]).reshape(G, G)[0, :]
+        ok = np.array([r["ok"] for r in rows]).reshape(G, G)
+        q20 = np.array([r["q20"] for r in rows]).reshape(G, G)
+        outcome = np.array([r["outcome"] for r in rows]).reshape(G, G)
+        np.savez_compressed(os.path.join(out_dir, "map2d.npz"), Q=Q.astype(np.float32), ok=ok, duration=d, sway=w,
+                            outcome=outcome)
+        mj = map_jumps(Q, ok, THR)
+        print(f"\nmap duration x pelvis_sway ({G} x {G}, others at the centre): {int(ok.sum())}/{G * G} converged "
+              f"({int((outcome == 'infeasible').sum())} infeasible); {mj['above_thr']} of {mj['pairs']} adjacent "
+              f"pairs differ by > {THR} rad; jumps (not explained by the trend of their grid line): "
+              f"{len(mj['jumps'])}; unresolved {len(mj['unresolved'])}")
+        for i, j, i2, j2, dist, exc in sorted(mj["jumps"], key=lambda e: -e[4]):
+            print(f"  duration {d[i]:.3f}-{d[i2]:.3f} s, sway {w[j]:.3f}-{w[j2]:.3f}: {dist:.3f} rad (excess {exc:.3f})")
+        m = plot_jump_map(axes[0], d, w, np.degrees(q20), ok, mj["jumps"], mj["unresolved"])
+        fig.colorbar(m, ax=axes[0], label=f"{JOINT} at 20 % of the step [deg]")
+        axes[0].set_title(f"{G} x {G}: {len(mj['jumps'])} jumps (red), {len(mj['unresolved'])} unresolved "
+                          f"(orange), no optimum grey", fontsize="small")
+        summary_map = {"grid": G, "converged": int(ok.sum()), "infeasible": int((outcome == "infeasible").sum()),
+                       "pairs": mj["pairs"], "above_thr": mj["above_thr"],
+                       "jumps": [[float(d[i]), float(w[j]), float(d[i2]), float(w[j2]), dist, exc]
+                                 for i, j, i2, j2, dist, exc in mj["jumps"]],
+                       "unresolved": [[float(d[i]), float(w[j]), float(d[i2]), float(w[j2]), dist]
+                                      for i, j, i2, j2, dist in mj["unresolved"]]}
+    if line_rows:
+        rows = sorted(line_rows, key=lambda r: r["i"])
+        pl = names.index(line_param)
+        x = np.array([r["tau"][pl] for r in rows])
+        ok = np.array([r["ok"] for r in rows])
+        Q = np.array([np.asarray(r["q"], float) for r in rows])
+        sj = sweep_jumps(x, Q, ok, THR)
+        if sj["jump_pairs"]:  # show the joint and time where the largest jump is
+            a, b = sj["jump_pairs"][int(np.argmax(sj["jump_sizes"]))]
+            ti, jn = largest_change(Q[a], Q[b])
         else:
-            x = 0.5 * (w[j] + w[j2])
-            dd = 0.5 * (d[1] - d[0]) if G > 1 else 0.01
-            ax.plot([x, x], [d[i] - dd, d[i] + dd], color="C3", lw=1.5)
-    fig.colorbar(m, ax=ax, label=f"{JOINT} at 20 % of the step [deg]")
-    ax.set_xlabel("pelvis_sway")
-    ax.set_ylabel("duration [s]")
-    ax.set_title(f"talos_walk: {len(jumps)} jumps > {JUMP} rad (red), grey: no optimum", fontsize="small")
+            ti, jn = int(0.2 * (Q.shape[1] - 1)), names_joint_index()
+        y = np.where(ok, np.degrees(Q[:, ti, jn]), np.nan)
+        other = "duration" if line_param == "pelvis_sway" else "pelvis_sway"
+        at = rows[0]["tau"][names.index(other)]
+        print(f"\nline {line_param} ({len(rows)} values, {other} = {at:.3f}): {int(ok.sum())} converged, "
+              f"{len(sj['jumps'])} jumps > {THR} rad at {np.round(sj['jumps'], 4).tolist()} "
+              f"(sizes {np.round(sj['jump_sizes'], 3).tolist()}); adjacent median {sj['median_diff']:.2e}")
+        from gtl_pipeline.robots import LEG_JOINT_NAMES
+        plot_jump_sweep(axes[-1], x, y, ok, sj["jumps"], xlabel=line_param,
+                        ylabel=f"{LEG_JOINT_NAMES[jn]} at {100 * ti / (Q.shape[1] - 1):.0f} % of the step [deg]")
+        axes[-1].set_title(f"{other} = {at:.3f}: {len(sj['jumps'])} jumps > {THR} rad (dashed)", fontsize="small")
+        if map_rows:  # the line on the map
+            if line_param == "pelvis_sway":
+                axes[0].plot([x[0], x[-1]], [at, at], color="w", lw=0.8, ls=":")
+            else:
+                axes[0].plot([at, at], [x[0], x[-1]], color="w", lw=0.8, ls=":")
+        summary_line = {"param": line_param, "at": {other: at}, "n": len(rows), "converged": int(ok.sum()),
+                        "jumps": sj["jumps"], "sizes": sj["jump_sizes"], "median_adjacent": sj["median_diff"],
+                        "joint": LEG_JOINT_NAMES[jn], "sample": ti}
+    fig.suptitle("talos_walk: best-of-k optima over duration x pelvis_sway (others at the centre)", fontsize="medium")
     fig.savefig(path, dpi=120)
     print(f"figure: {path}")
-    return {"grid": G, "converged": int(ok.sum()), "pairs": len(edges), "jumps": len(jumps),
-            "where": [[float(d[i]), float(w[j]), float(d[i2]), float(w[j2]), dist] for (i, j), (i2, j2), dist in jumps]}
+    return summary_map, summary_line
+
+
+def names_joint_index() -> int:
+    from gtl_pipeline.robots import LEG_JOINT_NAMES
+
+    return list(LEG_JOINT_NAMES).index(JOINT)
 
 
 def _figure(jumps, path, section):
