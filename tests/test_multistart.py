@@ -123,6 +123,7 @@ class _StubProblem:
 
     p, task_space = 4, _TS()
     LIMIT = 0.9
+    cold_verdict = True  # cold starts beyond the limit end infeasible (else at the iteration limit)
 
     def initial_guesses(self, tau):
         return {"half_sitting": np.zeros(3), "ik": np.ones(3)}
@@ -140,6 +141,8 @@ class _StubSolver:
         self.calls.append((tau.copy(), start, warm is not None))
         self.budgets.append(max_iter)
         if tau[0] > self.problem.LIMIT:
+            if warm is None and not self.problem.cold_verdict:
+                return _res(math.nan, 0.0, "failed", "Maximum_Iterations_Exceeded")
             return _res(math.nan, 0.0, "failed", "Infeasible_Problem_Detected")
         near = warm is not None and np.max(np.abs(tau - warm.tau)) <= 0.3
         if near or (warm is None and abs(tau[0] - 0.5) < 0.1):
@@ -170,10 +173,22 @@ def test_continuation_reaches_a_task_no_start_converges_on():
 
 def test_continuation_that_stops_short_records_how_far_it_got():
     solver = _StubSolver()
-    tau = np.array([1.0, 0.5])  # beyond the feasible set (a <= 0.9): every start says infeasible
+    solver.problem.cold_verdict = False  # the cold starts run out of iterations: no verdict
+    tau = np.array([1.0, 0.5])  # beyond the feasible set (a <= 0.9)
     res, m = ms.solve_multistart(solver, tau, {**ms.DEFAULTS, "k": 2, "continuation": 8})
     assert 0.5 < m.reach < 0.9  # the segment from the centre, solved up to a = 0.5 + 0.5 reach <= 0.9
     assert 0.5 + 0.5 * m.reach <= _StubProblem.LIMIT
-    # the attempts at the task itself are starts (all infeasible), the intermediate tasks are not
-    assert all(s == "Infeasible_Problem_Detected" for s in m.statuses) and len(m.statuses) == len(m.starts)
-    assert res.outcome == "infeasible"
+    # the attempts at the task itself are starts, the intermediate tasks are not
+    assert m.starts[:2] == ["cold:half_sitting", "cold:ik"] and set(m.starts[2:]) == {"continuation"}
+    assert len(m.statuses) == len(m.starts) and m.statuses[2:] == ["Infeasible_Problem_Detected"] * (len(m.starts) - 2)
+    assert res.outcome == "failed"  # two starts gave no verdict
+    n_cont = sum(c[1] == "continuation" for c in solver.calls)
+    assert n_cont > len(m.starts) - 2  # the intermediate steps were solved (and paid for) too
+    assert res.solve_time_s == len(solver.calls)
+
+
+def test_starts_that_agree_on_infeasibility_are_the_verdict_without_continuation():
+    solver = _StubSolver()
+    res, m = ms.solve_multistart(solver, np.array([1.0, 0.5]), {**ms.DEFAULTS, "k": 2, "continuation": 8})
+    assert m.statuses == ["Infeasible_Problem_Detected"] * 2 and res.outcome == "infeasible"
+    assert math.isnan(m.reach) and not any(c[1] == "continuation" for c in solver.calls)

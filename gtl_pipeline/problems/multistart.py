@@ -17,7 +17,7 @@ target. The spread (per-start costs, number of distinct optima, the first start'
 goes into the result's scalars (`SCALARS`).
 
 Continuation (``continuation``: at most that many solves; 0 turns it off): where none of the k
-starts converged, the task is approached from a solved one (the nearest neighbour, else the centre
+starts converged (and they are not already an 'infeasible' verdict, below), the task is approached from a solved one (the nearest neighbour, else the centre
 of the task space solved cold) along the straight segment between the two in the task space, each
 step warm-started with the previous step's primal-dual iterate; a step that fails is halved
 (`continuation_path`). The fraction of the segment that was solved is recorded (``ms_reach``: 1
@@ -232,7 +232,10 @@ def solve_multistart(solver, tau, spec: dict, neighbours=()):
     names = [n for n, _ in starts]
     reach, spent = math.nan, []
     n_cont = int(spec.get("continuation", 0))
-    if n_cont > 0 and not any(r.success for r in results):  # none converged: approach it from a solved task
+    rule = str(spec.get("infeasible", "all"))
+    verdict = MultiStart(names, [math.nan] * len(results), [r.status for r in results], [], -1, rule=rule).infeasible
+    if n_cont > 0 and not any(r.success for r in results) and not verdict:
+        # none converged and the starts do not agree that it is infeasible: approach it from a solved task
         near = nearest(tau, list(neighbours), pb.task_space.low, pb.task_space.high, 1)
         at_task, reach, every = continuation_path(solver, tau, near[0] if near else None, n_cont,
                                                   step_iter=spec.get("step_iter"))
