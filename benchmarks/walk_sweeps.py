@@ -246,7 +246,7 @@ def _map_and_line(map_rows, line_rows, names, path, out_dir, line_param):
         ok = np.array([r["ok"] for r in rows])
         Q = np.array([np.asarray(r["q"], float) for r in rows])
         sj = sweep_jumps(x, Q, ok, THR)
-        if sj["jump_pairs"]:  # show the joint and time where the largest jump is
+        if sj["jump_pairs"]:  # show the joint and time where the largest difference is
             a, b = sj["jump_pairs"][int(np.argmax(sj["jump_sizes"]))]
             ti, jn = largest_change(Q[a], Q[b])
         else:
@@ -255,19 +255,22 @@ def _map_and_line(map_rows, line_rows, names, path, out_dir, line_param):
         other = "duration" if line_param == "pelvis_sway" else "pelvis_sway"
         at = rows[0]["tau"][names.index(other)]
         print(f"\nline {line_param} ({len(rows)} values, {other} = {at:.3f}): {int(ok.sum())} converged, "
-              f"{len(sj['jumps'])} jumps > {THR} rad at {np.round(sj['jumps'], 4).tolist()} "
-              f"(sizes {np.round(sj['jump_sizes'], 3).tolist()}); adjacent median {sj['median_diff']:.2e}")
+              f"{len(sj['jumps'])} pairs > {THR} rad; jumps by the trend rule at {np.round(sj['trend_jumps'], 4).tolist()} "
+              f"(sizes {np.round(sj['trend_jump_sizes'], 3).tolist()}); adjacent median {sj['median_diff']:.2e}, "
+              f"max {sj['max_diff']:.2e}")
         from gtl_pipeline.robots import LEG_JOINT_NAMES
-        plot_jump_sweep(axes[-1], x, y, ok, sj["jumps"], xlabel=line_param,
+        plot_jump_sweep(axes[-1], x, y, ok, sj["trend_jumps"], xlabel=line_param,
                         ylabel=f"{LEG_JOINT_NAMES[jn]} at {100 * ti / (Q.shape[1] - 1):.0f} % of the step [deg]")
-        axes[-1].set_title(f"{other} = {at:.3f}: {len(sj['jumps'])} jumps > {THR} rad (dashed)", fontsize="small")
+        axes[-1].set_title(f"{other} = {at:.3f}: {len(sj['trend_jumps'])} jumps (dashed); {len(sj['jumps'])} of "
+                           f"{len(sj['pairs'])} pairs > {THR} rad", fontsize="small")
         if map_rows:  # the line on the map
             if line_param == "pelvis_sway":
                 axes[0].plot([x[0], x[-1]], [at, at], color="w", lw=0.8, ls=":")
             else:
                 axes[0].plot([at, at], [x[0], x[-1]], color="w", lw=0.8, ls=":")
         summary_line = {"param": line_param, "at": {other: at}, "n": len(rows), "converged": int(ok.sum()),
-                        "jumps": sj["jumps"], "sizes": sj["jump_sizes"], "median_adjacent": sj["median_diff"],
+                        "above_thr": len(sj["jumps"]), "pairs": len(sj["pairs"]), "jumps": sj["trend_jumps"],
+                        "sizes": sj["trend_jump_sizes"], "median_adjacent": sj["median_diff"], "max_adjacent": sj["max_diff"],
                         "joint": LEG_JOINT_NAMES[jn], "sample": ti}
     fig.suptitle("talos_walk: best-of-k optima over duration x pelvis_sway (others at the centre)", fontsize="medium")
     fig.savefig(path, dpi=120)

@@ -59,6 +59,14 @@ def test_sweep_jumps_and_the_largest_change():
     a, b = r["jump_pairs"][0]
     assert largest_change(Q[a], Q[b]) == (3, 7)
     assert sweep_jumps(x, Q * 0.0)["jumps"] == []
+    assert r["trend_jumps"] == r["jumps"]  # the step is not the trend of its neighbours either
+    # steep but smooth (0.03 rad per value): every pair above 0.01 rad, no trend jump
+    steep = np.zeros((51, 5, 12))
+    steep[:, 2, 9] = 1.5 * x
+    s = sweep_jumps(x, steep)
+    assert len(s["jumps"]) == 50 and s["trend_jumps"] == []
+    steep[x > 0.3, 2, 9] += 0.3
+    assert len(sweep_jumps(x, steep)["trend_jumps"]) == 1
 
 
 def test_jump_figures_draw_on_given_axes():

@@ -4,7 +4,9 @@ Numpy only (no solves): `benchmarks/walk_sweeps.py` solves the grid and calls th
 check them on synthetic maps.
 
 * Along a fine 1-D sweep a jump is an adjacent difference above ``thr`` (0.01 rad, norm-inf over
-  the joint-position samples): `sweep_jumps`.
+  the joint-position samples): `sweep_jumps`, which also applies the map's trend rule below along
+  the line (``trend_jumps``): where the optimum is steep (the walking optimum moves by ~0.03 rad per
+  0.004 of pelvis_sway) the plain rule counts every pair even at fine spacing.
 * On a coarse 2-D grid a smooth map already moves by more than 0.01 rad between neighbouring cells
   (duration moves the optimum by ~0.2 rad over its range), so the plain rule counts slopes, not
   jumps. `map_jumps` reports it (``above_thr``) and, as the discontinuities, the pairs whose
@@ -38,8 +40,19 @@ def sweep_jumps(x, Q, ok=None, thr: float = JUMP) -> dict:
     d = np.array([_diff(Q[i], Q[j]) for i, j in zip(idx[:-1], idx[1:])])
     pairs = [(int(i), int(j)) for i, j in zip(idx[:-1], idx[1:])]
     jumps = [k for k, v in enumerate(d) if v > thr]
+    # the map's rule along the line: the difference not explained by the neighbouring pairs' trend
+    D = [Q[j] - Q[i] for i, j in pairs]
+    trend = []
+    for k, v in enumerate(d):
+        nb = [D[n] for n in (k - 1, k + 1) if 0 <= n < len(D)]
+        if v > thr and nb:
+            exc = min(float(np.max(np.abs(D[k] - n))) for n in nb)
+            if exc > max(thr, 0.5 * v):
+                trend.append(k)
     return {"diff": d.tolist(), "pairs": pairs, "jumps": [0.5 * (x[pairs[k][0]] + x[pairs[k][1]]) for k in jumps],
             "jump_pairs": [pairs[k] for k in jumps], "jump_sizes": [float(d[k]) for k in jumps],
+            "trend_jumps": [0.5 * (x[pairs[k][0]] + x[pairs[k][1]]) for k in trend],
+            "trend_jump_sizes": [float(d[k]) for k in trend],
             "median_diff": float(np.median(d)) if len(d) else float("nan"),
             "max_diff": float(np.max(d)) if len(d) else float("nan")}
 
