@@ -64,7 +64,7 @@ problem:
                                  # feasible tasks reach the same optima (docs/walking.md)
 gtl:
   method: gtl0
-  n_tasks: 200           # multistart k = 3: ~8 CPU s per task median, p90 70 s (docs/walking.md): ~15-30 min on 2 cores
+  n_tasks: 200           # multistart k = 3: ~4 CPU s per task median, p90 25 s (docs/walking.md, 156 tasks): ~15-30 min on 2 cores
   shard_size: 25
   rho: 1.0
   gamma: 1.0
