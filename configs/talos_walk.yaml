@@ -56,6 +56,8 @@ problem:
     warm_mu_init: 1.0e-3         # guided solves from a trajectory: 20 instead of 30 iterations (20/20 validated)
     options:
       mumps_pivot_order: 0       # AMD: 1.17x METIS (5) on compiled solves, same X (README); both >> the default (7)
+      mumps_scaling: 0           # MUMPS without its scaling: 1.13x (40 tasks) / 1.08x (21, with the midpoint rows), the
+      mumps_permuting_scaling: 0 # same iterations on every task, optima to 3e-10 (README, benchmarks/ab_solver.py)
       tol: 1.0e-6                # 1e-4 moves the returned optimum by 0.035 rad (median): above the 0.01 rad target
       acceptable_tol: 1.0e-4
       max_iter: 500
