@@ -5,7 +5,7 @@ thresholds (128 kB, adjusted upwards only as chunks are freed) a block of that s
 and freeing it returns the pages: the next iteration then pays a page fault and a zeroed page for
 every 4 kB again. `perf` on a walking solve put ~10% of its CPU time in the kernel for it
 (clear_page, exc_page_fault). Raising glibc's mmap and trim thresholds keeps the workspace in the
-heap across iterations and solves: 1.08-1.19x per walking solve (median of per-task ratios, 10-12
+heap across iterations and solves: 1.11-1.19x per walking solve (median of per-task ratios, 10-12
 tasks, the same optima to the bit; README, "The solver layer and its speed"), at the price of a
 resident set that stays at its peak (tens of MB for the walking KKT).
 
