@@ -137,9 +137,38 @@ def _line(name: str, r: dict) -> str:
             f"on a fresh worker {r['first_s']:.2f} s; load {os.getloadavg()[0]:.1f}")
 
 
-def scaling(n_walk: int, n_swing: int, skip: set[str], backends: list[str], walk_problem: dict) -> None:
+def _spin(n: int) -> float:
+    """A pure-Python CPU loop (no memory traffic to speak of): CPU s it took in this process."""
+    t = time.process_time()
+    s = 0
+    for i in range(n):
+        s += i * i
+    return time.process_time() - t
+
+
+def machine_ceiling(n: int = 30_000_000, rounds: int = 3) -> float:
+    """What this machine gives a second process before any of our code runs: a CPU loop alone, then
+    two copies at once (CPU s per copy), interleaved `rounds` times. The ratio is the ceiling of any
+    2-worker efficiency here (on a VM whose second core is not free, below 1)."""
+    import multiprocessing as mp
+
+    alone, pair = [], []
+    with mp.get_context("spawn").Pool(2) as pool:
+        pool.map(_spin, [1000, 1000])  # the workers are started and warm
+        for _ in range(rounds):
+            alone.append(pool.apply(_spin, (n,)))
+            pair.extend(pool.map(_spin, [n, n], chunksize=1))
+    ratio = sorted(alone)[len(alone) // 2] / sorted(pair)[len(pair) // 2]
+    print(f"[machine] a pure-Python CPU loop: {sorted(alone)[len(alone) // 2]:.2f} CPU s alone, "
+          f"{sorted(pair)[len(pair) // 2]:.2f} CPU s each with two at once (medians of {rounds} / {2 * rounds}): "
+          f"ceiling of a 2-worker efficiency here {ratio:.2f}; load {os.getloadavg()[0]:.1f}", flush=True)
+    return ratio
+
+
+def scaling(n_walk: int, n_swing: int, skip: set[str], backends: list[str], walk_problem: dict,
+            walk_shard: int = 0) -> None:
     for name, src, n, shard, key, problem in (
-            ("walking", "configs/talos_walk.yaml", n_walk, max(1, n_walk // 4), "walk", walk_problem),
+            ("walking", "configs/talos_walk.yaml", n_walk, walk_shard or max(1, n_walk // 4), "walk", walk_problem),
             ("swing-up", "configs/swingup.yaml", n_swing, max(1, n_swing // 4), "swing", {})):
         if key in skip:
             continue
@@ -150,7 +179,10 @@ def scaling(n_walk: int, n_swing: int, skip: set[str], backends: list[str], walk
                 res[w] = r = run_backend(backend, src, n, shard, w, **problem)
                 print(_line(f"{backend}, {w} worker(s)", r), flush=True)
             t1, t2 = res[1]["wall"], res[2]["wall"]
-            print(f"  {backend}: efficiency T1 / (2 T2) = {t1:.1f} / (2 x {t2:.1f}) = {t1 / (2 * t2):.2f}", flush=True)
+            slow = res[2]["solve"] / res[1]["solve"]  # the same solves, side by side vs alone
+            print(f"  {backend}: efficiency T1 / (2 T2) = {t1:.1f} / (2 x {t2:.1f}) = {t1 / (2 * t2):.2f}; the solves "
+                  f"took {slow:.2f}x as long side by side, so the orchestration's own efficiency (the efficiency "
+                  f"x that ratio) is {t1 / (2 * t2) * slow:.2f}", flush=True)
 
 
 def slurm_array(n_shards: int) -> None:
@@ -356,6 +388,9 @@ if __name__ == "__main__":
     ap.add_argument("--sim-tasks", default="1000,10000,100000")
     ap.add_argument("--skip", default="", help="comma-separated: walk, swing, sim, manifest")
     ap.add_argument("--backends", default="local,dask-ext,slurm", help="comma-separated: local, dask, dask-ext, slurm")
+    ap.add_argument("--walk-shard", type=int, default=0, help="walking tasks per shard (default: a quarter)")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="first measure the machine's own 2-process ceiling with a pure-Python CPU loop")
     ap.add_argument("--walk-single-start", action="store_true",
                     help="walking without the config's multi-start (one solve per task: the per-solve figures)")
     ap.add_argument("--slurm-array", type=int, default=0, help="shards of the Slurm start-latency array (0: skip)")
@@ -363,8 +398,12 @@ if __name__ == "__main__":
     skip = {s for s in args.skip.split(",") if s}
     t_start = time.perf_counter()
     print(f"# bench_scaling {time.strftime('%Y-%m-%d %H:%M')}; load average {os.getloadavg()}")
+    if args.ceiling:
+        machine_ceiling()
     scaling(args.walk_tasks, args.swing_tasks, skip, [b for b in args.backends.split(",") if b],
-            {"multistart": None} if args.walk_single_start else {})
+            {"multistart": None} if args.walk_single_start else {}, args.walk_shard)
+    if args.ceiling:
+        machine_ceiling()
     if args.slurm_array:
         slurm_array(args.slurm_array)
     if "sim" not in skip:
