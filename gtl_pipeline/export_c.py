@@ -18,10 +18,12 @@ the target's ``-mcpu`` for its vector units). The call is
 Written for the compiler's vectoriser: dense layers keep their weights transposed and zero-padded
 ([nin][nout_pad], contiguous, row-major) and accumulate tiles of 64 outputs in registers over the
 inputs (unit stride, no reduction, so no -ffast-math is needed), with the bias and the activation
-fused into the tile's store; the batch call pushes 8 tasks at a time through each weight row. The
-spline head's coefficient layer is reordered [k][channel] with each channel's std folded in, and
-each output sample reads only the 4 consecutive coefficient rows where its cubic B-spline basis is
-nonzero (the band is found from the basis; a basis that is not banded takes the dense sum).
+fused into the tile's store; the batch call pushes 8 tasks at a time through each weight row (tiles of
+8 x 32 accumulators with AVX-512, 8 x 16 without). Outputs are padded to multiples of 16 only, and a layer's last tile is one tile
+of 16, 32 or 48 (16-wide tiles alone would each wait on a single FMA chain). The
+spline head's coefficient layer is reordered [k][channel] (channels padded to a multiple of 4) with
+each channel's std folded in, and each output sample reads only the 4 consecutive coefficient rows
+where its cubic B-spline basis is nonzero (the band is found from the basis; a basis that is not banded takes the dense sum).
 
 X is row-major [L_T, p] (sample i at t_i = i / (L_T - 1) * T), in the state order of the
 checkpoint (``GTL_STATE_NAMES``); ``GTL_PARAM_NAMES``, ``GTL_PARAM_LOW`` / ``GTL_PARAM_HIGH`` (the
@@ -29,8 +31,8 @@ ranges trained on, when the checkpoint records them) say what tau is. Range chec
 caller's, as for the ONNX file (planner.py refuses tau outside them).
 
 Agreement: float32 arithmetic in the order of the layers; `export_c_checkpoint` compiles the file
-(the machine's ``cc``), runs it on 64 tasks in the trained ranges and on batch 1 through ctypes and
-refuses it unless it gives the network's float32 outputs to 1e-6 of each channel's amplitude (the
+(the machine's ``cc``), runs it on 64 tasks in the trained ranges, one call each and as one batch call,
+through ctypes and refuses it unless it gives the network's float32 outputs to 1e-6 of each channel's amplitude (the
 criterion of `export.scaled_error`, the one the TorchScript and ONNX files meet). Supported: both
 heads ('deconv': linear or nearest upsampling, 'zeros' or 'replicate' padding, any crop; 'spline'),
 activations elu, tanh, relu, softsign, silu, gelu (erf); anything else is refused with its name.
@@ -73,11 +75,13 @@ def _t(x) -> np.ndarray:
 
 
 TILE = 64  # outputs accumulated in registers per tile of a dense layer (4 AVX-512 / 8 AVX2 registers)
-NB, BTILE = 8, 16  # the batch kernel: 8 tasks x 16 outputs per tile
+VEC = 16  # outputs are padded to a multiple of this (one AVX-512 register); a layer's last tiles are VEC wide
+NB, BTILE = 8, 32  # the batch kernel: 8 tasks x 32 outputs per tile where AVX-512 is on (16 registers), else x VEC
+SPLINE_PAD = 4  # the spline head's channels per coefficient row are padded to a multiple of this
 
 
 def _pad(n: int) -> int:
-    return -(-int(n) // TILE) * TILE
+    return -(-int(n) // VEC) * VEC
 
 
 def _banded(B: np.ndarray, D: np.ndarray, width: int):
@@ -131,39 +135,52 @@ def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, s
     src.append(_arr("t_w", _t(net.t_head.weight)) + _arr("t_b", _t(net.t_head.bias)))
     src.append(f"""
 /* y = act(W x + b). W is stored transposed and zero-padded (wt [nin][nout_pad], nout_pad a multiple
-   of {TILE}); each tile of {TILE} outputs is accumulated in registers over the inputs (unit stride,
-   no reduction: -O3 vectorises it without -ffast-math). */
+   of {VEC}); each tile of {TILE} outputs (the last one {VEC}, 32 or 48) is accumulated in registers over the
+   inputs (unit stride, no reduction: -O3 vectorises it without -ffast-math). */
+#define DENSE_TILE(W_) {{ \
+    float acc[W_]; \
+    for (int j = 0; j < W_; ++j) acc[j] = b[o0 + j]; \
+    for (int i = 0; i < nin; ++i) {{ \
+      const float xi = x[i]; \
+      const float *restrict w = wt + (long)i * nout_pad + o0; \
+      for (int j = 0; j < W_; ++j) acc[j] += w[j] * xi; \
+    }} \
+    if (activate) for (int j = 0; j < W_; ++j) y[o0 + j] = act(acc[j]); \
+    else for (int j = 0; j < W_; ++j) y[o0 + j] = acc[j]; }}
 static void dense(const float *restrict wt, const float *restrict b, const float *restrict x, float *restrict y,
                   int nin, int nout_pad, int activate) {{
-  for (int o0 = 0; o0 < nout_pad; o0 += {TILE}) {{
-    float acc[{TILE}];
-    for (int j = 0; j < {TILE}; ++j) acc[j] = b[o0 + j];
-    for (int i = 0; i < nin; ++i) {{
-      const float xi = x[i];
-      const float *restrict w = wt + (long)i * nout_pad + o0;
-      for (int j = 0; j < {TILE}; ++j) acc[j] += w[j] * xi;
-    }}
-    if (activate) for (int j = 0; j < {TILE}; ++j) y[o0 + j] = act(acc[j]);
-    else for (int j = 0; j < {TILE}; ++j) y[o0 + j] = acc[j];
+  int o0 = 0;
+  for (; o0 + {TILE} <= nout_pad; o0 += {TILE}) DENSE_TILE({TILE})
+  switch (nout_pad - o0) {{  /* the rest as one tile: {VEC}-wide tiles alone would each wait on one FMA chain */
+    case 48: DENSE_TILE(48) break;
+    case 32: DENSE_TILE(32) break;
+    case 16: DENSE_TILE(16) break;
   }}
 }}
 /* the same for {NB} tasks at once (x [{NB}][ldx], y [{NB}][ldy]): each weight row is read once for the
-   {NB} tasks, tiles of {NB} x {BTILE} accumulators */
+   {NB} tasks, tiles of {NB} x {BTILE} accumulators (the last ones {NB} x {VEC}) */
+#define DENSE_NB_TILE(W_) {{ \
+    float acc[{NB}][W_]; \
+    for (int t = 0; t < {NB}; ++t) for (int j = 0; j < W_; ++j) acc[t][j] = b[o0 + j]; \
+    for (int i = 0; i < nin; ++i) {{ \
+      const float *restrict w = wt + (long)i * nout_pad + o0; \
+      for (int t = 0; t < {NB}; ++t) {{ \
+        const float xt = x[t * ldx + i]; \
+        for (int j = 0; j < W_; ++j) acc[t][j] += w[j] * xt; \
+      }} \
+    }} \
+    for (int t = 0; t < {NB}; ++t) \
+      for (int j = 0; j < W_; ++j) y[t * ldy + o0 + j] = activate ? act(acc[t][j]) : acc[t][j]; }}
+#if defined(__AVX512F__)  /* 32 registers: {NB} x {BTILE} accumulators fit */
+#define NB_TILE {BTILE}
+#else                     /* 16 (AVX2, SSE): wider tiles would spill */
+#define NB_TILE {VEC}
+#endif
 static void dense_nb(const float *restrict wt, const float *restrict b, const float *restrict x, int ldx,
                      float *restrict y, int ldy, int nin, int nout_pad, int activate) {{
-  for (int o0 = 0; o0 < nout_pad; o0 += {BTILE}) {{
-    float acc[{NB}][{BTILE}];
-    for (int t = 0; t < {NB}; ++t) for (int j = 0; j < {BTILE}; ++j) acc[t][j] = b[o0 + j];
-    for (int i = 0; i < nin; ++i) {{
-      const float *restrict w = wt + (long)i * nout_pad + o0;
-      for (int t = 0; t < {NB}; ++t) {{
-        const float xt = x[t * ldx + i];
-        for (int j = 0; j < {BTILE}; ++j) acc[t][j] += w[j] * xt;
-      }}
-    }}
-    for (int t = 0; t < {NB}; ++t)
-      for (int j = 0; j < {BTILE}; ++j) y[t * ldy + o0 + j] = activate ? act(acc[t][j]) : acc[t][j];
-  }}
+  int o0 = 0;
+  for (; o0 + NB_TILE <= nout_pad; o0 += NB_TILE) DENSE_NB_TILE(NB_TILE)
+  for (; o0 < nout_pad; o0 += {VEC}) DENSE_NB_TILE({VEC})
 }}
 static float dot(const float *restrict w, const float *restrict x, int n) {{
   float s = 0.0f;
@@ -186,9 +203,9 @@ static float dot(const float *restrict w, const float *restrict x, int n) {{
     if net.head == "spline":
         n, K = net.n_positions, net.n_coefficients
         x_std = _t(net.x_std)[:n]
-        # coefficient head rows reordered [k][c] (c padded to NP, a multiple of 16: one AVX-512 register)
+        # coefficient head rows reordered [k][c] (c padded to NP, a multiple of SPLINE_PAD)
         # and scaled by the channel's std (physical position units)
-        NP = -(-n // 16) * 16
+        NP = -(-n // SPLINE_PAD) * SPLINE_PAD
         Wc = _t(net.coef_head.weight).reshape(n, K, -1) * x_std[:, None, None]
         bc = _t(net.coef_head.bias).reshape(n, K) * x_std[:, None]
         Wp = np.zeros((K, NP, Wc.shape[2]))
@@ -480,7 +497,9 @@ def export_c(net, out_dir: str | os.PathLike, prefix: str = "gtl", meta: dict | 
         with torch.inference_mode():
             Xr, Tr = ref_net(torch.as_tensor(np.asarray(tau, np.float32)))
         X, T = cp.predict(tau)
-        err = {"X": scaled_error(X, Xr.numpy()), "T": scaled_error(T, Tr.numpy())}
+        Xb, Tb = cp.predict_batch(tau)  # the batch kernel (8 tasks at a time) too
+        err = {"X": max(scaled_error(X, Xr.numpy()), scaled_error(Xb, Xr.numpy())),
+               "T": max(scaled_error(T, Tr.numpy()), scaled_error(Tb, Tr.numpy()))}
         if not (err["X"] <= 1e-6 and err["T"] <= 1e-6):
             raise CExportError(f"the C predictor differs from the network: scaled error X {err['X']:.3g}, T {err['T']:.3g} "
                                "(> 1e-6)")

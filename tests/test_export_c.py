@@ -18,11 +18,13 @@ pytestmark = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc
 
 def _net(head: str, **kw) -> TrajectoryNet:
     torch.manual_seed(0)
-    cfg = NetworkConfig(n_hidden_layers=2, hidden_size=24, n_up=3, kernel_size=5, head=head, spline_intervals=6, **kw)
-    net = TrajectoryNet(m=3, p=8, L_T=30, config=cfg)
+    kw = {"hidden_size": 24, **kw}
+    p = kw.pop("p", 8)
+    cfg = NetworkConfig(n_hidden_layers=2, n_up=3, kernel_size=5, head=head, spline_intervals=6, **kw)
+    net = TrajectoryNet(m=3, p=p, L_T=30, config=cfg)
     rng = np.random.default_rng(1)
     tau = rng.uniform([0.1, -2.0, 5.0], [0.3, 2.0, 9.0], (50, 3))
-    X = rng.normal(0, 1, (50, 30, 8)) * np.linspace(0.1, 20, 8) + np.arange(8)
+    X = rng.normal(0, 1, (50, 30, p)) * np.linspace(0.1, 20, p) + np.arange(p)
     net.fit_normalisation(tau, X, rng.uniform(0.5, 1.5, 50))
     return net.eval()
 
@@ -94,13 +96,17 @@ def test_the_spline_head_reads_only_the_bases_band_and_falls_back_to_the_dense_s
     assert rec["scaled_error"]["X"] <= 1e-6
 
 
-@pytest.mark.parametrize("head", ["spline", "deconv"])
-def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite(tmp_path, head):
+@pytest.mark.parametrize("head,hidden,p", [("spline", 24, 8), ("deconv", 24, 8), ("spline", 64, 8),
+                                           ("spline", 100, 10), ("deconv", 40, 8)])
+def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite(tmp_path, head, hidden, p):
+    """21 tasks: two blocks of the 8-task kernel and 5 single calls; the hidden widths put every
+    kind of last tile (16, 32, 48 outputs, none) in the dense layers; p = 10 gives the spline head
+    5 positions in rows padded to 8 (the overlapping stores)."""
     from gtl_pipeline.export_c import NATIVE_FLAGS, PORTABLE_FLAGS
 
-    net = _net(head)
+    net = _net(head, hidden_size=hidden, p=p)
     rec = export_c(net, tmp_path)
-    tau = np.random.default_rng(3).uniform([0.1, -2.0, 5.0], [0.3, 2.0, 9.0], (7, 3)).astype(np.float32)
+    tau = np.random.default_rng(3).uniform([0.1, -2.0, 5.0], [0.3, 2.0, 9.0], (21, 3)).astype(np.float32)
     outs = []
     for i, flags in enumerate((PORTABLE_FLAGS, NATIVE_FLAGS)):
         try:
@@ -109,21 +115,26 @@ def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite
             if flags is NATIVE_FLAGS:
                 continue  # a compiler without -march=native
             raise
-        cp = CPredictor(lib, 3, 8, 30, rec["workspace"])
+        cp = CPredictor(lib, 3, p, 30, rec["workspace"])
         Xb, Tb = cp.predict_batch(tau)
         Xs, Ts = cp.predict(tau)
         np.testing.assert_array_equal(Xb, Xs)
         np.testing.assert_array_equal(Tb, Ts)
-        guarded = np.full(30 * 8 + 64, 7.0, np.float32)  # the output and 64 floats past its end
-        X1, T1 = guarded[:240].reshape(30, 8), np.zeros(1, np.float32)
+        guarded = np.full(30 * p + 64, 7.0, np.float32)  # the output and 64 floats past its end
+        X1, T1 = guarded[:30 * p].reshape(30, p), np.zeros(1, np.float32)
         call = cp.bound(np.ascontiguousarray(tau[2]), X1, T1)
         assert call() == 0
         np.testing.assert_array_equal(X1, Xs[2])
-        assert np.all(guarded[240:] == 7.0)  # nothing written past X
-        bad = tau.copy()
-        bad[4, 1] = np.inf
-        with pytest.raises(CExportError, match="task 4"):
-            cp.predict_batch(bad)
+        assert np.all(guarded[30 * p:] == 7.0)  # nothing written past X
+        gb = np.full(21 * 30 * p + 64, 7.0, np.float32)  # the same for the batch call's last task
+        cp.predict_batch(tau, gb[:21 * 30 * p].reshape(21, 30, p), np.zeros(21, np.float32))
+        np.testing.assert_array_equal(gb[:21 * 30 * p].reshape(21, 30, p), Xs)
+        assert np.all(gb[21 * 30 * p:] == 7.0)
+        for row in (4, 19):  # in the 8-task kernel, in the single calls after it
+            bad = tau.copy()
+            bad[row, 1] = np.inf
+            with pytest.raises(CExportError, match=f"task {row}"):
+                cp.predict_batch(bad)
         outs.append(Xb)
     with torch.inference_mode():
         Xr, _ = net.float()(torch.from_numpy(tau))
