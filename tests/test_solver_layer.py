@@ -106,6 +106,30 @@ def test_no_compiler_is_one_clear_error(tmp_path):
         _toy().library(cache_dir=tmp_path, compiler="no-such-cc")
 
 
+def test_cached_functions_are_built_once_and_loaded_after(tmp_path):
+    from gtl_pipeline.problems.blocks import cached_functions
+
+    x = ca.SX.sym("x", 2)
+    calls = []
+
+    def build():
+        calls.append(1)
+        return {"f": ca.Function("f", [x], [ca.sin(x) * x[0]]), "g": ca.Function("g", [x], [ca.sumsqr(x)])}
+
+    a = cached_functions("toy", b"key 1", build, cache_dir=tmp_path)
+    b = cached_functions("toy", b"key 1", build, cache_dir=tmp_path)  # loaded: not built again
+    assert len(calls) == 1 and set(b) == {"f", "g"} and b["f"].name_in() == a["f"].name_in()
+    assert float(ca.norm_inf(b["f"]([0.3, -1.2]) - a["f"]([0.3, -1.2]))) == 0.0
+    cached_functions("toy", b"key 2", build, cache_dir=tmp_path)  # another key: built
+    assert len(calls) == 2
+    for f in tmp_path.glob("toy_f_*.casadi"):
+        f.write_text("not a function")  # corrupt: rebuilt and rewritten, never trusted
+    c = cached_functions("toy", b"key 1", build, cache_dir=tmp_path)
+    assert len(calls) == 3 and float(c["g"]([3.0, 4.0])) == 25.0
+    cached_functions("toy", b"key 1", build, cache_dir=tmp_path)
+    assert len(calls) == 3 and not list(tmp_path.glob(".toy*"))
+
+
 def test_solver_section_is_checked_with_the_config():
     assert parse_solver_section(None)["backend"] == "ipopt"
     assert set(BACKENDS) == {"ipopt", "sqpmethod", "fatrop"}
@@ -175,3 +199,54 @@ def test_no_compiler_falls_back_to_the_interpreter_with_one_line(monkeypatch, ca
     assert s.mode == "sx"
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no C compiler" in err[0] and "SX interpreter" in err[0]
+
+
+@pytest.mark.parametrize("variant", ["energy", "smooth"])
+def test_walking_outputs_are_each_samples_inverse_dynamics(variant):
+    """The walking transcription's `outputs` (one per-sample Function mapped over the L_T samples: not
+    expanded into SX when the NLP is built) against each sample's interpolant and inverse dynamics
+    evaluated one at a time, and the cost against the inlined NLP's objective and a direct sum; the SX
+    fields are made on first access."""
+    from gtl_pipeline.problems.schemes import get_scheme, sample_grid
+    from gtl_pipeline.problems.talos_walk import TalosWalkProblem
+    from gtl_pipeline.problems.talos_walk.morphology import F_SCALE, L_SCALE
+
+    pb = TalosWalkProblem({"name": "talos_walk", "knots": 4, "L_T": 20, "variant": variant})
+    tr = pb.transcribe()
+    assert not {"g", "J", "U_samples", "extras", "scalars"} & set(vars(tr)), "built before first use"
+    ts = pb.task_space
+    tau = ts.low + (ts.high - ts.low) * np.linspace(0.3, 0.7, ts.m)
+    w = pb.initial_guess(tau) + 0.05 * np.random.default_rng(3).standard_normal(pb.n_w)  # joints, base and wrench move
+    out = {n: np.asarray(v) for n, v in zip(tr.outputs.name_out(), tr.outputs(w, tau))}
+    V, tq, fns, o = pb.split_numeric(w), pb.task_quantities(tau), pb._functions(), pb.opts
+    h = (tq["tn"]["duration"] if pb.gait16 else V["T"].item()) / pb.N
+    sch = get_scheme(o["scheme"])
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * (1 + np.abs(b).max()))  # noqa: E731
+    for i, (k, s) in enumerate(zip(*sample_grid(pb.L_T, pb.N))):
+        q, v, a = (np.asarray(x, float).ravel() for x in sch.interp(
+            V["q"][:, k], V["v"][:, k], V["a"][:, k], V["q"][:, k + 1], V["v"][:, k + 1], V["a"][:, k + 1], h, s))
+        bq, bv, u, f = (np.asarray(x).ravel() for x in fns["sample"](q, v, a, tq["morph"], tq["gravity"]))
+        close(out["X_samples"][i], np.concatenate([q, v]))
+        close(out["U_samples"][i], u)
+        assert np.abs(u).max() > 1.0  # a real load
+        for name, ref in (("base_q", bq), ("base_v", bv), ("stance_wrench", f)):
+            close(out[f"extra_{name}"][i], ref)
+    # the cost: the NLP's objective, and the effort and impact terms summed here from the knots
+    J_nlp = float(ca.Function("J", [tr.w, tr.tau], [tr.J])(w, tau))
+    assert out["J"].item() == pytest.approx(J_nlp, rel=1e-12) and out["scalar_cost_total"].item() == pytest.approx(J_nlp, rel=1e-10)
+    knots = [fns["knot"](V["q"][:, k], V["v"][:, k], V["a"][:, k], V["vb"][:, k], V["ab"][:, k], V["f"][:, k] * F_SCALE,
+                         tq["morph"], tq["gravity"]) for k in range(pb.N + 1)]
+    e_u = np.array([np.sum((np.asarray(kn[3]).ravel() * pb.effort_weights()) ** 2) for kn in knots])
+    effort = o["effort_coefficient"] * h * (e_u.sum() - 0.5 * (e_u[0] + e_u[-1]))
+    impact = -0.5 * o["impact_weight"] * float(np.dot(np.asarray(knots[-1][8]).ravel(), V["lam"].ravel() * L_SCALE))
+    assert out["scalar_cost_effort"].item() == pytest.approx(effort, rel=1e-12)
+    assert out["scalar_cost_impact_loss"].item() == pytest.approx(impact, rel=1e-12, abs=1e-14)
+    if "extra_cost_terms" in out:  # the cost so far at each sample: zero at the start, the split at the end
+        np.testing.assert_array_equal(out["extra_cost_terms"][0], 0.0)
+        close(out["extra_cost_terms"][-1], np.array([out[f"scalar_cost_{t}"].item() for t in
+                                                    ("effort", "impact_loss", "posture_reg", "accel_reg", "jerk_reg", "total")]))
+    # on first access: the SX fields, the same numbers
+    U_sx = ca.Function("U", [tr.w, tr.tau], [tr.U_samples, *tr.extras.values()])(w, tau)
+    close(np.asarray(U_sx[0]), out["U_samples"])
+    assert list(tr.extras) == [n[len("extra_"):] for n in tr.outputs.name_out() if n.startswith("extra_")]
+    assert {"J", "U_samples", "extras"} <= set(vars(tr))

@@ -137,6 +137,28 @@ class Transcription:
     constraint_groups: list = field(default_factory=list)
     bound_groups: dict = field(default_factory=dict)
     cost_terms_fn: "ca.Function | None" = None  # (w, tau) -> the problem's cost split
+    # (w, tau) -> X_samples, T, U_samples, J, extra_<name>..., scalar_<name>... (named outputs): what the
+    # solver evaluates after a solve. None: the solver makes it from the SX fields above. A problem that
+    # gives it can leave fields it does not need at build time to `lazy`.
+    outputs: "ca.Function | None" = None
+    # field name -> () -> value, computed on first access (the field is passed as None): SX graphs that a
+    # compiled solver never needs (the inlined block NLP, the 200 samples' inverse dynamics)
+    lazy: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        for name in self.lazy:
+            given = self.__dict__.get(name)
+            if given is not None and not (isinstance(given, dict) and not given):  # None, or an empty default
+                raise ValueError(f"Transcription.{name}: given and lazy")
+            self.__dict__.pop(name, None)  # so that __getattr__ sees it
+
+    def __getattr__(self, name):
+        lazy = self.__dict__.get("lazy")
+        if lazy is not None and name in lazy:
+            value = lazy[name]()
+            setattr(self, name, value)
+            return value
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
 
 class Problem(ABC):

@@ -191,6 +191,19 @@ class BlockNLP:
             g = g + ca.mtimes(self._A(gi), ca.vertcat(*cs))
         return f, g
 
+    def mx(self, w: ca.MX, p: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """(f, g) as each kind's Function mapped over its instances: the same NLP with nothing inlined
+        (an evaluation outside the solver: the objective of a returned solution)."""
+        P_all = ca.Function("block_params", [self.p], [grp.params for grp in self.groups])(p)
+        P_all = [P_all] if isinstance(P_all, ca.MX) else list(P_all)
+        f, g = 0, ca.Function("offsets", [self.p], [self._offset()])(p)
+        for gi, grp in enumerate(self.groups):
+            k, n = grp.kind, grp.n
+            Fg, Cg = k.fn.map(n)(ca.reshape(w[grp.var_idx.reshape(-1).tolist()], k.nx, n), P_all[gi])
+            f += ca.sum2(Fg)
+            g = g + ca.mtimes(self._A(gi), ca.vec(Cg))
+        return f, g
+
     # ---------------------------------------------------------------- compiled evaluation
     def library(self, cache_dir=None, flags=DEFAULT_FLAGS, compiler: str = "gcc", log=None) -> dict:
         """The compiled block functions (value, gradient, Jacobian, Hessian per kind; the block
@@ -402,6 +415,37 @@ def cache_root(cache_dir=None) -> Path:
         return Path(cache_dir)
     env = os.environ.get("GTL_CODEGEN_CACHE")
     return Path(env) if env else Path.home() / ".cache" / "gtl-pipeline" / "codegen"
+
+
+def cached_functions(tag: str, key: bytes, build, cache_dir=None) -> dict[str, ca.Function]:
+    """build() -> {name: Function}, saved (CasADi's serialization) in the cache directory under a digest
+    of `key` and the CasADi version, and loaded from there when present: for Functions whose Python
+    construction costs more than loading them (the walking model's SX graphs: ~0.7 CPU s vs 0.02 s).
+    `key` must cover everything they are made from. Each file is written under a temporary name and
+    renamed; the list of names last, so a reader finds all of them or builds them itself."""
+    root = cache_root(cache_dir)
+    dig = _digest(key)
+    index = root / f"{tag}_{dig}.names"
+    path = lambda name: root / f"{tag}_{name}_{dig}.casadi"  # noqa: E731
+    try:
+        names = index.read_text().split()
+        return {name: ca.Function.load(str(path(name))) for name in names}
+    except (OSError, RuntimeError):
+        pass
+    fns = build()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for name, fn in [*fns.items(), (None, None)]:
+            target = index if name is None else path(name)
+            tmp = target.with_name(f".{target.name}.{os.getpid()}")
+            if name is None:
+                tmp.write_text("\n".join(fns) + "\n")
+            else:
+                fn.save(str(tmp))
+            os.replace(tmp, target)
+    except (OSError, RuntimeError) as exc:  # a read-only cache: built in every process, as before
+        warn(f"could not cache {tag} functions in {root}: {exc}")
+    return fns
 
 
 def compile_functions(units: list[list[ca.Function]], cache_dir=None, flags=DEFAULT_FLAGS, compiler: str = "gcc",

@@ -67,7 +67,7 @@ class ProblemSolver:
         self.tr = tr
         L_T, p = problem.L_T, problem.p
         self.n_w = tr.w.numel()
-        self.n_g = tr.g.numel()
+        self.n_g = tr.blocks.n_g if tr.blocks is not None else tr.g.numel()  # tr.g may be lazy (not built)
         Z_X = ca.SX.sym("Z_X", L_T, p)
         lam_X = ca.SX.sym("lam_X", L_T, p)
         Z_T, lam_T, rho, gamma = (ca.SX.sym(n) for n in ("Z_T", "lam_T", "rho", "gamma"))
@@ -79,17 +79,50 @@ class ProblemSolver:
         self._penalty = rho / 2 * D
         self.mode = self._choose_mode(log)
         self._solvers: dict[tuple[bool, str | None], ca.Function] = {}
-        self._extra_names = list(tr.extras)
-        self._scalar_names = list(problem.scalar_names)
-        if set(tr.scalars) != set(self._scalar_names):
-            raise ValueError(f"{problem.name}: transcription scalars {sorted(tr.scalars)} != scalar_names {self._scalar_names}")
-        self._outputs = ca.Function(
-            "outputs", [tr.w, self.P],
-            [tr.X_samples, tr.T, tr.U_samples, tr.J, D, *[tr.extras[k] for k in self._extra_names],
-             *[tr.scalars[k] for k in self._scalar_names]],
-        )
+        self._outputs = self._make_outputs(D)
         self._solver(guided=False, warm=None)  # the original NLP now: what a build time should count
         self.build_time_s = time.perf_counter() - t0
+
+    def _make_outputs(self, D) -> ca.Function:
+        """(w, P) -> X, T, U, J, D, extras..., scalars...: evaluated once after each solve.
+
+        From the transcription's `outputs` Function where it has one (the walking problem: its samples'
+        inverse dynamics as one per-sample Function mapped over the samples, never expanded into SX),
+        else one SX Function of the transcription's fields."""
+        tr, problem = self.tr, self.problem
+        scalar_names = list(problem.scalar_names)
+        if tr.outputs is None:
+            self._extra_names = list(tr.extras)
+            self._extra_shapes = {k: v.shape for k, v in tr.extras.items()}
+            scalars = list(tr.scalars)
+        else:
+            names = tr.outputs.name_out()
+            if names[:4] != ["X_samples", "T", "U_samples", "J"] or tr.outputs.name_in() != ["w", "tau"]:
+                raise ValueError(f"{problem.name}: transcription outputs must map (w, tau) -> X_samples, T, U_samples, "
+                                 f"J, extra_*, scalar_*; got {tr.outputs.name_in()} -> {names}")
+            ex = [n for n in names[4:] if n.startswith("extra_")]
+            scalars = [n[len("scalar_"):] for n in names[4:] if n.startswith("scalar_")]
+            if len(ex) + len(scalars) != len(names) - 4:
+                raise ValueError(f"{problem.name}: transcription outputs {names[4:]}: extra_* or scalar_* only")
+            self._extra_names = [n[len("extra_"):] for n in ex]
+            self._extra_shapes = {n[len("extra_"):]: tr.outputs.size_out(n) for n in ex}
+        self._scalar_names = scalar_names
+        if set(scalars) != set(scalar_names):
+            raise ValueError(f"{problem.name}: transcription scalars {sorted(scalars)} != scalar_names {scalar_names}")
+        if tr.outputs is None:
+            return ca.Function(
+                "outputs", [tr.w, self.P],
+                [tr.X_samples, tr.T, tr.U_samples, tr.J, D, *[tr.extras[k] for k in self._extra_names],
+                 *[tr.scalars[k] for k in self._scalar_names]],
+            )
+        w, P = ca.MX.sym("w", self.n_w), ca.MX.sym("P", self.P.numel())
+        base = tr.outputs.call({"w": w, "tau": P[:tr.tau.numel()]})
+        D_mx = ca.Function("guide_distance", [tr.w, self.P], [D])(w, P)
+        return ca.Function(
+            "outputs", [w, P],
+            [base["X_samples"], base["T"], base["U_samples"], base["J"], D_mx,
+             *[base[f"extra_{k}"] for k in self._extra_names], *[base[f"scalar_{k}"] for k in self._scalar_names]],
+        )
 
     def _choose_mode(self, log) -> str:
         """'compiled' when the transcription has blocks and codegen is not off (and gcc exists), else 'sx'."""
@@ -222,7 +255,7 @@ class ProblemSolver:
     def _failed(self, status, start, cpu, wall) -> SolveResult:
         pb = self.problem
         nan = np.full((pb.L_T, pb.p), np.nan)
-        extras = {k: np.full(v.shape, np.nan) for k, v in self.tr.extras.items()}
+        extras = {k: np.full(shape, np.nan) for k, shape in self._extra_shapes.items()}
         return SolveResult(X=nan, T=math.nan, U=np.full((pb.L_T, pb.q), np.nan), status=status, outcome="failed",
                            iterations=-1, solve_time_s=cpu, wall_time_s=wall, cost=math.nan,
                            guide_distance=math.nan, start=start, extras=extras,

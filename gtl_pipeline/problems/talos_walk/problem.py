@@ -256,6 +256,7 @@ class TalosWalkProblem(Problem):
         d["_sym"] = None
         d["_ik_cache"] = None
         d["_lift_fn"] = None
+        d["_fns"] = None
         return d
 
     # ------------------------------------------------------------------ task -> model quantities
@@ -335,7 +336,40 @@ class TalosWalkProblem(Problem):
         return 0.5 * (q + q[JOINT_PERM] * JOINT_SIGNS)
 
     def _functions(self) -> dict:
-        """Per-knot / impact / per-sample CasADi Functions (called on SX slices: fast graph building)."""
+        """Per-knot / impact / per-sample CasADi Functions (called on SX slices: fast graph building).
+
+        Built once per process, and saved in the codegen cache ($GTL_CODEGEN_CACHE, problems/blocks.py)
+        under a digest of what they are made from (the numeric model, the morphology size, the source of
+        this module, casadi_dynamics and talos): a later process loads them (0.02 CPU s, not ~0.7)."""
+        if self.__dict__.get("_fns") is None:
+            from gtl_pipeline.problems.blocks import cached_functions
+
+            self._fns = cached_functions("talos_walk", self._functions_key(), self._build_functions)
+        return self._fns
+
+    def _functions_key(self) -> bytes:
+        import dataclasses
+        import sys
+        from pathlib import Path
+
+        from gtl_pipeline.robots import casadi_dynamics
+
+        from . import morphology as morph_mod
+        sm = self.symbolic_model()
+        parts = [b"talos_walk._functions 1", b"nm=%d" % (11 if self.gait16 else 3)]
+        parts += [Path(m.__file__).read_bytes() for m in (sys.modules[__name__], morph_mod, casadi_dynamics, talos)]
+        for j in sm._joints[1:]:
+            parts += [np.ascontiguousarray(v).tobytes() if isinstance(v, np.ndarray) else repr(v).encode()
+                      for v in (getattr(j, f.name) for f in dataclasses.fields(j))]
+        for name in sorted(sm.frames):
+            j, R, p = sm.frames[name]
+            parts += [name.encode(), repr(j).encode(), np.ascontiguousarray(R).tobytes(), np.ascontiguousarray(p).tobytes()]
+        parts += [repr((sm.names, sm.njoints, sm.nq, sm.nv, sm.gravity, sm.total_mass_default, sm.legs_mass,
+                        sm._pelvis[0])).encode(), sm.payload_offset.tobytes(), np.ascontiguousarray(sm._pelvis[1]).tobytes(),
+                  np.ascontiguousarray(sm._pelvis[2]).tobytes()]
+        return b"\0".join(parts)
+
+    def _build_functions(self) -> dict:
         import casadi as ca
         from gtl_pipeline.robots.casadi_dynamics import cross, mv, rot_to_quat, se3_act_motion, se3_actinv_force, se3_inv, se3_mul
         sm = self.symbolic_model()

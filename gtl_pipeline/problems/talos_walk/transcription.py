@@ -245,8 +245,7 @@ def transcribe(pb) -> Transcription:
         if o["interior_torque"]:
             R("torque_mid", -tau_max, tau_max, "torque_limit_midpoint")
 
-    f_sx, g_sx = nlp.sx(w)
-    outputs = _outputs(pb, w, tau, tq, fns, scheme)
+    outputs = _outputs(pb, w, tau, tq, fns, scheme, nlp)
     knee_min = float(o["knee_min"])
     names = pb.task_space.names
 
@@ -266,64 +265,111 @@ def transcribe(pb) -> Transcription:
         return lbw, ubw, lbg, ubg
 
     lbg, ubg = np.asarray(nlp.lbg), np.asarray(nlp.ubg)
-    return Transcription(w=w, g=g_sx, J=f_sx * pb.cost_scale, tau=tau, bounds=bounds, blocks=nlp,
+    inlined = []  # the blocks inlined into one SX graph: the SX solver's NLP and the reference, made on first use
+
+    def fg(i):
+        if not inlined:
+            inlined.extend(nlp.sx(w))
+        return inlined[i]
+
+    lazy = outputs.pop("lazy")
+    return Transcription(w=w, g=None, J=None, tau=tau, bounds=bounds, blocks=nlp, U_samples=None,
                          constraint_groups=nlp.constraint_groups(),
                          bound_groups={"joint_position_limit": (q_lo, q_hi), "stance_knee_min": knee_min},
-                         **outputs)
+                         lazy={"g": lambda: fg(1), "J": lambda: fg(0) * pb.cost_scale, **lazy}, **outputs)
 
 
-def _outputs(pb, w, tau, tq, fns, scheme) -> dict:
-    """Samples (X, U, extras) and the per-trajectory cost split, as SX of (w, tau): evaluated once per solve."""
-    o, N = pb.opts, pb.N
-    V = pb._split(w)
-    tn, morph, grav = tq["tn"], tq["morph"], tq["gravity"]
-    T = V["T"]
-    h = (tn["duration"] if pb.gait16 else T) / N
+def _outputs(pb, w, tau, tq, fns, scheme, nlp: BlockNLP) -> dict:
+    """The samples (X, U, extras) and the per-trajectory cost split, evaluated once per solve.
+
+    `outputs` is an MX Function of (w, tau) that maps one per-sample Function (the interpolant and its
+    whole-body inverse dynamics) over the L_T samples and one per-knot Function over the knots: nothing
+    of the samples is expanded at build time. X_samples (the guidance term's) is SX: the interpolant
+    only. The SX of the rest (U_samples, extras, scalars, cost_terms_fn) is made on first access, by
+    evaluating `outputs` on SX."""
     from .morphology import F_SCALE, L_SCALE
+
+    o, N, L_T = pb.opts, pb.N, pb.L_T
+    P_K = pb.PER_KNOT
+    iT = (N + 1) * P_K
+    tn, morph, grav = tq["tn"], tq["morph"], tq["gravity"]
+    nm = morph.numel()
     c_e, tr2 = float(o["effort_coefficient"]), float(o["torque_ref"]) ** 2
     q_ref = ca.DM(pb.q_reference())
-    Q, Vv, A = V["q"], V["v"], V["a"]
-    e_u, e_post, e_acc = [], [], []
-    for k in range(N + 1):
-        uk = fns["knot"](Q[:, k], Vv[:, k], A[:, k], V["vb"][:, k], V["ab"][:, k], V["f"][:, k] * F_SCALE, morph, grav)[3]
-        e_u.append(ca.sumsqr(uk * ca.DM(pb.effort_weights())))  # per-joint motor constants
-        e_post.append(ca.sumsqr(Q[:, k] - q_ref))
-        e_acc.append(ca.sumsqr(A[:, k]))
-    vrN = fns["knot"](Q[:, N], Vv[:, N], A[:, N], V["vb"][:, N], V["ab"][:, N], V["f"][:, N] * F_SCALE, morph, grav)[8]
-    e_imp = -0.5 * ca.dot(vrN, V["lam"] * L_SCALE)
 
-    def integral(e):
-        cum = [0]
-        for k in range(N):
-            cum.append(cum[-1] + h / 2 * (e[k] + e[k + 1]))
-        return cum
+    # one sample: (q, v, a) of knots k and k+1, the fraction s, h -> the interpolant and its inverse dynamics
+    z0, z1 = ca.SX.sym("z0", 3 * NJ), ca.SX.sym("z1", 3 * NJ)
+    s_, h_ = ca.SX.sym("s"), ca.SX.sym("h")
+    m_s, g_s = ca.SX.sym("morph", nm), ca.SX.sym("grav", 3)
+    qs, vs, As = scheme.interp(z0[0:NJ], z0[NJ:2 * NJ], z0[2 * NJ:], z1[0:NJ], z1[NJ:2 * NJ], z1[2 * NJ:], h_, s_)
+    interp = ca.Function("walk_interp", [z0, z1, s_, h_], [ca.vertcat(qs, vs)])
+    bq, bv, us, fs = fns["sample"](qs, vs, As, m_s, g_s)
+    sample = ca.Function("walk_sample", [z0, z1, s_, h_, m_s, g_s], [ca.vertcat(qs, vs), bq, bv, us, fs])
+    # one knot: the integrands of the cost split and the swing sole's twist (the impact loss at the last knot)
+    zk = ca.SX.sym("zk", P_K)
+    kout = fns["knot"](zk[0:12], zk[12:24], zk[24:36], zk[36:42], zk[42:48], zk[48:54] * F_SCALE, m_s, g_s)
+    knot_terms = ca.Function("walk_knot_terms", [zk, m_s, g_s], [
+        ca.sumsqr(kout[3] * ca.DM(pb.effort_weights())),  # per-joint motor constants
+        ca.sumsqr(zk[0:12] - q_ref), ca.sumsqr(zk[24:36]), kout[8]])
 
-    C_u = [c_e * x for x in integral(e_u)]
-    C_p = [c_e * float(o["posture_weight"]) * tr2 * x for x in integral(e_post)]
-    C_a = [c_e * float(o["accel_weight"]) * tr2 * x for x in integral(e_acc)]
-    C_j = [0]
-    for k in range(N):  # sum_k h ||(a_k+1 - a_k) / h||^2
-        C_j.append(C_j[-1] + c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(A[:, k + 1] - A[:, k]) / h)
+    kk, sig = sample_grid(L_T, N)
+    rows = list(range(3 * NJ))
+    h_sx = (tn["duration"] if pb.gait16 else w[iT]) / N
+    K_sx = ca.reshape(w[:iT], P_K, N + 1)
+    X_samples = interp.map(L_T)(K_sx[rows, kk.tolist()], K_sx[rows, (kk + 1).tolist()], ca.DM(sig).T, h_sx).T
+    task = ca.Function("walk_task", [w, tau], [morph, grav, h_sx])
+
+    wm, tm = ca.MX.sym("w", pb.n_w), ca.MX.sym("tau", tau.numel())
+    morph_m, grav_m, h = task(wm, tm)
+    K = ca.reshape(wm[:iT], P_K, N + 1)
+    lam = wm[iT + 19:iT + 25]
+    e_u, e_post, e_acc, vr = knot_terms.map(N + 1)(K, morph_m, grav_m)  # [1, N+1] each, vr [6, N+1]
+    e_imp = -0.5 * ca.dot(vr[:, N], lam * L_SCALE)
+    # cumulative trapezoid over the knots: C[k] = h sum_{i<k} (e_i + e_i+1) / 2
+    trap = np.zeros((N + 1, N + 1))
+    cum = np.zeros((N, N + 1))
+    for k in range(1, N + 1):
+        trap[:k, k] += 0.5
+        trap[1:k + 1, k] += 0.5
+        cum[:k, k] = 1.0
+    trap, cum = ca.DM(trap), ca.DM(cum)
+    C_u = c_e * h * ca.mtimes(e_u, trap)
+    C_p = c_e * float(o["posture_weight"]) * tr2 * h * ca.mtimes(e_post, trap)
+    C_a = c_e * float(o["accel_weight"]) * tr2 * h * ca.mtimes(e_acc, trap)
+    dA = K[24:36, 1:] - K[24:36, :N]
+    C_j = c_e * float(o["jerk_weight"]) * tr2 * ca.mtimes(ca.sum1(dA * dA), cum) / h  # sum_k h ||(a_k+1 - a_k) / h||^2
     E_imp = float(o["impact_weight"]) * e_imp
-    J = C_u[-1] + E_imp + C_p[-1] + C_a[-1] + C_j[-1]
-    kk, sig = sample_grid(pb.L_T, N)
-    X_rows, U_rows, F_rows, BQ_rows, BV_rows, C_rows = [], [], [], [], [], []
-    for i, (k, s) in enumerate(zip(kk, sig)):
-        qs, vs, As = scheme.interp(Q[:, k], Vv[:, k], A[:, k], Q[:, k + 1], Vv[:, k + 1], A[:, k + 1], h, s)
-        X_rows.append(ca.vertcat(qs, vs).T)
-        bq, bv, us, fs = fns["sample"](qs, vs, As, morph, grav)
-        BQ_rows.append(bq.T)
-        BV_rows.append(bv.T)
-        U_rows.append(us.T)
-        F_rows.append(fs.T)
-        if o["store_cost_terms"]:
-            cu, cp, ca_, cj = ((1 - s) * C[k] + s * C[k + 1] for C in (C_u, C_p, C_a, C_j))
-            ci = E_imp if i == pb.L_T - 1 else 0.0
-            C_rows.append(ca.horzcat(cu, ci, cp, ca_, cj, cu + ci + cp + ca_ + cj))
-    extras = {"base_q": ca.vertcat(*BQ_rows), "base_v": ca.vertcat(*BV_rows), "stance_wrench": ca.vertcat(*F_rows)}
+    J_split = C_u[N] + E_imp + C_p[N] + C_a[N] + C_j[N]
+    J = nlp.mx(wm, tm)[0] * pb.cost_scale  # the NLP's objective (tr.J), the same number as J_split
+    x, bq, bv, us, fs = sample.map(L_T)(K[rows, kk.tolist()], K[rows, (kk + 1).tolist()], ca.DM(sig).T, h,
+                                        morph_m, grav_m)
+    extras = {"base_q": bq.T, "base_v": bv.T, "stance_wrench": fs.T}
     if o["store_cost_terms"]:
-        extras["cost_terms"] = ca.vertcat(*C_rows)
-    split = (C_u[-1], E_imp, C_p[-1], C_a[-1], C_j[-1], J)
-    return {"X_samples": ca.vertcat(*X_rows), "T": T, "U_samples": ca.vertcat(*U_rows), "extras": extras,
-            "scalars": {n: ca.SX(v) for n, v in zip(pb.scalar_names, split)},
-            "cost_terms_fn": ca.Function("cost_terms", [w, tau], [ca.vertcat(*split)])}
+        S = np.zeros((N + 1, L_T))  # the cost so far at each sample: linear between the knots
+        S[kk, np.arange(L_T)] = 1 - sig
+        S[kk + 1, np.arange(L_T)] += sig
+        S = ca.DM(S)
+        cu, cp, ca_, cj = (ca.mtimes(C, S) for C in (C_u, C_p, C_a, C_j))
+        ci = ca.horzcat(ca.MX(1, L_T - 1), E_imp)
+        extras["cost_terms"] = ca.vertcat(cu, ci, cp, ca_, cj, cu + ci + cp + ca_ + cj).T
+    split = (C_u[N], E_imp, C_p[N], C_a[N], C_j[N], J_split)
+    names = ["X_samples", "T", "U_samples", "J", *[f"extra_{k}" for k in extras],
+             *[f"scalar_{n}" for n in pb.scalar_names]]
+    outputs = ca.Function("walk_outputs", [wm, tm], [x.T, wm[iT], us.T, J, *extras.values(), *split],
+                          ["w", "tau"], names)
+
+    memo = []
+
+    def sx(name):  # the SX of one output, all of them made on the first call
+        if not memo:
+            memo.append(dict(zip(names, outputs(w, tau))))
+        return memo[0][name]
+
+    def cost_terms_fn():
+        return ca.Function("cost_terms", [w, tau], [ca.vertcat(*[sx(f"scalar_{n}") for n in pb.scalar_names])])
+
+    return {"X_samples": X_samples, "T": w[iT], "outputs": outputs,
+            "lazy": {"U_samples": lambda: sx("U_samples"),
+                     "extras": lambda: {k: sx(f"extra_{k}") for k in extras},
+                     "scalars": lambda: {n: sx(f"scalar_{n}") for n in pb.scalar_names},
+                     "cost_terms_fn": cost_terms_fn}}
