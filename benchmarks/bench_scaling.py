@@ -17,7 +17,8 @@ Prints
 Backends (`--backends`, for (1) and (2)): `local` (process pool), `dask` (a LocalCluster started by the
 orchestrator), `dask-ext` (an external `dask scheduler` + `dask worker` processes on 127.0.0.1, as
 `gtl run --scheduler` uses), `slurm` (submitit job arrays on this machine's Slurm, `array_parallelism`
-= the worker count).
+= the worker count), `slurm-pull` (the same with `pull: true`: one array element per worker, each
+solving shards until none is left).
 
 Usage: python benchmarks/bench_scaling.py [--walk-tasks 16] [--swing-tasks 200] [--sim-workers 8]
        [--sim-tasks 1000,10000,100000] [--backends local,dask-ext,slurm] [--slurm-array 100]
@@ -124,9 +125,10 @@ def run_backend(backend: str, src: str, n: int, shard: int, workers: int, **prob
     if backend == "dask-ext":
         with external_dask(workers) as address:
             return solve_iteration(src, n, shard, "dask", workers, {"scheduler": address}, **problem)
-    if backend == "slurm":
-        return solve_iteration(src, n, shard, "slurm", workers, {"array_parallelism": workers, "poll_s": 0.5,
-                                                                  "time": 60}, **problem)
+    if backend in ("slurm", "slurm-pull"):  # slurm-pull: `pull: true`, one element per worker solving shards
+        options = {"array_parallelism": workers, "poll_s": 0.5, "time": 60}
+        return solve_iteration(src, n, shard, "slurm", workers,
+                               {**options, "pull": True} if backend == "slurm-pull" else options, **problem)
     return solve_iteration(src, n, shard, backend, workers, **problem)
 
 
@@ -387,7 +389,7 @@ if __name__ == "__main__":
     ap.add_argument("--sim-workers", type=int, default=8)
     ap.add_argument("--sim-tasks", default="1000,10000,100000")
     ap.add_argument("--skip", default="", help="comma-separated: walk, swing, sim, manifest")
-    ap.add_argument("--backends", default="local,dask-ext,slurm", help="comma-separated: local, dask, dask-ext, slurm")
+    ap.add_argument("--backends", default="local,dask-ext,slurm", help="comma-separated: local, dask, dask-ext, slurm, slurm-pull")
     ap.add_argument("--walk-shard", type=int, default=0, help="walking tasks per shard (default: a quarter)")
     ap.add_argument("--ceiling", action="store_true",
                     help="first measure the machine's own 2-process ceiling with a pure-Python CPU loop")

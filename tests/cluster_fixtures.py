@@ -117,7 +117,8 @@ def _slurm_up() -> str | None:
         states = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True, timeout=20).stdout
     except (OSError, subprocess.SubprocessError) as exc:
         return f"sinfo failed: {exc}"
-    if not any(s.strip() in ("idle", "mixed", "allocated") for s in states.splitlines()):
+    # a node finishing a cancelled job is 'completing': up (restarting the daemons then would drain it)
+    if not any(s.strip() in ("idle", "mixed", "allocated", "completing") for s in states.splitlines()):
         return f"no Slurm node is up (sinfo: {states.strip() or 'nothing'}; logs {', '.join(map(str, SLURM_LOGS))})"
     return None
 

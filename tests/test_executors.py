@@ -415,3 +415,39 @@ def test_two_workers_sharing_the_compile_cache_compile_once(tmp_path):
     assert [float(o[0]) for o in outs] == pytest.approx([expected, expected])
     assert len(count.read_text().split()) == 1  # compiled once
     assert [p.name for p in cache.iterdir() if p.suffix == ".so"] and not list(cache.glob(".gen-*"))
+
+
+def test_slurm_pull_option_is_checked():
+    from orchestrator.executors.slurm import check_options
+
+    with pytest.raises(ConfigError, match=r"^execution.options.pull: must be true or false"):
+        check_options({"pull": "yes"})
+    with pytest.raises(ConfigError, match=r"^execution.options.pull: needs cluster: slurm"):
+        check_options({"pull": True, "cluster": "local"})
+
+
+def _pull_stand_in(output):
+    if output.endswith("bad"):
+        raise ValueError("this shard's function raised")
+    return {"output": output, "rows": 1}
+
+
+def test_a_pull_element_skips_claimed_and_finished_shards_and_retakes_its_own(tmp_path, monkeypatch):
+    """What one pull element does (no Slurm needed): shard 1 is claimed by another element (skipped),
+    shard 2 by this element before a requeue (retaken), shard 3 raises (reported, the element goes
+    on); a second pass (a requeue after all) finds every report written and solves nothing again."""
+    from orchestrator.executors.slurm import PullCall
+
+    folder = tmp_path / "claims"
+    folder.mkdir()
+    calls = [((str(tmp_path / name),), {}) for name in ("a", "b", "c", "bad", "e")]
+    (folder / "1.claim").write_text("77_1\n")
+    (folder / "2.claim").write_text("77_0\n")
+    monkeypatch.setenv("SLURM_ARRAY_JOB_ID", "77")
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "0")
+    done = PullCall(_pull_stand_in, calls, str(folder))()
+    assert [d["index"] for d in done] == [0, 2, 3, 4]
+    assert "this shard's function raised" in done[2]["error"] and done[3]["report"]["output"].endswith("e")
+    assert (folder / "0.claim").read_text() == "77_0\n" and not (folder / "1.done").exists()
+    assert json.loads((folder / "4.done").read_text())["element"] == "77_0"
+    assert PullCall(_pull_stand_in, calls, str(folder))() == []

@@ -9,6 +9,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -138,3 +139,142 @@ def test_orchestrator_killed_while_jobs_run_resumes_without_duplicates(tmp_path,
         assert "sacct" not in resumed.stderr  # no accounting on this node: states from squeue, quietly
         assert re.search(r"iter 0 solve: 12/12 tasks .*; first solve on a fresh worker [\d.]+ s \(mean of \d+\), "
                          r"the others [\d.]+ s", resumed.stderr), resumed.stderr[-2000:]
+
+
+# ------------------------------------------------------------------------------- pull mode
+PULL = {"executor": "slurm", "workers": 2, "options": {"poll_s": 0.5, "time": 5, "pull": True}}
+
+
+def test_pull_mode_runs_an_iteration_with_fewer_jobs_than_shards(tmp_path, tiny_config, slurm):
+    """`pull: true`: 6 shards, 2 workers -> one array of 2 elements, each solving shards until none is
+    left (one NLP build each); every task exactly once, every shard recorded and reported."""
+    cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=2, execution=PULL)
+    run_dir, logs = tmp_path / "run", tmp_path / "run" / "slurm_logs"
+    with logs_on_failure(logs, *slurm):
+        proc = gtl("iteration", "--config", cfg_path, "--run-dir", run_dir)
+        assert "iteration 0" in proc.stdout
+        assert check_run(run_dir).size == 12
+        arrays = list(logs.glob("*_submission.sh"))
+        assert len(arrays) == 1 and "#SBATCH --array=0-1" in arrays[0].read_text(), [a.name for a in arrays]
+        assert len(RunDir(run_dir).shards(0, "trajectories")) == 6  # 6 shards from 2 jobs
+        m = re.search(r"iter 0 solve: 12/12 tasks .*; first solve on a fresh worker [\d.]+ s \(mean of (\d+)\)",
+                      proc.stderr)
+        assert m and 1 <= int(m.group(1)) <= 2, proc.stderr[-2000:]  # one fresh worker per element, not per shard
+        assert not list((logs / "pull").glob("*")) and not (logs / "jobs_in_flight.txt").exists()
+        assert "sacct" not in proc.stderr and "worker loss" not in proc.stderr
+
+
+def test_pull_mode_a_cancelled_element_s_shards_are_finished_by_the_resend(tmp_path, tiny_config, slurm,
+                                                                          monkeypatch, capfd):
+    """The element solving shard 1 (slowed on its first attempt) is cancelled with scancel; the other
+    element solves what is left; once both have ended, shard 1 (its claim stale) is resent as a new
+    pull array and solved there: every task exactly once."""
+    cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=3, execution={"executor": "serial"})
+    ctx, out, jobs = shard_jobs(tmp_path / "run", cfg_path, 12, 3)
+    logs = tmp_path / "logs"
+    monkeypatch.setenv("GTL_TEST_SLOW_SHARDS", "shard_00001.parquet")
+    monkeypatch.chdir(ROOT)  # the jobs import tests.cluster_fixtures from their working directory
+    backend = make_backend(ExecutionConfig(executor="slurm", workers=2,
+                                           options={"time": 5, "poll_s": 0.5, "folder": str(logs), "pull": True}))
+    cancelled = []
+
+    def cancel_shard_1():
+        marker = out.path(1).with_name(f".{out.path(1).name}.attempted")
+        wait_for(lambda: marker.exists() and marker.read_text(), 120, "shard 1's element to start it")
+        job = marker.read_text().strip()  # the element solving shard 1 (ARRAYID_TASKID)
+        assert squeue_states().get(job) == "RUNNING", (job, squeue_states())
+        subprocess.run(["scancel", job], check=True)
+        cancelled.append(job)
+
+    import threading
+
+    from tests.cluster_fixtures import slow_first_attempt
+
+    thread = threading.Thread(target=lambda: _catch(cancel_shard_1, cancelled), daemon=True)
+    thread.start()
+    landed = []
+    with logs_on_failure(logs, *slurm):
+        reports = dispatch_shards(backend, jobs, ctx.cfg.problem, lambda j, r: landed.append(j.index),
+                                  show_progress=False, worker_fn=slow_first_attempt)
+        thread.join(5)
+        assert cancelled and not isinstance(cancelled[0], BaseException), cancelled
+        assert sorted(landed) == [0, 1, 2, 3] and len(reports) == 4
+        assert check_run(tmp_path / "run").size == 12  # the elements recorded their shards themselves
+        err = capfd.readouterr().err
+        assert f"slurm: pull element {cancelled[0]} ended without a result" in err, err
+        assert re.search(rf"shard 1 of pull array \S+ was left unfinished \(claimed by element {cancelled[0]}\)", err), err
+        arrays = sorted(logs.glob("*_submission.sh"), key=lambda p: int(p.name.split("_")[0]))
+        assert len(arrays) == 2, [a.name for a in arrays]  # the pull array, then the resend (one element)
+        assert "#SBATCH --array=0-1" in arrays[0].read_text() and "--array" not in arrays[1].read_text()
+        assert not list((logs / "pull").glob("*"))  # every submission's claims removed once it ended
+
+
+def test_pull_mode_orchestrator_killed_mid_array_resumes_without_duplicates(tmp_path, tiny_config, slurm):
+    """Pull mode, `gtl iteration` SIGKILLed once its elements have recorded a first shard: they go on
+    (recording what they finish themselves); the next `gtl iteration` cancels those still running,
+    keeps every shard they recorded (not solved again) and solves the rest: every task exactly once."""
+    cfg_path, _ = _config(tiny_config, n_tasks=24, shard_size=2, execution=PULL)
+    run_dir, logs = tmp_path / "run", tmp_path / "run" / "slurm_logs"
+
+    def recorded() -> dict:
+        try:
+            return RunDir(run_dir).shards(0, "trajectories")
+        except Exception:  # noqa: BLE001 - not created yet, or mid-write
+            return {}
+
+    with logs_on_failure(logs, *slurm):
+        proc = subprocess.Popen([sys.executable, "-m", cli_module(), "iteration", "--config", str(cfg_path),
+                                 "--run-dir", str(run_dir), "--no-progress"], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        try:
+            wait_for(lambda: (logs / "jobs_in_flight.txt").exists() and recorded(), 120, "a first shard recorded",
+                     step=0.05)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        left = (logs / "jobs_in_flight.txt").read_text().split()
+        assert len(left) == 2  # 2 elements for 12 shards
+        time.sleep(1.0)  # the elements go on without their orchestrator, recording what they finish
+        before = recorded()
+        assert before
+        resumed = gtl("iteration", "--config", cfg_path, "--run-dir", run_dir)
+        assert "iteration 0" in resumed.stdout
+        assert check_run(run_dir).size == 24
+        after = recorded()
+        assert all(after[rel]["sha256"] == e["sha256"] and after[rel]["time"] == e["time"]
+                   for rel, e in before.items())  # what the elements recorded was kept, not solved again
+        states = squeue_states()
+        assert not [j for j in left if states.get(j) in ("RUNNING", "PENDING")]
+        assert len(list(logs.glob("*_submission.sh"))) <= 2
+        # (the killed orchestrator's claims folder goes with the next submission's clean-up of its leftovers)
+
+
+def test_pull_mode_a_timed_out_shard_cancels_its_element(tmp_path, tiny_config, slurm, monkeypatch):
+    """execution.shard_timeout_s in pull mode: shard 1 sleeps past it; the element solving it is
+    cancelled (nothing else would stop it), the other shards land, shard 1 is reported as timed out."""
+    from orchestrator.dispatch import DispatchError
+
+    cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=3, execution={"executor": "serial"})
+    ctx, out, jobs = shard_jobs(tmp_path / "run", cfg_path, 12, 3)
+    out.folder.mkdir(parents=True, exist_ok=True)  # where the workers stamp a shard's start (solve_stage makes it)
+    logs = tmp_path / "logs"
+    monkeypatch.setenv("GTL_TEST_SLOW_SHARDS", "shard_00001.parquet")
+    monkeypatch.chdir(ROOT)
+    backend = make_backend(ExecutionConfig(executor="slurm", workers=2,
+                                           options={"time": 5, "poll_s": 0.5, "folder": str(logs), "pull": True}))
+    landed = []
+    from tests.cluster_fixtures import slow_first_attempt
+
+    with logs_on_failure(logs, *slurm):
+        with pytest.raises(DispatchError, match=r"1 of 4 shards failed") as err:
+            dispatch_shards(backend, jobs, ctx.cfg.problem, lambda j, r: landed.append(j.index),
+                            show_progress=False, worker_fn=slow_first_attempt, shard_timeout_s=8)
+        assert "shard 00001: timed out" in str(err.value)
+        assert sorted(landed) == [0, 2, 3]
+        marker = out.path(1).with_name(f".{out.path(1).name}.attempted")
+        element = marker.read_text().strip()
+        wait_for(lambda: squeue_states().get(element) not in ("RUNNING", "PENDING", "COMPLETING"), 30,
+                 f"element {element} to be cancelled")
+        assert squeue_states().get(element, "CANCELLED") == "CANCELLED"

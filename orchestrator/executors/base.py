@@ -32,9 +32,11 @@ WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 
 def settle(fn, *args) -> None:
     """Set a future's state unless another thread (a poller, a callback, shutdown) already did."""
+    from concurrent.futures import InvalidStateError
+
     try:
         fn(*args)
-    except RuntimeError:  # InvalidStateError is a RuntimeError: already done or cancelled
+    except (RuntimeError, InvalidStateError):  # already done or cancelled (InvalidStateError is no RuntimeError)
         pass
 
 
