@@ -21,7 +21,11 @@ simulation/balance.py with its default gains) unless --controller NAME=SPEC give
 controller with the fall-free count and its 95% Clopper-Pearson interval, and the walks on which
 the controllers disagree or all fall (with whether the plan of the step it fell in converged).
 --repeat-first executes each walk's first plan --steps times instead (the same solves, no task
-change): what the controller does with one periodic plan.
+change): what the controller does with one periodic plan. --walk-plan fallback | full executes the
+walks as simulation/walk_plan.py plans them from the same periodic optima (a failed solve replaced by
+a continuation, the nearest solvable task or the previous step; 'full' adds transition steps where
+the task changes), also kept in DIR; 'periodic' (default) executes the periodic optima as solved,
+failed ones included (the earlier measurement).
 """
 from __future__ import annotations
 
@@ -200,6 +204,44 @@ def planned_walks(config: str, walks: int, steps: int, seed: int, plans_dir: Pat
     return out
 
 
+def walk_plans(config: str, recs: list[dict], seed: int, plans_dir: Path, mode: str, log=print) -> list[dict]:
+    """Each walk's executed steps by simulation/walk_plan.py from its cached periodic optima (mode
+    'fallback': failed solves replaced; 'full': and transition steps), kept in plans_dir too."""
+    import pickle
+
+    from gtl_pipeline.config import load_config
+    from gtl_pipeline.simulation.walk_plan import WalkPlanner, plan_summary
+
+    wp, out = None, []
+    for i, rec in enumerate(recs):
+        f = plans_dir / f"walkplan_{mode}_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.pkl"
+        if f.is_file():
+            new = pickle.loads(f.read_bytes())
+            if new["tasks"] != rec["tasks"]:
+                raise SystemExit(f"{f}: its tasks are not this walk's: remove it")
+        else:
+            periodic = rec["steps"]
+            fb = plans_dir / f"walkplan_fallback_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.pkl"
+            if mode == "full" and fb.is_file():  # the fallbacks are the same (they follow the periodic steps)
+                periodic = pickle.loads(fb.read_bytes())["steps"]
+            wp = wp or WalkPlanner(load_config(config).make_problem(), fallback=True, transitions=mode == "full")
+            t0, c0, n0 = time.perf_counter(), time.process_time(), len(wp.cpu_s)
+            steps = wp.plan_walk(rec["tasks"], periodic=periodic)
+            new = {"tasks": rec["tasks"], "steps": steps, "cpu_s": wp.cpu_s[n0:], "summary": plan_summary(steps)}
+            f.write_bytes(pickle.dumps(new))
+            log(f"walk {i}: {mode} plan {new['summary']}, {sum(new['cpu_s']):.1f} solver CPU s "
+                f"({time.process_time() - c0:.1f} CPU s, {time.perf_counter() - t0:.0f} s wall), "
+                f"load {os.getloadavg()[0]:.1f}", flush=True)
+        out.append(new)
+    return out
+
+
+def _plan_note(steps) -> str:
+    fb = [f"{k}:{s.fallback}" for k, s in enumerate(steps) if s.fallback]
+    tr = sum(bool(s.transition) for s in steps)
+    return (f"; transitions {tr}" if tr else "") + (f"; fallbacks {', '.join(fb)}" if fb else "")
+
+
 def balance(args) -> None:
     from gtl_pipeline.simulation.balance import BalanceFeedback
     from gtl_pipeline.simulation.metrics import summarise, walk_metrics
@@ -207,6 +249,8 @@ def balance(args) -> None:
     from gtl_pipeline.simulation.walk import simulate_walk
 
     recs = planned_walks(args.config, args.walks, args.steps, args.seed, Path(args.plans), args.vary)
+    if args.walk_plan != "periodic":
+        recs = walk_plans(args.config, recs, args.seed, Path(args.plans), args.walk_plan)
     if args.solve_only:
         return
     if args.repeat_first:  # each walk's first plan, repeated: the same solves, no task change
@@ -219,17 +263,21 @@ def balance(args) -> None:
         for i, rec in enumerate(recs):
             sim = SimModel.build(morphology_of(rec["tasks"][0]))
             c0 = time.process_time()
-            log = simulate_walk(sim, rec["steps"], balance=BalanceFeedback(sim, gains))
+            log = simulate_walk(sim, rec["steps"], balance=BalanceFeedback(sim, gains),
+                                execute_unconverged=args.walk_plan == "periodic")
             m = walk_metrics(log)
             m.update(walk=i, steps_planned=len(rec["steps"]), sim_cpu_s=time.process_time() - c0,
                      plans_converged=sum(bool(s.converged) for s in rec["steps"]),
+                     plans_fallback=[s.fallback for s in rec["steps"]],
+                     plans_transition=sum(bool(s.transition) for s in rec["steps"]),
                      fell_in_step_converged=(bool(rec["steps"][m["steps_completed"]].converged)
                                              if m["fell"] and m["steps_completed"] < len(rec["steps"]) else None))
             rows.append(m)
             print(f"{name} walk {i}: {'FELL in step ' + str(m['steps_completed'] + 1) if m['fell'] else 'walked'}; "
                   f"tracking p95 {m['tracking_p95_rad']:.4f} rad (servo {m['servo_p95_rad']:.4f}, correction "
                   f"{m['correction_p95_rad']:.4f}); CoP at the edge {100 * m['cop_at_edge']:.1f}%; speed ratio "
-                  f"{m['speed_ratio']:.3f}; plans converged {m['plans_converged']}/{len(rec['steps'])}", flush=True)
+                  f"{m['speed_ratio']:.3f}; plans converged {m['plans_converged']}/{len(rec['steps'])}"
+                  f"{_plan_note(rec['steps'])}", flush=True)
         results[name] = {"spec": spec, "gains": vars(gains), "summary": summarise(rows), "walks": rows}
     print(f"\n| controller | walks without a fall | 95% interval | tracking p95 vs plan [rad] (median) | "
           "servo p95 [rad] | correction p95 [rad] | CoP at the edge (median) | speed ratio (median) | "
@@ -283,6 +331,10 @@ def main(argv=None) -> None:
     b.add_argument("--repeat-first", action="store_true",
                    help="execute each walk's first plan --steps times (no task change; the same solves)")
     b.add_argument("--controller", action="append", help="NAME=off|default|key:value,... (repeatable)")
+    b.add_argument("--walk-plan", choices=("periodic", "fallback", "full"), default="periodic",
+                   help="periodic: the tasks' periodic optima as solved, failed solves executed (the earlier "
+                        "measurement); fallback: failed solves replaced (simulation/walk_plan.py); full: and "
+                        "transition steps between tasks")
     b.add_argument("--out")
     args = ap.parse_args(argv)
     {"compare": compare, "fixture": fixture, "balance": balance}[args.cmd](args)

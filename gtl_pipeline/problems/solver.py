@@ -201,17 +201,20 @@ class ProblemSolver:
 
     def solve(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
               x0: np.ndarray | None = None, warm: SolveResult | Iterate | None = None, warm_duals: bool = False,
-              start: str | None = None, max_iter: int | None = None) -> SolveResult:
+              start: str | None = None, max_iter: int | None = None,
+              bounds: tuple | None = None) -> SolveResult:
         """Solve one task. x0 overrides the cold guess; `warm` + `warm_duals` reuses primal and dual values.
 
         The original NLP unless rho > 0 with targets (the guided one). `max_iter`: a bounded budget
         (a repair of a prediction: a few iterations of the original NLP from it); the result is what
         the solver holds when the budget runs out (status Maximum_Iterations_Exceeded, outcome
-        'failed'), so its X can still be validated."""
+        'failed'), so its X can still be validated. `bounds`: (lbw, ubw, lbg, ubg) instead of the
+        transcription's for this task (the same NLP with some variables fixed or some rows released:
+        a walking transition step between two periodic steps, simulation/walk_plan.py)."""
         tau = np.asarray(tau, float).ravel()
         guided = Z_X is not None and rho > 0
         pvec = self.parameters(tau, Z_X, Z_T, lam_X, lam_T, rho, gamma)
-        lbw, ubw, lbg, ubg = self.tr.bounds(tau)
+        lbw, ubw, lbg, ubg = self.tr.bounds(tau) if bounds is None else bounds
         args = {"p": pvec if guided else tau, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
         kind = None
         if warm is not None and warm.w is not None:

@@ -23,9 +23,11 @@ def run_walk(tasks: Sequence[dict], source: Callable[[dict], PlannedStep], *, co
              controller_gains: dict | None = None, sim_cache: dict | None = None,
              balance: BalanceGains | None = None) -> tuple[WalkLog, dict, SimModel]:
     """Plan every step of one task sequence with `source`, then simulate the walk (joint tracking,
-    plus the balance feedback of `balance.py` with these gains unless None)."""
+    plus the balance feedback of `balance.py` with these gains unless None). A source with a
+    `plan_walk(tasks)` (OptimumSource) plans the walk as a whole (fallbacks, transitions); a failed
+    solve is executed only where the source says so (`allow_unconverged`)."""
     t0 = time.perf_counter()
-    steps = [source(t) for t in tasks]
+    steps = source.plan_walk(tasks) if hasattr(source, "plan_walk") else [source(t) for t in tasks]
     plan_s = time.perf_counter() - t0
     morph = morphology_of(tasks[0])
     key = repr(sorted((k, repr(v)) for k, v in morph.items()))
@@ -38,8 +40,10 @@ def run_walk(tasks: Sequence[dict], source: Callable[[dict], PlannedStep], *, co
             sim_cache[key] = sim
     ctrl = JointTracker.default(sim, **(controller_gains or {}))
     t1 = time.perf_counter()
-    log = simulate_walk(sim, steps, ctrl, balance=None if balance is None else BalanceFeedback(sim, balance))
+    log = simulate_walk(sim, steps, ctrl, balance=None if balance is None else BalanceFeedback(sim, balance),
+                        execute_unconverged=bool(getattr(source, "allow_unconverged", True)))
     m = walk_metrics(log, cop_margin=cop_margin)
     m.update(steps_planned=len(steps), plan_wall_s=plan_s, sim_wall_s=time.perf_counter() - t1,
-             plans_converged=[s.converged for s in steps])
+             plans_converged=[s.converged for s in steps],
+             plans_fallback=[s.fallback for s in steps], plans_transition=[bool(s.transition) for s in steps])
     return log, m, sim

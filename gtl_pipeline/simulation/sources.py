@@ -2,7 +2,8 @@
 
 Each source turns one task dict into a `PlannedStep`:
 - `OptimumSource`: a cold solve of the original NLP with the project's solver (the reference that
-  should walk; a solve that does not converge is still executed and recorded as not converged).
+  should walk); whole walks through `walk_plan.WalkPlanner` (fallbacks for failed solves,
+  transition steps between tasks).
 - `PlannerSource`: `Planner.plan(task, repair=..., repair_iterations=K)`: the network's prediction
   with the torques and base motion at its lifted guess, or its bounded repair.
 """
@@ -11,33 +12,39 @@ from __future__ import annotations
 import time
 from typing import Mapping
 
-import numpy as np
-
 from .walk import PlannedStep
 
 
 class OptimumSource:
-    name = "optimum"
+    """The optimum of each task. A walk (`plan_walk`, what `runner.run_walk` calls) is planned by
+    `walk_plan.WalkPlanner`: a failed solve falls back (continuation from the previous step, the
+    nearest solvable task, or the previous step repeated) and a task change gets a transition
+    step; `fallback=False, transitions=False` executes the tasks' periodic optima as solved."""
 
-    def __init__(self, problem):
+    name = "optimum"
+    allow_unconverged = False  # the executor refuses a failed solve (walk.UnconvergedPlan)
+
+    def __init__(self, problem, fallback: bool = True, transitions: bool = True):
+        from .walk_plan import WalkPlanner
+
         self.problem = problem
-        self._solver = None
-        self.cpu_s: list[float] = []
-        self._memo: dict[tuple, PlannedStep] = {}  # a walk that repeats a task solves it once
+        self.walks = WalkPlanner(problem, fallback=fallback, transitions=transitions)
+
+    @property
+    def cpu_s(self) -> list[float]:
+        return self.walks.cpu_s
 
     def __call__(self, task: Mapping[str, float]) -> PlannedStep:
-        if self._solver is None:
-            self._solver = self.problem.build()
-        tau = np.array([float(task[n]) for n in self.problem.task_space.names])
-        key = tuple(tau.tolist())
-        if key not in self._memo:
-            res = self._solver.solve(tau)
-            self.cpu_s.append(res.solve_time_s)
-            self._memo[key] = PlannedStep.from_solution(task, res, source=self.name)
-        return self._memo[key]
+        """The task's periodic optimum, a cold solve (memoised: a walk that repeats a task solves it once)."""
+        return self.walks.periodic(task)
+
+    def plan_walk(self, tasks) -> list[PlannedStep]:
+        return self.walks.plan_walk(tasks)
 
 
 class PlannerSource:
+    allow_unconverged = True  # a bounded repair is executed as it ends: the repair itself is what is measured
+
     def __init__(self, planner, repair: bool = False, repair_iterations: int = 5, name: str | None = None):
         self.planner, self.repair, self.K = planner, bool(repair), int(repair_iterations)
         self.name = name or ("repaired" if repair else "predicted")

@@ -38,6 +38,11 @@ CONTACT_MIN_FORCE = 20.0  # N: a sole carrying less is not in contact (no CoP)
 TOUCHDOWN_LOAD = 0.2  # fraction of the weight on the swing sole that counts as its touchdown
 
 
+class UnconvergedPlan(ValueError):
+    """A step whose NLP solve did not converge was given to the executor (walk_plan.plan_walk
+    replaces such steps; `execute_unconverged=True` runs them anyway, as a measurement of them)."""
+
+
 @dataclass(frozen=True)
 class PlannedStep:
     """One left-stance step to execute; see the module docstring."""
@@ -49,6 +54,15 @@ class PlannedStep:
     base_v0: np.ndarray | None = None  # [6] planned base twist at t = 0 (base frame: v, omega)
     source: str = ""
     converged: bool | None = None  # the plan is an NLP solution (None: a raw prediction)
+    # what walk_plan.plan_walk did (defaults: a step planned as asked)
+    requested: Mapping[str, float] | None = None  # the task asked for, where the plan is another one's
+    fallback: str = ""  # '' | 'continuation' | 'nearest alpha=...' | 'repeat' | 'none' | '...; transition failed'
+    transition: bool = False  # a transition step: starts where the previous step ends, ends on its task's orbit
+
+    def with_record(self, **kw) -> "PlannedStep":
+        from dataclasses import replace
+
+        return replace(self, **kw)
 
     @classmethod
     def from_step(cls, step, source: str = "") -> "PlannedStep":
@@ -150,7 +164,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                   switch_on_contact: float | None = None, balance=None,
                   push: tuple[float, float, float, float] | None = None, late_touchdown: float = 0.0,
                   descent_speed: float = 0.15, transition: str = "position",
-                  touchdown_load: float = TOUCHDOWN_LOAD) -> WalkLog:
+                  touchdown_load: float = TOUCHDOWN_LOAD, execute_unconverged: bool = False) -> WalkLog:
     """Execute `steps` one after the other (mirrored on odd steps); see the module docstring.
 
     balance: a `balance.BalanceFeedback` whose joint-target corrections are added to the tracker's
@@ -165,11 +179,17 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     'phase' blends each step in from the previous task's own next step (its periodic continuation,
     which meets where the last step ended) over the first `blend` of the phase: positions,
     velocities, torques and the phase rate (1/T_old -> 1/T_new) alike (no better on the tuning
-    walks, docs/simulation.md)."""
+    walks, docs/simulation.md).
+    execute_unconverged: a step whose solve did not converge (converged False) raises
+    `UnconvergedPlan` unless this is True (raw predictions, converged None, are executed)."""
     import mujoco
 
     if not steps:
         raise ValueError("no steps to simulate")
+    bad = [k for k, s in enumerate(steps) if s.converged is False]
+    if bad and not execute_unconverged:
+        raise UnconvergedPlan(f"steps {bad} of the walk are solves that did not converge: plan the walk with "
+                              "simulation.walk_plan.plan_walk (it falls back), or pass execute_unconverged=True")
     controller = controller or JointTracker.default(sim)
     m = sim.mj
     controller.configure(sim)

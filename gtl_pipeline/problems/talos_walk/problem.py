@@ -121,6 +121,9 @@ OPTIONS = {
                                  # inverse dynamics of the interpolant, as the validator computes it)
     "limit_margin": 0.97,        # fraction of the URDF velocity / torque limits used in the NLP
     "position_limit_margin": None,  # rad, the NLP's joint range is the URDF one shrunk by this at both ends
+    "corner_margin": 0.0,        # m, the swing sole's corners at least this far above the terrain line at the
+                                 # interior knots (and midpoints), faded out over the last 10% of the step
+                                 # (profile.corner_margin_profile): room for the tracking error of an executed swing
     "posture_weight": None,      # posture regulariser towards half-sitting (units of effort * torque_ref^2)
     "torque_ref": 100.0,         # N m, scale converting the posture term to torque^2 units
     "motor_constants": None,     # 'effort_limit': per-joint K_j proportional to the URDF effort limit
@@ -203,7 +206,7 @@ class TalosWalkProblem(Problem):
                     "T_scale", "cost_scale", "effort_coefficient"):
             _positive(opts, key)
         for key in ("posture_weight", "accel_weight", "jerk_weight", "cop_margin", "impact_weight", "min_impulse",
-                    "position_limit_margin"):
+                    "position_limit_margin", "corner_margin"):
             _positive(opts, key, allow_zero=True)
         _positive(opts, "yaw_torque_mu", allow_none=True)
         for key in ("impulse_cop", "interior_points", "interior_wrench", "interior_torque", "store_cost_terms"):

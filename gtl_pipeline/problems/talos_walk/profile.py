@@ -28,3 +28,10 @@ def swing_profile(s, clearance, step_height=0.0, apex_timing=0.5):
             else math.log(0.5) / math.log(apex_timing)
         w = ca.exp(gamma * math.log(max(float(s), 1e-300))) if isinstance(s, (int, float)) else ca.exp(gamma * ca.log(s))
     return line, line + clearance * (4 * w * (1 - w)) ** 2
+
+
+def corner_margin_profile(s: float, margin: float, fade: float = 0.1) -> float:
+    """Lower bound [m] of the swing sole's corner heights above the terrain line at phase s (option
+    corner_margin): the margin, faded linearly to 0 over the last `fade` of the step (the sole
+    lands flat at s = 1)."""
+    return float(margin) * min(1.0, max(0.0, (1.0 - float(s)) / fade))

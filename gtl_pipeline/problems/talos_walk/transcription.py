@@ -27,7 +27,7 @@ from gtl_pipeline.problems.schemes import get_scheme, sample_grid
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import mirror_joints_casadi
 
-from .profile import swing_profile
+from .profile import corner_margin_profile, swing_profile
 
 NJ = 12
 
@@ -181,6 +181,7 @@ def transcribe(pb) -> Transcription:
 
     # ---------------------------------------------------------------- rows, in the earlier order
     wl = pb.wrench_constraints(ca.SX.sym("f", 6)).numel()
+    cm = float(o.get("corner_margin", 0.0) or 0.0)
     mu_rows = float(o["min_normal_force"])
     vmax, wmax = float(o["max_landing_speed"]), float(o["max_landing_angular_speed"])
     for k in range(N + 1):
@@ -198,7 +199,7 @@ def transcribe(pb) -> Transcription:
         R("yaw", -sin_yaw, sin_yaw, "pelvis_yaw")
         if 0 < k < N:
             R("clearance", 0, inf, "clearance")
-            R("corners", 0, inf, "sole_corners_above_terrain")
+            R("corners", corner_margin_profile(k / N, cm), inf, "sole_corners_above_terrain")
             R("separation", -inf, -sep, "foot_separation")
         if k == 0:
             R("lift", 0, inf, "trailing_foot_lift")
@@ -235,7 +236,7 @@ def transcribe(pb) -> Transcription:
             R("q_mid", q_lo_m, q_hi, "joint_position_limit_midpoint")
             R("v_mid", -v_max, v_max, "joint_velocity_limit_midpoint")
             R("clearance", 0, inf, "clearance_midpoint")
-            R("corners", 0, inf, "sole_corners_above_terrain_midpoint")
+            R("corners", corner_margin_profile((k + 0.5) / N, cm), inf, "sole_corners_above_terrain_midpoint")
             R("separation", -inf, -sep, "foot_separation_midpoint")
             R("tilt", 0, inf, "pelvis_tilt_midpoint")
             R("yaw", -sin_yaw, sin_yaw, "pelvis_yaw_midpoint")

@@ -1,0 +1,149 @@
+"""Walks of the optimum as simulation/walk_plan.py plans them: a failed solve is never executed
+blindly (the executor refuses it, the planner falls back and records it), and a task change gets a
+transition step that starts where the previous step ends and ends on the new task's periodic orbit.
+Reduced walking problem (8 knots, as tests/test_talos_walk.py); real solves, no stand-ins."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gtl_pipeline.problems.talos_walk import TalosWalkProblem
+from gtl_pipeline.robots.mirror import mirror_q
+from gtl_pipeline.simulation.walk import PlannedStep
+from gtl_pipeline.simulation.walk_plan import PERIODIC_ROWS, WalkPlanner, plan_summary, transition_bounds
+
+CONFIG = {"name": "talos_walk", "knots": 8, "L_T": 50}
+FIXTURE = Path(__file__).parent / "data" / "walk_centre_optimum.npz"
+
+
+def _centre(pb, **changes):
+    t = dict(zip(pb.task_space.names, 0.5 * (pb.task_space.low + pb.task_space.high)))
+    t.update(step_height=0.0, ground_slope=0.0, **changes)
+    return t
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return WalkPlanner(TalosWalkProblem(CONFIG))
+
+
+def test_the_executor_refuses_a_failed_solve():
+    pytest.importorskip("mujoco")
+    from gtl_pipeline.simulation.model import SimModel, morphology_of
+    from gtl_pipeline.simulation.walk import UnconvergedPlan, simulate_walk
+
+    z = np.load(FIXTURE)
+    tau = dict(zip([str(n) for n in z["param_names"]], z["tau"].tolist()))
+    good = PlannedStep(tau=tau, X=z["X"], T=float(z["T"]), U=z["U"], base_v0=z["extra_base_v"][0], converged=True)
+    bad = good.with_record(converged=False)
+    sim = SimModel.build(morphology_of(tau))
+    with pytest.raises(UnconvergedPlan, match=r"steps \[1\]"):
+        simulate_walk(sim, [good, bad])
+    log = simulate_walk(sim, [bad], execute_unconverged=True)  # only when asked: a measurement of that plan
+    assert log.steps_completed == 1
+
+
+def test_transition_bounds_fix_both_ends_and_release_periodicity():
+    pb = TalosWalkProblem(CONFIG)
+    tr = pb.transcribe()
+    t = _centre(pb)
+    tau = np.array([t[n] for n in pb.task_space.names])
+    rng = np.random.default_rng(0)
+    lbw0, ubw0, lbg0, ubg0 = tr.bounds(tau)
+    finite = np.isfinite(lbw0) & np.isfinite(ubw0)
+    w_mid = pb.split_numeric(np.where(finite, 0.5 * (np.where(finite, lbw0, 0) + np.where(finite, ubw0, 0)), 0.0))
+    start = np.concatenate([w_mid["q"][:, 0], rng.uniform(-0.1, 0.1, 12)])
+    end = np.concatenate([mirror_q(w_mid["q"][:, -1]), rng.uniform(-0.1, 0.1, 12)])
+    lbw, ubw, lbg, ubg = transition_bounds(pb, tr, tau, start, end)
+    lo, hi = pb.split_numeric(lbw), pb.split_numeric(ubw)
+    for part in (lo, hi):
+        np.testing.assert_allclose(part["q"][:, 0], start[:12])
+        np.testing.assert_allclose(part["v"][:, 0], start[12:])
+        np.testing.assert_allclose(part["q"][:, -1], mirror_q(end[:12]))  # the next step starts at mirror(q_N)
+        np.testing.assert_allclose(part["vplus"].ravel()[6:], mirror_q(end[12:]))
+    changed = np.flatnonzero((lbw != lbw0) | (ubw != ubw0))
+    assert len(changed) == 48  # q0, v0, q_N, v+ joints: nothing else
+    rows = [(a, b) for name, a, b in tr.constraint_groups if name in PERIODIC_ROWS]
+    assert sum(b - a for a, b in rows) == 24
+    free = np.zeros(len(lbg), bool)
+    for a, b in rows:
+        free[a:b] = True
+    assert np.all(np.isinf(lbg[free])) and np.all(np.isinf(ubg[free]))
+    np.testing.assert_array_equal(lbg[~free], lbg0[~free])
+    np.testing.assert_array_equal(ubg[~free], ubg0[~free])
+
+
+@pytest.mark.slow  # walking solves
+def test_a_task_change_gets_a_transition_step_that_joins_both_orbits(planner):
+    pb = planner.problem
+    a = _centre(pb, step_length=0.12, duration=0.95)
+    b = _centre(pb, step_length=0.16, duration=0.80)
+    steps = planner.plan_walk([a, b, b])
+    pa, pbb = planner.periodic(a), planner.periodic(b)
+    assert pa.converged and pbb.converged
+    assert not steps[0].transition and steps[2] is pbb  # the same task again: its periodic optimum
+    t = steps[1]
+    assert t.transition and t.converged and t.tau == b and t.T == pytest.approx(b["duration"])
+    np.testing.assert_allclose(t.X[0], pa.X[0], atol=1e-6)  # starts where step 0 ends (a's orbit)
+    # ends where b's periodic step ends: its own start mirrored (joints, pre-impact positions)
+    np.testing.assert_allclose(t.X[-1, :12], pbb.X[-1, :12], atol=1e-6)
+    assert np.max(np.abs(pa.X[0] - pbb.X[0])) > 1e-2  # the periodic optima alone would not meet
+    assert plan_summary(steps)["transitions"] == 1
+
+
+@pytest.mark.slow  # walking solves
+def test_a_failed_solve_falls_back_and_says_so(planner):
+    pb, solver = planner.problem, planner.solver
+    a = _centre(pb, step_length=0.12, duration=0.95)
+    b = _centre(pb, step_length=0.15, duration=0.85)
+    tau_b = np.array([b[n] for n in pb.task_space.names])
+    failed = solver.solve(tau_b, max_iter=3)  # a real solve stopped before convergence
+    assert not failed.success
+    p_fail = PlannedStep.from_solution(b, failed)
+    wp = WalkPlanner(pb, transitions=False)
+    wp._solver = solver  # the same built NLP
+    steps = wp.plan_walk([a, b], periodic=[planner.periodic(a), p_fail])
+    s = steps[1]
+    assert s.converged and s.requested == b  # recorded: what was asked for
+    assert s.fallback == "continuation" or s.fallback.startswith("nearest")
+    if s.fallback == "continuation":
+        assert s.tau == b
+    else:  # the nearest task solved on the way from a to b
+        ta = np.array([a[n] for n in pb.task_space.names])
+        tb = np.array([s.tau[n] for n in pb.task_space.names])
+        assert np.all(np.minimum(ta, tau_b) - 1e-12 <= tb) and np.all(tb <= np.maximum(ta, tau_b) + 1e-12)
+    assert plan_summary(steps)["unconverged"] == 0
+    without = WalkPlanner(pb, fallback=False, transitions=False)
+    without._solver = solver
+    assert without.plan_walk([a, b], periodic=[planner.periodic(a), p_fail])[1] is p_fail
+
+
+def test_corner_margin_raises_the_swing_soles_corner_rows_and_fades_before_touchdown():
+    from gtl_pipeline.problems.talos_walk.profile import corner_margin_profile
+
+    assert corner_margin_profile(0.5, 0.005) == 0.005 and corner_margin_profile(0.9, 0.005) == pytest.approx(0.005)
+    assert corner_margin_profile(0.95, 0.005) == pytest.approx(0.0025) and corner_margin_profile(1.0, 0.005) == 0.0
+    base = TalosWalkProblem(CONFIG).transcribe()
+    pb = TalosWalkProblem({**CONFIG, "corner_margin": 0.005})
+    tr = pb.transcribe()
+    t = _centre(pb)
+    tau = np.array([t[n] for n in pb.task_space.names])
+    lbg0, lbg = base.bounds(tau)[2], tr.bounds(tau)[2]
+    groups = {name: [] for name, _, _ in tr.constraint_groups}
+    for name, a, b in tr.constraint_groups:
+        groups[name].append((a, b))
+    knots = [lbg[a:b] for a, b in groups["sole_corners_above_terrain"]]  # interior knots 1..N-1, 4 corners each
+    N = pb.N
+    assert len(knots) == N - 1
+    for k, rows in enumerate(knots, start=1):
+        np.testing.assert_allclose(rows, corner_margin_profile(k / N, 0.005))
+    mids = [lbg[a:b] for a, b in groups["sole_corners_above_terrain_midpoint"]]
+    for k, rows in enumerate(mids):
+        np.testing.assert_allclose(rows, corner_margin_profile((k + 0.5) / N, 0.005))
+    other = np.ones(len(lbg), bool)
+    for name in ("sole_corners_above_terrain", "sole_corners_above_terrain_midpoint"):
+        for a, b in groups[name]:
+            other[a:b] = False
+    np.testing.assert_array_equal(lbg[other], lbg0[other])  # nothing else changes
