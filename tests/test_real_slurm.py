@@ -30,6 +30,27 @@ def _config(tiny_config, n_tasks=12, shard_size=4, execution=SLURM):
     return tiny_config(gtl={"n_tasks": n_tasks, "shard_size": shard_size}, training=TRAIN, execution=execution)
 
 
+
+def _scancel_when_started(output, what: str):
+    """In a thread: wait until the job solving `output` has written its id beside it (the
+    `.attempted` marker of slow_first_attempt), check it runs, scancel it. Returns (thread, cancelled):
+    cancelled gets the job id, or the exception that stopped the thread."""
+    import threading
+
+    cancelled = []
+
+    def cancel():
+        marker = output.with_name(f".{output.name}.attempted")
+        wait_for(lambda: marker.exists() and marker.read_text(), 120, what)
+        job = marker.read_text().strip()  # the array element (ARRAYID_TASKID) running that shard
+        assert squeue_states().get(job) == "RUNNING", (job, squeue_states())
+        subprocess.run(["scancel", job], check=True)
+        cancelled.append(job)
+
+    thread = threading.Thread(target=lambda: _catch(cancel, cancelled), daemon=True)
+    thread.start()
+    return thread, cancelled
+
 def test_plain_submit_script_through_sbatch_completes_an_iteration(tmp_path, tiny_config, slurm):
     cfg_path, _ = _config(tiny_config, n_tasks=12, shard_size=6)  # two elements: one wave on the 2 CPUs
     run_dir = tmp_path / "run"
@@ -63,22 +84,9 @@ def test_a_cancelled_element_is_resent_and_a_timed_out_one_requeued(tmp_path, ti
     monkeypatch.chdir(ROOT)  # the jobs import tests.cluster_fixtures from their working directory
     backend = make_backend(ExecutionConfig(executor="slurm", workers=2,
                                            options={"time": 1, "poll_s": 0.5, "folder": str(logs)}))
-    cancelled = []
-
-    def cancel_shard_1():
-        marker = out.path(1).with_name(f".{out.path(1).name}.attempted")
-        wait_for(lambda: marker.exists() and marker.read_text(), 120, "shard 1's job to start")
-        job = marker.read_text().strip()  # the array element running shard 1 (it wrote its id there)
-        assert squeue_states().get(job) == "RUNNING", (job, squeue_states())
-        subprocess.run(["scancel", job], check=True)
-        cancelled.append(job)
-
-    import threading
-
     from tests.cluster_fixtures import slow_first_attempt
 
-    thread = threading.Thread(target=lambda: _catch(cancel_shard_1, cancelled), daemon=True)
-    thread.start()
+    thread, cancelled = _scancel_when_started(out.path(1), "shard 1's job to start")
     landed = []
     with logs_on_failure(logs, *slurm):
         dispatch_shards(backend, jobs, ctx.cfg.problem, lambda j, r: (out.record(r["output"], r["rows"]),
@@ -176,22 +184,9 @@ def test_pull_mode_a_cancelled_element_s_shards_are_finished_by_the_resend(tmp_p
     monkeypatch.chdir(ROOT)  # the jobs import tests.cluster_fixtures from their working directory
     backend = make_backend(ExecutionConfig(executor="slurm", workers=2,
                                            options={"time": 5, "poll_s": 0.5, "folder": str(logs), "pull": True}))
-    cancelled = []
-
-    def cancel_shard_1():
-        marker = out.path(1).with_name(f".{out.path(1).name}.attempted")
-        wait_for(lambda: marker.exists() and marker.read_text(), 120, "shard 1's element to start it")
-        job = marker.read_text().strip()  # the element solving shard 1 (ARRAYID_TASKID)
-        assert squeue_states().get(job) == "RUNNING", (job, squeue_states())
-        subprocess.run(["scancel", job], check=True)
-        cancelled.append(job)
-
-    import threading
-
     from tests.cluster_fixtures import slow_first_attempt
 
-    thread = threading.Thread(target=lambda: _catch(cancel_shard_1, cancelled), daemon=True)
-    thread.start()
+    thread, cancelled = _scancel_when_started(out.path(1), "shard 1's element to start it")
     landed = []
     with logs_on_failure(logs, *slurm):
         reports = dispatch_shards(backend, jobs, ctx.cfg.problem, lambda j, r: landed.append(j.index),
