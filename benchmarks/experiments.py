@@ -75,15 +75,20 @@ def table2(a, base):
 
     root = Path(a.root)
     for method, extra in (("gtl0", {}), ("gtl", {"alpha": a.alpha})):
+        if method not in a.methods:
+            continue
         names = []
         for seed in a.seeds:
             name = f"{method}_N{a.n}_rho{a.rho:g}_seed{seed}"
             cfg = _config(base, root, name, gtl={"method": method, "n_tasks": a.n, "rho": a.rho, "seed": seed,
                                                  "max_iterations": a.iterations, **extra},
                           training={"seed": seed})
-            first = root / f"gtl0_N{a.n}_rho{a.rho:g}_seed{seed}"  # same problem and test split: reuse its optima
+            # Every run has the same problem and test split: the test tasks' optima are solved once,
+            # by the first run evaluated, and copied by the others (adopt_originals checks the tasks).
+            first = next((root / f"gtl0_N{a.n}_rho{a.rho:g}_seed{s}" for s in a.seeds
+                          if (root / f"gtl0_N{a.n}_rho{a.rho:g}_seed{s}" / "evaluation").is_dir()), None)
             _run(root, name, cfg, a.iterations, control=method in a.control_for,
-                 originals_from=first if method != "gtl0" and (first / "evaluation").is_dir() else None)
+                 originals_from=first if first is not None and first.name != name else None)
             names.append(root / name)
         md = write_report(names, root / f"report_{method}_N{a.n}", n_sweep=a.sweep, show_progress=False)
         print(f"{method}: {md}")
@@ -279,7 +284,7 @@ def main():
     ap.add_argument("--sweep", type=int, default=101)
     ap.add_argument("--threads", type=int, default=2, help="regression-curve, training-seeds: torch threads")
     ap.add_argument("--methods", nargs="+", default=["gtl0", "gtl"], choices=["gtl0", "gtl"],
-                    help="training-seeds: the runs (of --n, --rho, first --seeds) to retrain")
+                    help="table2: the methods run; training-seeds: the runs (of --n, --rho, first --seeds) to retrain")
     ap.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2], help="training-seeds: training seeds")
     ap.add_argument("--control-for", nargs="+", default=["gtl0", "gtl"], choices=["gtl0", "gtl"],
                     help="table2: methods whose runs train and evaluate the equal-data Regression control "
