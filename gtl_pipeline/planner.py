@@ -326,9 +326,19 @@ class Planner:
         import casadi as ca
 
         tr = self.problem.transcribe()
-        self._extra_names = list(tr.extras)
-        self._outputs_fn = ca.Function("plan_outputs", [tr.w, tr.tau],
-                                       [tr.X_samples, tr.T, tr.U_samples, *[tr.extras[k] for k in self._extra_names]])
+        if tr.outputs is not None:
+            # the problem's own per-sample output Function (the walking problem's mapped samples): the
+            # inlined SX of the samples (tr.X_samples, tr.extras: lazy there) is then never expanded
+            names = tr.outputs.name_out()
+            self._extra_names = [n[len("extra_"):] for n in names if n.startswith("extra_")]
+            w, tau = ca.MX.sym("w", tr.outputs.size_in("w")), ca.MX.sym("tau", tr.outputs.size_in("tau"))
+            out = tr.outputs.call({"w": w, "tau": tau})
+            self._outputs_fn = ca.Function("plan_outputs", [w, tau], [out["X_samples"], out["T"], out["U_samples"],
+                                           *[out[f"extra_{k}"] for k in self._extra_names]])
+        else:
+            self._extra_names = list(tr.extras)
+            self._outputs_fn = ca.Function("plan_outputs", [tr.w, tr.tau], [tr.X_samples, tr.T, tr.U_samples,
+                                           *[tr.extras[k] for k in self._extra_names]])
         # One evaluation now: a problem's lift may build its own functions on first use (seconds), which
         # belongs to loading, not to the first plan.
         centre = 0.5 * (self.low + self.high) if self.low is not None else \
