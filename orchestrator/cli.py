@@ -326,14 +326,42 @@ def evaluate(run_dir, no_control, as_json, split, originals_from):
               help="Output folder (default: RUN_DIR/report of the first run).")
 @click.option("--sweep", "n_sweep", default=101, show_default=True, type=click.IntRange(3, 2000),
               help="Tasks along the continuity sweep (solved once, then reused).")
+@click.option("--sweep-param", default=None, metavar="NAME",
+              help="Task parameter of the continuity sweep (default: the problem's).")
+@click.option("--sweep-range", nargs=2, type=float, default=None, metavar="LOW HIGH",
+              help="Range of the sweep, inside the declared one (default: the test split's range).")
+@click.option("--sweep-at", multiple=True, metavar="NAME=VALUE",
+              help="Fix another task parameter along the sweep (repeatable; the rest at the centre).")
+@click.option("--map", "map_params", nargs=2, default=None, metavar="PX PY",
+              help="Also draw the map of jumps over two task parameters (N^2 original + N^2 guided solves).")
+@click.option("--map-grid", default=None, type=int, metavar="N",
+              help="Cells per axis of --map (default 10, at least 2).")
 @click.option("--no-progress", is_flag=True)
 @_fail_cleanly
-def report(run_dirs, out, n_sweep, no_progress):
-    """Figures and a Markdown summary of evaluated runs (several RUN_DIRS: seeds of one setting)."""
-    from orchestrator.report import write_report
+def report(run_dirs, out, n_sweep, sweep_param, sweep_range, sweep_at, map_params, map_grid, no_progress):
+    """Figures and a Markdown summary of evaluated runs (several RUN_DIRS: seeds of one setting).
 
+    `--map PX PY` adds the map of jumps over two task parameters (fig_map2d.png): original optima,
+    the last model's guided solutions and every model's predictions on an N x N grid, with their
+    discontinuities counted. The solves are stored in the run's evaluation folder (resumable)."""
+    from orchestrator.report import MAP_GRID, write_report
+
+    at = {}
+    for item in sweep_at:
+        name, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+        if not sep or not name.strip() or number is None:
+            raise UserError(f"--sweep-at: expected NAME=VALUE with a number, got {item!r}")
+        at[name.strip()] = number
+    if map_grid is not None and map_params is None:
+        raise UserError("--map-grid: only with --map PX PY")
     with _locked_run(run_dirs[0], create=False, show_progress=not no_progress) as r:
-        path = write_report([r, *run_dirs[1:]], out, n_sweep=n_sweep)
+        path = write_report([r, *run_dirs[1:]], out, n_sweep=n_sweep, sweep_param=sweep_param,
+                            sweep_range=sweep_range, sweep_at=at, map_params=map_params,
+                            map_grid=MAP_GRID if map_grid is None else map_grid)
     click.echo(f"wrote {path}")
 
 

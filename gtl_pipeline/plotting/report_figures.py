@@ -73,3 +73,47 @@ def plot_training_curves(ax: Axes, curves: Mapping[str, tuple[Sequence[float], S
     ax.set_ylabel(ylabel)
     if curves:
         ax.legend(fontsize="small")
+
+
+def _edge_segment(rows, cols, i, j, i2, j2):
+    """The cell edge between grid cells (i, j) and (i2, j2) of a map with `rows` (y) and `cols` (x)."""
+    if i2 > i:  # neighbours along the rows: a horizontal edge
+        y = 0.5 * (rows[i] + rows[i2])
+        dx = 0.5 * (cols[1] - cols[0]) if len(cols) > 1 else 0.01
+        return [cols[j] - dx, cols[j] + dx], [y, y]
+    x = 0.5 * (cols[j] + cols[j2])
+    dy = 0.5 * (rows[1] - rows[0]) if len(rows) > 1 else 0.01
+    return [x, x], [rows[i] - dy, rows[i] + dy]
+
+
+# How a cell without a value is marked on a task map (outcome -> marker): not interpolated, not hidden.
+NO_VALUE_MARKERS = {"infeasible": "x", "failed": "+"}
+
+
+def plot_task_map(ax: Axes, rows, cols, value, ok, jumps=(), unresolved=(), row_label: str = "",
+                  col_label: str = "", cmap: str = "viridis", outcome=None, vmin=None, vmax=None):
+    """A task-space map on `ax`: `value` [len(rows), len(cols)] (rows on the y axis), cells without
+    a value (`ok` False) grey and never interpolated; with `outcome` [len(rows), len(cols)] the
+    'infeasible' cells marked x and the 'failed' ones + (black markers, a scatter each). The
+    discontinuities `jumps` [(i, j, i2, j2, ...)] are red cell edges, the `unresolved` candidates
+    dashed orange (gtl_pipeline/plotting/jumps.py). Returns the mappable (for a colorbar)."""
+    rows, cols = np.asarray(rows, float), np.asarray(cols, float)
+    ok = np.asarray(ok, bool)
+    img = np.where(ok, np.asarray(value, float), np.nan)
+    m = ax.pcolormesh(cols, rows, img, shading="nearest", cmap=cmap, vmin=vmin, vmax=vmax)
+    ax.set_facecolor("0.8")
+    if outcome is not None:
+        outcome = np.asarray(outcome)
+        for name, marker in NO_VALUE_MARKERS.items():
+            ii, jj = np.nonzero((outcome == name) & ~ok)
+            if ii.size:
+                ax.scatter(cols[jj], rows[ii], marker=marker, color="k", s=18, lw=1.0, label=name)
+    for e in jumps:
+        xs, ys = _edge_segment(rows, cols, *e[:4])
+        ax.plot(xs, ys, color="C3", lw=2.0)
+    for e in unresolved:
+        xs, ys = _edge_segment(rows, cols, *e[:4])
+        ax.plot(xs, ys, color="C1", lw=1.2, ls="--")
+    ax.set_xlabel(col_label)
+    ax.set_ylabel(row_label)
+    return m

@@ -12,6 +12,7 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
+from gtl_pipeline.plotting.report_figures import plot_task_map
 from gtl_pipeline.robots import LEG_JOINT_NAMES, SOLE_HALF_LENGTH
 from gtl_pipeline.robots.legs_model import N_JOINTS, ModelCache, WalkingModel, base_pose_from_stance
 
@@ -143,35 +144,13 @@ def trajectory_figure(X, T, tau: Mapping[str, float], U=None, extras=None) -> Fi
     return step_figure(X, T, tau, U=U, extras=extras)
 
 
-def _edge_segment(d, w, i, j, i2, j2):
-    """The cell edge between grid cells (i, j) and (i2, j2) of a map with rows d and columns w."""
-    if i2 > i:  # neighbours along d: a horizontal edge
-        y = 0.5 * (d[i] + d[i2])
-        dw = 0.5 * (w[1] - w[0]) if len(w) > 1 else 0.01
-        return [w[j] - dw, w[j] + dw], [y, y]
-    x = 0.5 * (w[j] + w[j2])
-    dd = 0.5 * (d[1] - d[0]) if len(d) > 1 else 0.01
-    return [x, x], [d[i] - dd, d[i] + dd]
-
-
 def plot_jump_map(ax: Axes, rows, cols, value, ok, jumps=(), unresolved=(), row_label="duration [s]",
-                  col_label="pelvis_sway", cmap="viridis"):
-    """A task-space map on ``ax``: ``value`` [len(rows), len(cols)] (cells without an optimum grey),
-    the discontinuities ``jumps`` [(i, j, i2, j2, ...)] as red cell edges and the ``unresolved``
-    candidates dashed orange (talos_walk/jumps.py). Returns the mappable (for a colorbar)."""
-    rows, cols = np.asarray(rows, float), np.asarray(cols, float)
-    img = np.where(np.asarray(ok, bool), np.asarray(value, float), np.nan)
-    m = ax.pcolormesh(cols, rows, img, shading="nearest", cmap=cmap)
-    ax.set_facecolor("0.8")
-    for e in jumps:
-        xs, ys = _edge_segment(rows, cols, *e[:4])
-        ax.plot(xs, ys, color="C3", lw=2.0)
-    for e in unresolved:
-        xs, ys = _edge_segment(rows, cols, *e[:4])
-        ax.plot(xs, ys, color="C1", lw=1.2, ls="--")
-    ax.set_xlabel(col_label)
-    ax.set_ylabel(row_label)
-    return m
+                  col_label="pelvis_sway", cmap="viridis", outcome=None):
+    """The walking map duration x pelvis_sway on ``ax``: `plotting.report_figures.plot_task_map`
+    with the walking axes' labels (cells without an optimum grey, jumps red cell edges, unresolved
+    candidates dashed orange; talos_walk/jumps.py). Returns the mappable (for a colorbar)."""
+    return plot_task_map(ax, rows, cols, value, ok, jumps, unresolved, row_label=row_label, col_label=col_label,
+                         cmap=cmap, outcome=outcome)
 
 
 def plot_jump_sweep(ax: Axes, x, y, ok=None, jumps=(), xlabel="", ylabel="", **style):
