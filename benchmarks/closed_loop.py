@@ -8,8 +8,10 @@
         --seed 0 --plans DIR [--solve-only] [--controller NAME=SPEC ...] [--out results.json]
 
 compare: the optimum (each task solved cold by the run's problem), every recorded checkpoint of the
-run (iteration 0 = Regression W^0, then the method's W^k: GTL-0 for a gtl0 run), and the latest
-checkpoint's predictions repaired with at most K iterations of the original NLP; one table row per
+run (iteration 0 = Regression W^0, then the method's W^k: GTL-0 for a gtl0 run), the equal-data
+Regression controls that `gtl evaluate` trained (the run's evaluation folder), and the latest
+checkpoint's predictions (with --repair-controls the controls' too) repaired with at most K
+iterations of the original NLP; one table row per
 model (walks without a fall, tracking p95, CoP beyond the margin, speed ratio) and the JSON of every
 walk. fixture: the optimum of the centre task on a flat floor (step_height = ground_slope = 0), in
 the file format of `gtl plan --out`, with the model mass it was solved for (the tests' fixture).
@@ -99,8 +101,18 @@ def compare(args) -> None:
         label = "Regression W^0" if it == 0 else f"{method} W^{it}"
         models.append((label, PlannerSource(p, name=label)))
     last = Planner.load(args.run_dir, iteration=iterations[-1], torch_threads=1)
-    models.append((f"W^{iterations[-1]} repaired (K={args.repair_iterations})",
-                   PlannerSource(last, repair=True, repair_iterations=args.repair_iterations)))
+    # the equal-data, equal-training Regression controls that `gtl evaluate` trained (evaluation folder),
+    # loaded with the run's own problem so that they can be repaired alike
+    controls = []
+    for path in sorted(rd.evaluation_dir().glob("control_regression_upto_*.pt")):
+        ctrl = Planner.load(path, problem_config=rd.root / "config.yaml", torch_threads=1)
+        label = f"control ({path.stem.replace('control_regression_', '')})"
+        models.append((label, PlannerSource(ctrl, name=label)))
+        controls.append((label, ctrl))
+    repaired = [(f"W^{iterations[-1]}", last)] + (controls if args.repair_controls else [])
+    for label, planner in repaired:
+        models.append((f"{label} repaired (K={args.repair_iterations})",
+                       PlannerSource(planner, repair=True, repair_iterations=args.repair_iterations)))
     results, lines = {}, []
     t_all = time.perf_counter()
     for name, src in models:
@@ -313,6 +325,8 @@ def main(argv=None) -> None:
     c.add_argument("--vary", default="step_length,duration")
     c.add_argument("--repair-iterations", type=int, default=5)
     c.add_argument("--no-optimum", action="store_true")
+    c.add_argument("--repair-controls", action="store_true",
+                   help="also repair the equal-data controls' predictions (the last W^k's always are)")
     c.add_argument("--out")
     c.add_argument("--cache", help="keep each walk's planned steps here (pickles): a rerun only re-simulates")
     c.add_argument("--mcap")

@@ -54,6 +54,8 @@ problem:
     backend: ipopt               # sqpmethod + osqp crashed, fatrop cannot detect stages in this NLP (README)
     codegen: auto                # per-block C (-O1), compiled once and cached: 2.1x the SX interpreter
     warm_mu_init: 1.0e-3         # guided solves from a trajectory: 20 instead of 30 iterations (20/20 validated)
+    # guided_max_iter: the problem's default, 150 (talos_walk/problem.py): guided attempts converge in <= 111
+    # iterations; the failures' 500 + 500 took 89% of a guided stage's CPU (README, "The solver layer")
     options:
       mumps_pivot_order: 0       # AMD: 1.17x METIS (5) on compiled solves, same X (README); both >> the default (7)
       mumps_scaling: 0           # MUMPS without its scaling: 1.13x (40 tasks) / 1.08x (21, with the midpoint rows), the

@@ -250,3 +250,28 @@ def test_walking_outputs_are_each_samples_inverse_dynamics(variant):
     close(np.asarray(U_sx[0]), out["U_samples"])
     assert list(tr.extras) == [n[len("extra_"):] for n in tr.outputs.name_out() if n.startswith("extra_")]
     assert {"J", "U_samples", "extras"} <= set(vars(tr))
+
+
+def test_guided_budget_bounds_every_guided_attempt_and_not_the_original_solve():
+    """problem.solver.guided_max_iter caps a guided task's attempts (warm, then the cold fallback) and
+    a solve from a prediction; the original solve keeps the backend's max_iter (its verdicts need it)."""
+    from gtl_pipeline.problems.swingup.problem import SwingUpProblem
+
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ConfigError, match="problem.solver.guided_max_iter"):
+            parse_solver_section({"guided_max_iter": bad})
+    raw = {"name": "swingup", "solver": {"guided_max_iter": 3}}
+    solver = SwingUpProblem(raw).build()
+    assert solver.guided_max_iter == 3
+    assert SwingUpProblem({"name": "swingup", "solver": {"guided_max_iter": 0}}).build().guided_max_iter is None
+    pb = solver.problem
+    tau = 0.5 * (pb.task_space.low + pb.task_space.high)
+    original = solver.solve_task(tau)
+    assert original.success and original.iterations > 3  # not capped
+    # targets far from any optimum: the guided task cannot converge in 3 iterations, from either start
+    Z_X, Z_T = original.X + 1.0, original.T
+    guided = solver.solve_task(tau, Z_X, Z_T, rho=1.0)
+    assert not guided.success and guided.start == "cold_fallback" and guided.iterations <= 3
+    uncapped = SwingUpProblem({"name": "swingup"}).build().solve_task(tau, Z_X, Z_T, rho=1.0)
+    assert uncapped.success and uncapped.iterations > 3
+

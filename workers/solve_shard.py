@@ -148,9 +148,10 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
         Z_X, Z_T, lam_X, lam_T = pick(tasks.Z_X), pick(tasks.Z_T), pick(tasks.lam_X), pick(tasks.lam_T)
         iterate = _iterate_of(tasks, i, solver)
         if tmeta.repair_iterations and Z_X is not None:  # the original NLP once from Z (evaluation's repairs)
-            budget = tmeta.repair_iterations if tmeta.repair_iterations > 0 else None
+            repair = tmeta.repair_iterations > 0  # else the rho = 0 control: a solve from the prediction
             res = solver.solve(tasks.tau[i], x0=problem.guess_from_trajectory(tasks.tau[i], Z_X, Z_T),
-                               max_iter=budget, start="repair" if budget else "warm")
+                               max_iter=tmeta.repair_iterations if repair else solver.guided_max_iter,
+                               start="repair" if repair else "warm")
         elif ms_spec and not (Z_X is not None and tmeta.rho > 0) and iterate is None:
             res, _ = multistart.solve_multistart(solver, tasks.tau[i], ms_spec, neighbours=solved)
         else:

@@ -20,8 +20,10 @@ from typing import ClassVar
 
 from gtl_pipeline.checks import ConfigError, check
 
-SOLVER_KEYS = ("backend", "codegen", "codegen_flags", "options", "warm_mu_init")
-SOLVER_DEFAULTS = {"backend": "ipopt", "codegen": "auto", "codegen_flags": ["-O1"], "options": {}, "warm_mu_init": None}
+SOLVER_KEYS = ("backend", "codegen", "codegen_flags", "options", "warm_mu_init", "guided_max_iter")
+# guided_max_iter None: the problem's own budget (Problem.guided_max_iter); 0: no budget of its own
+SOLVER_DEFAULTS = {"backend": "ipopt", "codegen": "auto", "codegen_flags": ["-O1"], "options": {}, "warm_mu_init": None,
+                   "guided_max_iter": None}
 CODEGEN_MODES = ("auto", "on", "off")
 
 
@@ -46,6 +48,10 @@ def parse_solver_section(value) -> dict:
     if mu is not None:
         check(isinstance(mu, (int, float)) and not isinstance(mu, bool) and math.isfinite(mu) and 0 < mu < 1,
               "problem.solver.warm_mu_init", f"must be a number in (0, 1), got {mu!r}")
+    budget = out["guided_max_iter"]
+    if budget is not None:
+        check(isinstance(budget, int) and not isinstance(budget, bool) and budget >= 0, "problem.solver.guided_max_iter",
+              f"must be an integer >= 0 (0: no budget of its own), got {budget!r}")
     out["codegen_flags"] = list(flags)
     return out
 
@@ -77,17 +83,21 @@ class Backend:
         Z as a primal guess (GTL-0, guided), then the cold guess; every failed attempt's time is
         added to the result that is kept, and the start that produced it is recorded."""
         first = None
+        # a guided task's attempts have the guided budget (ProblemSolver.guided_max_iter); an
+        # original solve keeps the backend's max_iter, which its infeasibility verdict needs
+        budget = {"max_iter": solver.guided_max_iter} if guided and solver.guided_max_iter else {}
         if iterate is not None:
-            first = solver.solve(tau, warm=iterate, warm_duals=True, start="warm_iterate", **guided)
+            first = solver.solve(tau, warm=iterate, warm_duals=True, start="warm_iterate", **guided, **budget)
             if first.success:
                 return first
         if guided and warm_from_targets:
             x0 = solver.problem.guess_from_trajectory(tau, guided["Z_X"], guided["Z_T"])
-            res = _add_cost(solver.solve(tau, x0=x0, start="warm", **guided), first)
+            res = _add_cost(solver.solve(tau, x0=x0, start="warm", **guided, **budget), first)
             if res.success:
                 return res
-            return _add_cost(solver.solve(tau, start="cold_fallback", **guided), res)
-        return _add_cost(solver.solve(tau, start="cold_fallback" if first is not None else None, **guided), first)
+            return _add_cost(solver.solve(tau, start="cold_fallback", **guided, **budget), res)
+        return _add_cost(solver.solve(tau, start="cold_fallback" if first is not None else None, **guided, **budget),
+                         first)
 
 
 def _add_cost(res, failed):

@@ -187,6 +187,10 @@ class Problem(ABC):
     # The problem's own options per backend (problems/backends.py), under the config's problem.solver.options.
     solver_defaults: ClassVar[dict[str, dict]] = {
         "ipopt": {"max_iter": 1000, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10}}
+    # The budget of a guided task's attempts and of a solve from a prediction (None: the backend's
+    # max_iter). Those solves are not asked for an infeasibility verdict; a task that fails them
+    # is recorded as failed either way, and the budget only bounds what the failure costs.
+    guided_max_iter: ClassVar[int | None] = None
 
     def solver_spec(self) -> dict:
         """The resolved `problem.solver` section: backend, codegen mode and flags, backend options."""

@@ -192,6 +192,15 @@ class ProblemSolver:
         ]
         return np.concatenate([np.asarray(x, float).ravel() for x in parts])
 
+    @property
+    def guided_max_iter(self) -> int | None:
+        """The iteration budget of every attempt of a guided task and of a solve from a prediction
+        (`problem.solver.guided_max_iter`, else the problem's own; None: the backend's max_iter)."""
+        value = self.spec.get("guided_max_iter")
+        if value is None:
+            value = getattr(self.problem, "guided_max_iter", None)
+        return int(value) if value else None
+
     def solve_task(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0,
                    warm_from_targets: bool = True, iterate: Iterate | None = None) -> SolveResult:
         """One task with the backend's start ladder (stored iterate, targets, cold) and fallbacks."""

@@ -555,6 +555,10 @@ class TalosWalkProblem(Problem):
     # 2-4x faster than the default (7) with the SX interpreter (solver-notes).
     solver_defaults = {"ipopt": {"max_iter": 500, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
                                  "mumps_pivot_order": 0, "linear_solver": "mumps"}}
+    # Guided solves (and solves from a prediction) stop at 150 iterations: 91 guided solves from W^0's
+    # predictions over the declared ranges converged in <= 111 (p99 65), while the 9 that failed ran
+    # 500 + 500 (warm, then the cold fallback) and took 89% of the stage's CPU (README, issue 13).
+    guided_max_iter = 150
 
 
 def wm_scale(t: dict, seg: str) -> float:
