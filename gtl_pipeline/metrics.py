@@ -30,6 +30,7 @@ __all__ = [
     "kde_mode",
     "norm_inf_error",
     "paired_bootstrap_ci",
+    "seed_paired_ci",
     "summarize_errors",
     "threshold_key",
 ]
@@ -231,6 +232,49 @@ def paired_bootstrap_ci(
         "n_boot": int(n_boot),
         "alpha": float(alpha),
     }
+
+
+def seed_paired_ci(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+    statistic: str = "median",
+    n_boot: int = 4000,
+    alpha: float = 0.05,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """A CI of ``statistic(a) - statistic(b)`` that includes the spread over seeds.
+
+    ``pairs``: one (err_a, err_b) per run (a seed of solves and training), each on the same tasks in
+    the same order within the run. Each replicate draws the runs with replacement, then each drawn
+    run's tasks with replacement (a two-level bootstrap), and averages the runs' differences; so the
+    interval widens with the disagreement between seeds, not only with the task sample of one
+    network (with 3 runs the seed level has few distinct draws: read ``per_run`` beside it). Tasks
+    where either error is not finite are dropped within their run. Returns ``diff`` (the mean over
+    runs of each run's difference), ``low``, ``high``, ``per_run`` and ``n_runs``."""
+    if len(pairs) == 0:
+        raise ValueError("no runs given")
+    if statistic not in _STATS:
+        raise ValueError(f"statistic must be one of {sorted(_STATS)}, got {statistic!r}")
+    stat = _STATS[statistic]
+    rng = np.random.default_rng(seed)
+    per_run, boots = [], []
+    for a, b in pairs:
+        a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+        if a.shape != b.shape:
+            raise ValueError(f"paired errors need equal lengths, got {a.size} and {b.size}")
+        keep = np.isfinite(a) & np.isfinite(b)
+        a, b = a[keep], b[keep]
+        if a.size == 0:
+            raise ValueError("a run with no task where both errors are finite")
+        per_run.append(float(stat(a[None])[0] - stat(b[None])[0]))
+        idx = rng.integers(0, a.size, size=(n_boot, a.size))
+        boots.append(stat(a[idx]) - stat(b[idx]))
+    boots = np.stack(boots)  # [runs, n_boot]
+    R = len(pairs)
+    pick = rng.integers(0, R, size=(n_boot, R))
+    draws = boots[pick, np.arange(n_boot)[:, None]].mean(axis=1)
+    low, high = np.quantile(draws, [alpha / 2, 1 - alpha / 2])
+    return {"diff": float(np.mean(per_run)), "low": float(low), "high": float(high), "per_run": per_run,
+            "n_runs": R, "statistic": statistic, "n_boot": int(n_boot), "alpha": float(alpha)}
 
 
 def _fmt(v: Any, float_fmt: str) -> str:

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from gtl_pipeline.config import ConfigError
+from gtl_pipeline.metrics import seed_paired_ci
 from orchestrator.evaluation import summarize_with_failures
 from orchestrator.run import Run, open_run
 from orchestrator.sampling import SWEEP_ITERATION, TASK_ID_STRIDE, central
@@ -67,6 +68,53 @@ def _load_results(rd) -> tuple[dict, dict]:
 
 
 REFERENCES = ("original", "guided", "rho0_warm", "guided_cold")  # the last two: controls of vs guided
+
+
+def _model_key(errors: dict, name: str) -> str | None:
+    """The run's name of model `name` (the equal-data control's name carries its task count, which
+    can differ between seeds: matched by its prefix)."""
+    models = {k.split("__", 1)[0] for k in errors}
+    if name in models:
+        return name
+    if name.startswith("regression_control"):
+        found = sorted(m for m in models if m.startswith("regression_control"))
+        return found[0] if found else None
+    return None
+
+
+def _seed_comparisons(runs: list[tuple[dict, dict]], last: str) -> list[dict]:
+    """The last model minus every other model, per reference and statistic, with an interval that
+    includes the spread over the runs (seeds): `metrics.seed_paired_ci`. Empty with one run."""
+    if len(runs) < 2:
+        return []
+    rows = []
+    others = [r["model"] for r in runs[0][0]["rows"] if r["vs"] == "original" and r["model"] != last]
+    for other in dict.fromkeys(others):
+        for ref in ("original", "guided"):
+            pairs = []
+            for _, errors in runs:
+                ka, kb = _model_key(errors, last), _model_key(errors, other)
+                a, b = errors.get(f"{ka}__vs_{ref}"), errors.get(f"{kb}__vs_{ref}")
+                if a is None or b is None:
+                    break
+                if ref == "guided" and (np.isinf(a).any() or np.isinf(b).any()):
+                    a, b = np.where(np.isinf(a), np.nan, a), np.where(np.isinf(b), np.nan, b)  # failed: left out
+                pairs.append((a, b))
+            if len(pairs) != len(runs):
+                continue  # a model without that reference (baselines: no guided solves) or missing in a run
+            for stat in ("mean", "median"):
+                ci = seed_paired_ci(pairs, statistic=stat)
+                rows.append({"a": last, "b": other, "vs": ref, "statistic": stat, **ci})
+    return rows
+
+
+def _markdown_seed_comparisons(rows: list[dict], unit: str) -> str:
+    lines = ["| last model minus | vs | statistic | difference (mean over seeds) | 95% interval (seeds and tasks) | per seed |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['b']} | {r['vs']} | {r['statistic']} | {r['diff']:+.2e} {unit} | "
+                     f"[{r['low']:+.2e}, {r['high']:+.2e}] | {', '.join(f'{v:+.1e}' for v in r['per_run'])} |")
+    return "\n".join(lines)
 
 
 def _spread(values) -> tuple[float, float | None]:
@@ -570,7 +618,16 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
           "within stated distances), raw and after a repair of "
           + (f"<= {', '.join(map(str, budgets))} iterations" if budgets else "(none: evaluation.repair_iterations = 0)")
           + " of the original NLP from the prediction (the returned point validated like a prediction, converged "
-          "or not); failing checks by count.", "", _markdown_feasibility(feas_rows, unit), "",
+          "or not); failing checks by count.", "", _markdown_feasibility(feas_rows, unit), ""]
+    seed_rows = _seed_comparisons(runs, last_name)
+    if seed_rows:
+        md += ["## Comparisons across seeds", "",
+               f"{last_name} minus each other model on the same test tasks, per run (seed), then averaged over the "
+               f"{len(runs)} runs; the interval is a two-level bootstrap (runs drawn with replacement, then each "
+               "run's tasks), so it includes the spread between seeds, not only the task sample of one network "
+               "(`metrics.seed_paired_ci`; failed guided solves left out of both). Negative: the last model's "
+               "errors are smaller.", "", _markdown_seed_comparisons(seed_rows, unit), ""]
+    md += [
           "## Figures", "",
           "![trajectories](fig_trajectories.png)", "",
           "![continuity](fig_continuity.png)", "",
@@ -595,6 +652,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     path = out / "report.md"
     atomic_write_bytes(path, "\n".join(md).encode())
     atomic_write_bytes(out / "report.json", json.dumps({"table": _table(runs), "feasibility": feas_rows, "jumps": jumps,
-                                                       "sweep": sweep_info, "map": map_info},
+                                                       "sweep": sweep_info, "map": map_info,
+                                                        "seed_comparisons": seed_rows},
                                                        default=float).encode())
     return path

@@ -10,6 +10,7 @@ from gtl_pipeline.metrics import (
     kde_mode,
     norm_inf_error,
     paired_bootstrap_ci,
+    seed_paired_ci,
     summarize_errors,
     threshold_key,
 )
@@ -158,3 +159,28 @@ def test_format_table_exact():
         "baseline    7       1.5"
     )
     assert format_table([], ["a"]) == "a\n-"
+
+
+def test_seed_paired_ci_widens_with_the_disagreement_between_seeds():
+    """Three runs whose own differences agree give an interval close to one run's bootstrap; runs
+    whose differences disagree (one seed reverses the sign) give a much wider one, with 0 inside."""
+    rng = np.random.default_rng(0)
+    base = [rng.lognormal(-4, 0.5, 200) for _ in range(3)]
+    agree = [(b * 0.8, b) for b in base]  # a is 20% better in every run
+    ci = seed_paired_ci(agree, statistic="median", seed=1)
+    assert ci["n_runs"] == 3 and len(ci["per_run"]) == 3 and ci["high"] < 0
+    assert ci["low"] <= ci["diff"] <= ci["high"]
+    one = paired_bootstrap_ci(*agree[0], statistic="median", seed=1)
+    assert (ci["high"] - ci["low"]) < 2 * (one["high"] - one["low"])
+    disagree = [(base[0] * 0.8, base[0]), (base[1] * 0.8, base[1]), (base[2] * 1.4, base[2])]
+    wide = seed_paired_ci(disagree, statistic="median", seed=1)
+    assert wide["low"] < 0 < wide["high"]  # the reversing seed puts 0 inside
+    assert (wide["high"] - wide["low"]) > 3 * (ci["high"] - ci["low"])
+    # failed (non-finite) tasks are left out of their run only; bad input is refused
+    a, b = base[0].copy(), base[0].copy()
+    a[:5] = np.inf
+    assert seed_paired_ci([(a, b)], statistic="mean")["diff"] == 0.0
+    with pytest.raises(ValueError):
+        seed_paired_ci([], statistic="mean")
+    with pytest.raises(ValueError):
+        seed_paired_ci([(a[:3], b)], statistic="mean")

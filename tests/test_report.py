@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.slow
@@ -50,6 +51,13 @@ def test_report_of_two_seeds(tmp_path, tiny_config):
         assert 0 <= feas[m]["converged"][0] <= 1 and feas[m]["iterations_median"][0] <= 5
         assert sum(feas[m]["raw_failed_checks"].values()) >= 1  # the tiny networks' predictions fail checks
     assert set(data["jumps"]) >= {"original optima", "prediction regression", "prediction gtl0_iter1"}
+    # the last model against the others with an interval over both seeds (a two-level bootstrap)
+    assert "## Comparisons across seeds" in md
+    cmp = {(r["b"], r["vs"], r["statistic"]): r for r in data["seed_comparisons"]}
+    assert {("regression", "original", "median"), ("regression", "guided", "mean")} <= set(cmp)
+    for r in cmp.values():
+        assert r["n_runs"] == 2 and r["low"] <= r["high"] and len(r["per_run"]) == 2
+        assert np.isclose(r["diff"], np.mean(r["per_run"]))
     # the sweep's solves are stored once: a second report solves nothing new
     from storage import RunDir
 
