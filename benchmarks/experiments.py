@@ -690,6 +690,10 @@ def _rows(res: dict, vs: str) -> dict:
 def _table2_specs(a, base) -> tuple[list[RunSpec], dict]:
     specs, groups = [], {}
     share = tuple(f"gtl0_N{a.n}_rho{a.rho:g}_seed{s}" for s in a.seeds)
+    # and the finished evaluations of other seeds in the root (a campaign split over several
+    # invocations or machines: `--seeds 2` alone beside an earlier `--seeds 0 1`)
+    share += tuple(sorted(p.name for p in Path(a.root).glob(f"gtl0_N{a.n}_rho{a.rho:g}_seed*")
+                          if p.name not in share and (p / "evaluation" / "results.json").is_file()))
     for method, extra in (("gtl0", {}), ("gtl", {"alpha": a.alpha})):
         if method not in a.methods:
             continue

@@ -196,6 +196,9 @@ def test_a_resumed_campaign_plans_only_what_is_left(campaign):
               "guided": (ITERATIONS - 1) * N + models * N_TEST + N_TEST, "cold": N_TEST, "repair": models * N_TEST,
               "train": 2 * ITERATIONS * STEPS}  # the report's sweep is the first run's: solved already
     assert {k: v[0] for k, v in _totals(out).items()} == expect
+    # seed 1 on its own (another invocation, another machine): the finished seed 0 still shares its optima
+    alone = _experiments("table2", "--root", root, "--seeds", 1, *TINY, "--dry-run").stdout
+    assert "test originals copied from gtl0_N4_rho1_seed0" in alone
 
 
 # ------------------------------------------------------------------------------ the slurm dry run
