@@ -97,9 +97,7 @@ def _seed_comparisons(runs: list[tuple[dict, dict]], last: str) -> list[dict]:
                 a, b = errors.get(f"{ka}__vs_{ref}"), errors.get(f"{kb}__vs_{ref}")
                 if a is None or b is None:
                     break
-                if ref == "guided" and (np.isinf(a).any() or np.isinf(b).any()):
-                    a, b = np.where(np.isinf(a), np.nan, a), np.where(np.isinf(b), np.nan, b)  # failed: left out
-                pairs.append((a, b))
+                pairs.append((a, b))  # failed guided solves (+inf) are left out by seed_paired_ci
             if len(pairs) != len(runs):
                 continue  # a model without that reference (baselines: no guided solves) or missing in a run
             for stat in ("mean", "median"):
