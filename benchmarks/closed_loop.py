@@ -77,6 +77,17 @@ def _row(name: str, summary: dict, extra: dict) -> str:
             f"{f(summary['speed_within_5pct'], '.2f')} | {extra.get('plans', '')} |")
 
 
+class _Replay:
+    """A cached walk's planned steps, handed out in order, with the source's execution policy."""
+
+    def __init__(self, planned, src):
+        self._it = iter(planned)
+        self.allow_unconverged = bool(getattr(src, "allow_unconverged", True))
+
+    def __call__(self, task):
+        return next(self._it)
+
+
 def compare(args) -> None:
     from gtl_pipeline.planner import Planner
     from gtl_pipeline.simulation.metrics import summarise
@@ -96,7 +107,7 @@ def compare(args) -> None:
     models = []
     if not args.no_optimum:
         models.append(("optimum", OptimumSource(problem)))
-    for it in iterations:
+    for it in ([] if args.no_raw else iterations):
         p = first if it == iterations[0] else Planner.load(args.run_dir, iteration=it, torch_threads=1)
         label = "Regression W^0" if it == 0 else f"{method} W^{it}"
         models.append((label, PlannerSource(p, name=label)))
@@ -105,9 +116,10 @@ def compare(args) -> None:
     # loaded with the run's own problem so that they can be repaired alike
     controls = []
     for path in sorted(rd.evaluation_dir().glob("control_regression_upto_*.pt")):
-        ctrl = Planner.load(path, problem_config=rd.root / "config.yaml", torch_threads=1)
+        ctrl = Planner.load(path, torch_threads=1)  # inside the run: its own config is the problem
         label = f"control ({path.stem.replace('control_regression_', '')})"
-        models.append((label, PlannerSource(ctrl, name=label)))
+        if not args.no_raw:
+            models.append((label, PlannerSource(ctrl, name=label)))
         controls.append((label, ctrl))
     repaired = [(f"W^{iterations[-1]}", last)] + (controls if args.repair_controls else [])
     for label, planner in repaired:
@@ -130,12 +142,12 @@ def compare(args) -> None:
                 cpath = Path(args.cache) / f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_{tasks_key}.pkl"  # the tasks' digest
                 if cpath.is_file():
                     planned = pickle.loads(cpath.read_bytes())
-                else:
-                    planned = [src(t) for t in seq]
+                else:  # what run_walk would plan: the optimum's walk as a whole, a planner's step by step
+                    planned = src.plan_walk(seq) if hasattr(src, "plan_walk") else [src(t) for t in seq]
                     cpath.parent.mkdir(parents=True, exist_ok=True)
                     cpath.write_bytes(pickle.dumps(planned))
-            step_source = src if planned is None else (lambda t, it=iter(planned): next(it))
-            log, m, sim = run_walk(seq, step_source, sim_cache=cache)
+            step_source = src if planned is None else _Replay(planned, src)
+            log, m, sim = run_walk(seq, step_source, sim_cache=cache, balance=None if args.balance == "off" else _gains(args.balance))
             m["walk"] = i
             rows.append(m)
             if i == 0 and args.mcap and name == "optimum":
@@ -325,8 +337,12 @@ def main(argv=None) -> None:
     c.add_argument("--vary", default="step_length,duration")
     c.add_argument("--repair-iterations", type=int, default=5)
     c.add_argument("--no-optimum", action="store_true")
+    c.add_argument("--no-raw", action="store_true", help="leave out the raw predictions of every W^k")
     c.add_argument("--repair-controls", action="store_true",
                    help="also repair the equal-data controls' predictions (the last W^k's always are)")
+    c.add_argument("--balance", default="default",
+                   help="balance feedback for every model: default (as `gtl simulate`), off (joint tracking "
+                        "alone) or key:value,... over BalanceGains' fields")
     c.add_argument("--out")
     c.add_argument("--cache", help="keep each walk's planned steps here (pickles): a rerun only re-simulates")
     c.add_argument("--mcap")
