@@ -139,7 +139,7 @@ def solve_shard(task_shard: str | os.PathLike, output: str | os.PathLike, proble
                                      f"{problem.name}'s {problem.task_space.names}")
     validate_task_batch(tmeta, tasks, problem.task_space.low, problem.task_space.high, task_shard)
     ms_spec = multistart.parse((getattr(problem, "opts", None) or {}).get("multistart"))
-    ms_names = multistart.scalar_names(ms_spec["k"]) if ms_spec else []
+    ms_names = multistart.scalar_names(ms_spec["k"], ms_spec["elastic"]) if ms_spec else []
     rows, results, solved = [], [], []
     first_s, later_s = 0.0, 0.0
     for i, task_id in enumerate(tasks.task_id):

@@ -35,6 +35,18 @@ solver (`INFEASIBLE_STATUSES`), is recorded as outcome 'infeasible' (X NaN, task
 verdict that the constraint violation could not be reduced from any of k diverse starts, not a proof.
 The continuation's attempts at the task itself count as starts there; its intermediate points
 (other tasks) do not.
+
+Elastic verdict (``elastic``, default false; ``elastic_tol``, default 1e-4): where none of the k
+starts converged and the rule above does not say infeasible (``elastic: all``: whether it does or
+not), the elastic feasibility problem (problems/elastic.py: the least scaled L1 violation of the
+constraint rows, variable bounds hard) is solved from the final iterate of the start that violates
+the constraints least. Its minimum violation (scaled inf-norm) decides: above ``elastic_tol`` the task
+is 'infeasible' (no continuation is run; where the elastic solve itself did not converge, the
+value is recorded but the rule and the continuation decide, as with the option off), with ``ms_violation`` and ``ms_violation_group`` (the index
+of the worst constraint group in `elastic.group_names(solver)`) recorded; at or below it, the
+original NLP is started from the elastic point (one more start, named 'elastic', with the start
+budget ``start_iter``) and the continuation follows if that fails too; such a task is never
+'infeasible' (a point within the tolerance exists). The elastic solve's time is the row's too.
 """
 from __future__ import annotations
 
@@ -48,14 +60,17 @@ from gtl_pipeline.checks import ConfigError
 # Ipopt's statuses that say the constraints could not be satisfied (from where it got to)
 INFEASIBLE_STATUSES = ("Infeasible_Problem_Detected",)
 DEFAULTS = {"k": 3, "x_tol": 0.05, "cost_tol": 1e-3, "perturbation": 0.05, "seed": 0, "continuation": 6,
-            "step_iter": 100, "start_iter": None, "infeasible": "all"}
+            "step_iter": 100, "start_iter": None, "infeasible": "all", "elastic": False, "elastic_tol": 1e-4}
 INFEASIBLE_RULES = ("all", "verdicts")
+ELASTIC_MODES = (False, True, "all")  # off; where the rule gives no verdict; wherever no start converged
 MAX_K = 8
 
 
-def scalar_names(k: int) -> list[str]:
-    """Per-trajectory scalars the policy records (NaN where a row was not multi-started)."""
-    return ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap", "ms_reach"] + [f"ms_cost_{i}" for i in range(k)]
+def scalar_names(k: int, elastic=False) -> list[str]:
+    """Per-trajectory scalars the policy records (NaN where a row was not multi-started); with the
+    elastic verdict on, ms_violation and ms_violation_group too (NaN where no elastic solve ran)."""
+    names = ["ms_starts", "ms_converged", "ms_distinct", "ms_first_gap", "ms_reach"] + [f"ms_cost_{i}" for i in range(k)]
+    return names + (["ms_violation", "ms_violation_group"] if elastic else [])
 
 
 def parse(section) -> dict | None:
@@ -80,6 +95,11 @@ def parse(section) -> dict | None:
     if out["infeasible"] not in INFEASIBLE_RULES:
         raise ConfigError(f"problem.multistart.infeasible: must be one of {', '.join(INFEASIBLE_RULES)}, "
                           f"got {out['infeasible']!r}")
+    if not any(out["elastic"] is m or (isinstance(m, str) and out["elastic"] == m) for m in ELASTIC_MODES):
+        raise ConfigError(f"problem.multistart.elastic: must be false, true or 'all', got {out['elastic']!r}")
+    v = out["elastic_tol"]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        raise ConfigError(f"problem.multistart.elastic_tol: must be a number > 0, got {v!r}")
     for key, low in (("seed", None), ("continuation", 0), ("step_iter", 1), ("start_iter", 1)):
         v = out[key]
         if key == "start_iter" and v is None:
@@ -102,6 +122,13 @@ class MultiStart:
     reach: float = math.nan  # fraction of the continuation segment solved (NaN: no continuation ran)
     iterations: list[int] | None = None  # per start
     rule: str = "all"  # INFEASIBLE_RULES: when a task with no converged start is 'infeasible'
+    elastic_on: bool = False  # the spec's elastic verdict is on (the ms_violation columns exist)
+    violation: float = math.nan  # the elastic solve's minimum violation (NaN: none ran)
+    elastic_tol: float = math.nan
+    violation_group: int = -1  # index of the worst group in elastic.group_names (-1: none)
+    elastic: object = None  # the ElasticResult, where one ran (groups, raw values, time)
+    elastic_decides: bool = False  # it ran and is conclusive: a point within elastic_tol, or a converged minimum
+
 
     @property
     def converged(self) -> int:
@@ -113,6 +140,8 @@ class MultiStart:
         ended with a verdict did (the ones stopped by the iteration limit gave none), at least two."""
         if self.converged != 0 or not self.statuses:
             return False
+        if self.elastic_decides:  # a conclusive elastic solve: its minimum violation is the verdict
+            return self.violation > self.elastic_tol
         if self.rule == "verdicts":
             verdicts = [s for s in self.statuses if s != "Maximum_Iterations_Exceeded"]
             return len(verdicts) >= 2 and all(s in INFEASIBLE_STATUSES for s in verdicts)
@@ -130,6 +159,9 @@ class MultiStart:
         d = {"ms_starts": float(len(self.starts)), "ms_converged": float(self.converged),
              "ms_distinct": float(len(self.distinct)), "ms_first_gap": self.first_gap, "ms_reach": self.reach}
         d.update({f"ms_cost_{i}": (self.costs[i] if i < len(self.costs) else math.nan) for i in range(k)})
+        if self.elastic_on:
+            d["ms_violation"] = self.violation
+            d["ms_violation_group"] = float(self.violation_group) if self.violation_group >= 0 else math.nan
         return d
 
 
@@ -224,7 +256,8 @@ def solve_multistart(solver, tau, spec: dict, neighbours=()):
 
     The kept result is the converged one of least cost (its start names the start kind 'cold'; the
     CPU / wall time of every start is added to it, as the ladder does for its fallbacks). None
-    converged: the last result, outcome 'infeasible' (X NaN) when every start ended infeasible."""
+    converged: the last result, outcome 'infeasible' (X NaN) when every start ended infeasible (or,
+    with ``elastic`` on, when the elastic solve's minimum violation exceeds ``elastic_tol``)."""
     pb = solver.problem
     starts = start_points(pb, tau, int(spec["k"]), neighbours, float(spec["perturbation"]), int(spec["seed"]))
     budget = {} if spec.get("start_iter") is None else {"max_iter": int(spec["start_iter"])}
@@ -234,6 +267,23 @@ def solve_multistart(solver, tau, spec: dict, neighbours=()):
     n_cont = int(spec.get("continuation", 0))
     rule = str(spec.get("infeasible", "all"))
     verdict = MultiStart(names, [math.nan] * len(results), [r.status for r in results], [], -1, rule=rule).infeasible
+    mode, tol = spec.get("elastic", False), float(spec.get("elastic_tol", DEFAULTS["elastic_tol"]))
+    er, group, el_time, decides = None, -1, (0.0, 0.0), False
+    if mode and not any(r.success for r in results) and (not verdict or mode == "all"):
+        from gtl_pipeline.problems import elastic  # CasADi: imported where it runs, not when a config is parsed
+
+        w0, i0 = elastic.least_infeasible(solver, tau, results)
+        er = elastic.solve_elastic(solver, tau, w0, start=names[i0] if i0 >= 0 else "cold")
+        el_time = (er.solve_time_s, er.wall_time_s)
+        if er.worst_group is not None:
+            group = elastic.group_names(solver).index(er.worst_group)
+        if er.violation <= tol:  # a point within the tolerance: the original NLP from there
+            verdict, decides = False, True
+            results.append(solver.solve(tau, x0=er.w, start="cold", **budget))
+            names.append("elastic")
+        elif er.converged and math.isfinite(er.violation):  # a minimum of the violation above it: infeasible
+            verdict, decides = True, True
+        # else (the elastic solve stopped early or failed): inconclusive, the rule and the continuation as off
     if n_cont > 0 and not any(r.success for r in results) and not verdict:
         # none converged and the starts do not agree that it is infeasible: approach it from a solved task
         near = nearest(tau, list(neighbours), pb.task_space.low, pb.task_space.high, 1)
@@ -247,10 +297,11 @@ def solve_multistart(solver, tau, spec: dict, neighbours=()):
     best = min(finite, key=lambda i: costs[i]) if finite else -1
     ms = MultiStart(names, costs, [r.status for r in results],
                     distinct_optima(pb, results, float(spec["x_tol"]), float(spec["cost_tol"])), best, reach,
-                    [int(r.iterations) for r in results], str(spec.get("infeasible", "all")))
+                    [int(r.iterations) for r in results], str(spec.get("infeasible", "all")), bool(mode),
+                    er.violation if er is not None else math.nan, tol, group, er, decides)
     kept = results[best] if best >= 0 else results[-1]
-    kept = replace(kept, start="cold", solve_time_s=sum(r.solve_time_s for r in results + spent),
-                   wall_time_s=sum(r.wall_time_s for r in results + spent),
+    kept = replace(kept, start="cold", solve_time_s=sum(r.solve_time_s for r in results + spent) + el_time[0],
+                   wall_time_s=sum(r.wall_time_s for r in results + spent) + el_time[1],
                    scalars={**kept.scalars, **ms.scalars(int(spec["k"]))})
     if ms.infeasible:
         kept = replace(kept, outcome="infeasible", X=np.full_like(kept.X, np.nan), U=np.full_like(kept.U, np.nan),
