@@ -36,14 +36,18 @@ import yaml
 _S: dict = {}
 
 
-def _init(section, k, continuation=0):
+def _init(section, k=None, continuation=None):
+    """The config's multi-start policy (problem.multistart, elastic verdict included), --k and
+    --continuation overriding it where given."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from gtl_pipeline.problems import multistart as ms
     from gtl_pipeline.problems.registry import make_problem
     from gtl_pipeline.problems.talos_walk.validator import VALIDATOR
 
     pb = make_problem(section)
-    _S.update(pb=pb, solver=pb.build(), tol=VALIDATOR.tolerances(section), k=k, solved=[], validator=VALIDATOR,
-              continuation=continuation)
+    spec = dict(ms.parse(section.get("multistart")) or ms.DEFAULTS)
+    spec.update({key: v for key, v in (("k", k), ("continuation", continuation)) if v is not None})
+    _S.update(pb=pb, solver=pb.build(), tol=VALIDATOR.tolerances(section), spec=spec, solved=[], validator=VALIDATOR)
 
 
 def _job(args):
@@ -54,11 +58,16 @@ def _job(args):
     pb, solver = _S["pb"], _S["solver"]
     tau = np.asarray(tau, float)
     t0 = time.process_time()
-    spec = {**ms.DEFAULTS, "k": _S["k"], "continuation": _S["continuation"]}
-    res, m = ms.solve_multistart(solver, tau, spec, neighbours=_S["solved"])
+    res, m = ms.solve_multistart(solver, tau, _S["spec"], neighbours=_S["solved"])
     row = {"i": i, "tau": tau.tolist(), "outcome": res.outcome, "starts": m.starts, "costs": m.costs,
            "statuses": m.statuses, "distinct": m.distinct, "best": m.best, "cpu": time.process_time() - t0,
            "iterations": res.iterations, "reach": m.reach, "start_iterations": m.iterations}
+    if m.elastic is not None:  # the elastic verdict (problems/elastic.py): least scaled violation, its group
+        from gtl_pipeline.problems import elastic
+
+        row.update(violation=m.violation, violation_group=(elastic.group_names(solver)[m.violation_group]
+                                                           if m.violation_group >= 0 else None),
+                   elastic_decides=m.elastic_decides)
     if res.outcome in ("solved", "acceptable"):
         _S["solved"].append((tau, res.X, res.T))
         t = dict(zip(pb.task_space.names, tau))
@@ -134,6 +143,12 @@ def summarize(rows: list[dict]) -> dict:
             and all(s in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded") for s in r["statuses"])
             for r in failed),
         "failed_reach": sorted(round(r.get("reach", math.nan), 3) for r in failed),
+        # the elastic verdict (config problem.multistart.elastic): where it ran, its minimum violations
+        "elastic_ran": sum("violation" in r for r in rows),
+        "elastic_infeasible_violation_min_max": ([min(r["violation"] for r in inf if "violation" in r),
+                                                  max(r["violation"] for r in inf if "violation" in r)]
+                                                 if any("violation" in r for r in inf) else None),
+        "elastic_groups": dict(Counter(r["violation_group"] for r in rows if r.get("violation_group"))),
         "where_not_success": _where(rows),
     }
 
@@ -168,25 +183,19 @@ def _wilson(k: int, n: int, z: float = 1.96):
     return [c - h, c + h]
 
 
-def ms_default_continuation() -> int:
-    from gtl_pipeline.problems.multistart import DEFAULTS
-
-    return int(DEFAULTS["continuation"])
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default=os.path.join(os.path.dirname(__file__), "..", "configs", "talos_walk.yaml"))
     ap.add_argument("--n", type=int, default=150)
-    ap.add_argument("--k", type=int, default=3)
+    ap.add_argument("--k", type=int, default=None, help="starts per task (default: the config's problem.multistart)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="/tmp/walk_space")
     ap.add_argument("--set", nargs="*", default=[], help="problem.key=value (YAML value)")
     ap.add_argument("--summary-only", action="store_true")
     ap.add_argument("--resume", action="store_true", help="append the sample's tasks not yet in tasks.jsonl")
-    ap.add_argument("--continuation", type=int, default=ms_default_continuation(),
-                    help="solves of the continuation where no start converged (0: off)")
+    ap.add_argument("--continuation", type=int, default=None,
+                    help="solves of the continuation where no start converged (0: off; default: the config's)")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "tasks.jsonl")
