@@ -121,7 +121,7 @@ def compare(args) -> None:
         if not args.no_raw:
             models.append((label, PlannerSource(ctrl, name=label)))
         controls.append((label, ctrl))
-    repaired = [(f"W^{iterations[-1]}", last)] + (controls if args.repair_controls else [])
+    repaired = [] if args.no_repair else [(f"W^{iterations[-1]}", last)] + (controls if args.repair_controls else [])
     for label, planner in repaired:
         models.append((f"{label} repaired (K={args.repair_iterations})",
                        PlannerSource(planner, repair=True, repair_iterations=args.repair_iterations)))
@@ -338,6 +338,7 @@ def main(argv=None) -> None:
     c.add_argument("--repair-iterations", type=int, default=5)
     c.add_argument("--no-optimum", action="store_true")
     c.add_argument("--no-raw", action="store_true", help="leave out the raw predictions of every W^k")
+    c.add_argument("--no-repair", action="store_true", help="leave out the repaired predictions")
     c.add_argument("--repair-controls", action="store_true",
                    help="also repair the equal-data controls' predictions (the last W^k's always are)")
     c.add_argument("--balance", default="default",
