@@ -823,24 +823,45 @@ def _converged_rows(held: _Held, folder: str) -> int:
     return n
 
 
+def _curve_runs(a) -> list[str]:
+    """The runs whose original optima regression-curve trains on, in order (the first N are nested):
+    the first --seeds' run, or with --pool-seeds the runs of those solve seeds (their tasks differ)."""
+    return [f"gtl0_N{a.n}_rho{a.rho:g}_seed{s}" for s in (a.pool_seeds or a.seeds[:1])]
+
+
+def _curve_dir(a) -> Path:
+    return Path(a.root) / ("regression_curve" if not a.pool_seeds else
+                           "regression_curve_pool" + "_".join(map(str, a.pool_seeds))
+                           + (f"_steps{a.fixed_steps}" if a.fixed_steps else ""))
+
+
+def _curve_steps(a, cfg, n: int) -> int:
+    """Training steps at N: the same epochs as the run's (steps proportional to N), or --fixed-steps
+    at every N (equal training)."""
+    return int(a.fixed_steps) if a.fixed_steps else int(round(cfg.training.steps * n / a.n))
+
+
 def regression_curve_plan(a) -> RunPlan:
     """The trainings regression-curve makes: per N of --ns (up to the optima the run holds) and seed."""
-    name = f"gtl0_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
-    rd, cfg = _existing_run(Path(a.root), name, "regression-curve reads a table2 GTL-0 run: run table2 first")
-    held = _Held(rd)
-    available = _converged_rows(held, "iter_000/trajectories") + sum(
-        _converged_rows(held, f"evaluation/control_originals_iter_{k:03d}/trajectories") for k in range(1, a.iterations))
+    names = _curve_runs(a)
+    available, cfg = 0, None
+    for name in names:
+        rd, c = _existing_run(Path(a.root), name, "regression-curve reads a table2 GTL-0 run: run table2 first")
+        cfg = cfg or c
+        held = _Held(rd)
+        available += _converged_rows(held, "iter_000/trajectories") + sum(
+            _converged_rows(held, f"evaluation/control_originals_iter_{k:03d}/trajectories")
+            for k in range(1, a.iterations))
     trainings, skipped = [], []
     for n in a.ns:
         if n > available:
             skipped.append(n)
             continue
-        steps = int(round(cfg.training.steps * n / a.n))
-        trainings += [(f"N {n} seed {seed}", steps) for seed in a.seeds
-                      if not (Path(a.root) / "regression_curve" / f"N{n}_seed{seed}.pt").exists()]
-    plan = plan_trainings(f"regression_curve (from {name})", trainings,
-                          f"regression_curve: Regression at N = {a.ns} from {name}'s {available} original optima, "
-                          f"seeds {a.seeds} (no solves)")
+        trainings += [(f"N {n} seed {seed}", _curve_steps(a, cfg, n)) for seed in a.seeds
+                      if not (_curve_dir(a) / f"N{n}_seed{seed}.pt").exists()]
+    plan = plan_trainings(f"regression_curve (from {', '.join(names)})", trainings,
+                          f"regression_curve: Regression at N = {a.ns} from {', '.join(names)}'s {available} original "
+                          f"optima, seeds {a.seeds} (no solves)")
     plan.notes += [f"N {n}: only {available} optima, skipped" for n in skipped]
     plan.info = _trainings_info(cfg)
     return plan
@@ -883,37 +904,48 @@ def regression_curve(a, base):
     camp.start(a.dry_run)
     if a.dry_run:
         return
-    run_dir = Path(a.root) / f"gtl0_N{a.n}_rho{a.rho:g}_seed{a.seeds[0]}"
-    ctx = open_run(run_dir, show_progress=False, execution=EXECUTION or None, create=False)
-    rd, cfg = ctx.rd, ctx.cfg
-    parts = [rd.shards_of(0, "trajectories").read_trajectories()]
-    for k in range(1, a.iterations):
-        folder = rd.evaluation_shards(f"control_originals_iter_{k:03d}", "trajectories", EV)
-        if folder.recorded():
-            parts.append(folder.read_trajectories())
-    tau, X, T, _ = fit_targets(parts)  # in iteration order: the first N are nested
+    parts, ctx, test = [], None, None
+    for name in _curve_runs(a):
+        c = open_run(Path(a.root) / name, show_progress=False, execution=EXECUTION or None, create=False)
+        ctx = ctx or c
+        parts.append(c.rd.shards_of(0, "trajectories").read_trajectories())
+        for k in range(1, a.iterations):
+            folder = c.rd.evaluation_shards(f"control_originals_iter_{k:03d}", "trajectories", EV)
+            if folder.recorded():
+                parts.append(folder.read_trajectories())
+        o = _test_originals(c)[0]
+        if test is not None and not (np.array_equal(o.task_id, test.task_id) and np.allclose(o.tau, test.tau)):
+            raise CampaignError(f"{name}: its test tasks are not the first run's: the pooled runs must share them")
+        test = o
+    cfg = ctx.cfg
+    tau, X, T, _ = fit_targets(parts)  # in run, then iteration order: the first N are nested
     orig, ok, ch = _test_originals(ctx)
-    out_dir = Path(a.root) / "regression_curve"
+    out_dir = _curve_dir(a)
     out_dir.mkdir(exist_ok=True)
     rows = []
-    print(f"{run_dir.name}: {len(tau)} original optima; test tasks {int(ok.sum())}")
+    print(f"{', '.join(_curve_runs(a))}: {len(tau)} original optima; test tasks {int(ok.sum())}")
     print("N | seed | steps | mean | median | p95 | > 0.01 | > 0.015", flush=True)
     for n in a.ns:
         if n > len(tau):
             print(f"{n}: only {len(tau)} optima, skipped")
             continue
-        steps = int(round(cfg.training.steps * n / a.n))
+        steps = _curve_steps(a, cfg, n)
         for seed in a.seeds:
             path = out_dir / f"N{n}_seed{seed}.pt"
             if not path.exists():
                 import dataclasses
 
                 training = dataclasses.replace(cfg.training, steps=steps, seed=seed)
-                fit_network(ctx, tau[:n], X[:n], T[:n], path, {"n_tasks": n, "steps": steps, "seed": seed},
+                fit_network(ctx, tau[:n], X[:n], T[:n], path,
+                            lambda r, n=n, steps=steps, seed=seed: {"n_tasks": n, "steps": steps, "seed": seed,
+                                                                    "best_step": int(r.best_step)},
                             training=training, threads=a.threads)
             s = _score(path, orig, ok, ch)
-            rows.append({"n": n, "seed": seed, "steps": steps, **s})
-            print(f"{n} | {seed} | {steps} | {_scores_line(s)}", flush=True)
+            from gtl_pipeline.training import load_checkpoint
+
+            best = load_checkpoint(path)[1].get("best_step")  # where the validation chose the weights
+            rows.append({"n": n, "seed": seed, "steps": steps, "best_step": best, **s})
+            print(f"{n} | {seed} | {steps} (best at {best}) | {_scores_line(s)}", flush=True)
     (out_dir / "results.json").write_text(json.dumps(rows, indent=1))
     camp.runs_done = 1
     camp.progress("regression_curve")
@@ -1056,6 +1088,12 @@ def main(argv=None):
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--sweep", type=int, default=101)
     ap.add_argument("--threads", type=int, default=2, help="regression-curve, training-seeds: torch threads")
+    ap.add_argument("--pool-seeds", type=int, nargs="+", default=None,
+                    help="regression-curve: pool the original optima of these solve seeds' runs (in this order; "
+                         "they must share the test tasks), instead of the first --seeds' run alone")
+    ap.add_argument("--fixed-steps", type=int, default=None,
+                    help="regression-curve: this many training steps at every N (equal training) instead of "
+                         "steps proportional to N (equal epochs)")
     ap.add_argument("--methods", nargs="+", default=["gtl0", "gtl"], choices=["gtl0", "gtl"],
                     help="table2: the methods run; training-seeds: the runs (of --n, --rho, first --seeds) to retrain")
     ap.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2], help="training-seeds: training seeds")
