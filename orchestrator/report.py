@@ -76,9 +76,10 @@ def _model_key(errors: dict, name: str) -> str | None:
     models = {k.split("__", 1)[0] for k in errors}
     if name in models:
         return name
-    if name.startswith("regression_control"):
-        found = sorted(m for m in models if m.startswith("regression_control"))
-        return found[0] if found else None
+    for family in ("regression_control", "baseline_knn"):  # a count, or a k chosen on each run's validation split
+        if name.startswith(family):
+            found = sorted(m for m in models if m.startswith(family))
+            return found[0] if found else None
     return None
 
 
@@ -95,11 +96,11 @@ def _seed_comparisons(runs: list[tuple[dict, dict]], last: str) -> list[dict]:
             for _, errors in runs:
                 ka, kb = _model_key(errors, last), _model_key(errors, other)
                 a, b = errors.get(f"{ka}__vs_{ref}"), errors.get(f"{kb}__vs_{ref}")
-                if a is None or b is None:
-                    break
+                if a is None or b is None or not (np.isfinite(a) & np.isfinite(b)).any():
+                    break  # no such errors, or none on a common task (baselines' vs guided: no guided solves)
                 pairs.append((a, b))  # failed guided solves (+inf) are left out by seed_paired_ci
             if len(pairs) != len(runs):
-                continue  # a model without that reference (baselines: no guided solves) or missing in a run
+                continue  # a model without that reference, or missing in a run
             for stat in ("mean", "median"):
                 ci = seed_paired_ci(pairs, statistic=stat)
                 rows.append({"a": last, "b": other, "vs": ref, "statistic": stat, **ci})

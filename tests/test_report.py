@@ -75,3 +75,29 @@ def test_jump_count_separates_jumps_from_slopes():
     assert count_jumps(3 * x, 0.01) == 0  # steep but continuous: every step is 0.03 > 0.01
     assert count_jumps(np.where(x < 0.5, x, x + 1.0), 0.01) == 1
     assert count_jumps(np.r_[np.where(x < 0.5, x, x + 1.0), np.nan], 0.01) == 1  # failed solves skipped
+
+
+def test_seed_comparisons_skip_references_a_model_has_no_value_for():
+    """Baselines carry vs-guided arrays with no finite value (they have no guided solves), and their
+    chosen k differs between seeds (baseline_knn_k8 / _k3): the comparison across seeds matches them
+    by family and leaves out a reference without a common finite task, instead of failing."""
+    import numpy as np
+
+    from orchestrator.report import _seed_comparisons
+
+    rng = np.random.default_rng(0)
+    runs = []
+    for k in (8, 3, 13):
+        errors = {}
+        for model in ("regression", "gtl0_iter1", f"baseline_knn_k{k}", "baseline_poly1"):
+            errors[f"{model}__vs_original"] = rng.uniform(0.1, 0.5, 20)
+            errors[f"{model}__vs_guided"] = (rng.uniform(0.05, 0.2, 20) if not model.startswith("baseline")
+                                             else np.full(20, np.nan))
+        rows = [{"model": m, "vs": "original"} for m in ("regression", "gtl0_iter1", f"baseline_knn_k{k}",
+                                                          "baseline_poly1")]
+        runs.append(({"rows": rows}, errors))
+    out = _seed_comparisons(runs, "gtl0_iter1")
+    got = {(r["b"], r["vs"]) for r in out}
+    assert got == {("regression", "original"), ("regression", "guided"), ("baseline_knn_k8", "original"),
+                   ("baseline_poly1", "original")}
+    assert all(len(r["per_run"]) == 3 for r in out)
