@@ -944,7 +944,8 @@ def regression_curve(a, base):
             from gtl_pipeline.training import load_checkpoint
 
             best = load_checkpoint(path)[1].get("best_step")  # where the validation chose the weights
-            rows.append({"n": n, "seed": seed, "steps": steps, "best_step": best, **s})
+            # the error summary's own "n" is the test task count: kept as n_test, n is the training N
+            rows.append({**s, "n_test": s.get("n"), "n": n, "seed": seed, "steps": steps, "best_step": best})
             print(f"{n} | {seed} | {steps} (best at {best}) | {_scores_line(s)}", flush=True)
     (out_dir / "results.json").write_text(json.dumps(rows, indent=1))
     camp.runs_done = 1
