@@ -129,7 +129,6 @@ class MultiStart:
     elastic: object = None  # the ElasticResult, where one ran (groups, raw values, time)
     elastic_decides: bool = False  # it ran and is conclusive: a point within elastic_tol, or a converged minimum
 
-
     @property
     def converged(self) -> int:
         return int(sum(math.isfinite(c) for c in self.costs))
