@@ -201,6 +201,24 @@ def test_a_resumed_campaign_plans_only_what_is_left(campaign):
     assert "test originals copied from gtl0_N4_rho1_seed0" in alone
 
 
+@pytest.mark.slow
+def test_regression_curve_rows_carry_the_training_n_and_the_trend(campaign):
+    """regression-curve on the campaign's optima (iteration 0 + the control's): one row per N and
+    training seed whose `n` is the training N (the error summary's own task count is `n_test`), the
+    trend over N printed and drawn; --pool-seeds with --fixed-steps trains every N for those steps."""
+    root, _, _ = campaign
+    common = ["regression-curve", "--root", root, "--config", "configs/swingup.yaml", "--n", N,
+              "--iterations", ITERATIONS, "--seeds", 0, "--threads", 1]
+    out = _experiments(*common, "--ns", 2, 4).stdout
+    rows = json.loads((root / "regression_curve" / "results.json").read_text())
+    assert sorted(r["n"] for r in rows) == [2, 4] and {r["n_test"] for r in rows} <= set(range(1, N_TEST + 1))
+    assert [r["steps"] for r in sorted(rows, key=lambda r: r["n"])] == [STEPS // 2, STEPS]  # equal epochs
+    assert "trend over N = [2, 4]" in out and (root / "regression_curve" / "regression_curve.png").is_file()
+    _experiments(*common, "--ns", 4, "--pool-seeds", 0, "--fixed-steps", 10)
+    pooled = json.loads((root / "regression_curve_pool0_steps10" / "results.json").read_text())
+    assert [(r["n"], r["steps"]) for r in pooled] == [(4, 10)] and isinstance(pooled[0]["best_step"], int)
+
+
 # ------------------------------------------------------------------------------ the slurm dry run
 @pytest.mark.parametrize("pull", [False, True])
 def test_slurm_dry_run_prints_the_sbatch_script_submitit_submits(tmp_path, pull):
