@@ -28,11 +28,13 @@ problem:
   effort_coefficient: 0.01       # W/(N m)^2 = 1/K^2 at a 160 N m joint: Joule losses = 0.01 * integral sum_j (w_j u_j)^2 dt
   motor_constants: effort_limit  # K_j proportional to the URDF effort limit (w_j = 160 / tau_max_j; robots/talos.py)
   touchdown: bound               # landing normal speed <= touchdown_speed: the impact loss decides the landing
-  multistart: {k: 3, elastic: true}  # original solves: best of 3 starts (half-sitting, IK, nearest solved neighbour);
+  multistart: {k: 3, elastic: true, start_iter: 150}  # original solves: best of 3 starts (half-sitting, IK,
+                                 # nearest solved neighbour), each stopped at 150 iterations (the optima need <= ~126);
                                  # where none converges, the elastic verdict (problems/elastic.py): the least constraint
                                  # violation reachable, > elastic_tol (1e-4) 'infeasible' with scalar_ms_violation, else one
                                  # more start from the elastic point, then a continuation from the nearest solved task
-                                 # (multistart.DEFAULTS: 6 solves). benchmarks/elastic_verdict.py measured it on the corner.
+                                 # (multistart.DEFAULTS: 6 solves). The elastic verdict is what lets the starts stop early:
+                                 # Ipopt's own Infeasible_Problem_Detected came at 284-474 iterations. Measured: README.
   impact_weight: 1.0             # impact loss 1/2 dv^T M dv [J]
   friction_mu: 0.6               # inscribed pyramid |f_x|, |f_y| <= mu f_z / sqrt 2 (wrench and impulse)
   yaw_torque_mu: 0.02            # m, |t_z| <= 0.02 f_z (and for the impulse)
