@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/walk_space.py [--config configs/talos_walk.yaml] [--n 150] [--k 3]
         [--seed 0] [--workers 1] [--out /tmp/walk_space] [--set key=value ...] [--summary-only]
-        [--resume] [--continuation 6]
+        [--resume] [--continuation 6] [--only-rejected EARLIER/tasks.jsonl]
 
 Samples ``--n`` tasks uniformly over the config's task space (`TaskSpace.sample`, the pipeline's
 sampler) and solves each with the multi-start policy (problems/multistart.py, ``--k`` starts: the
@@ -196,6 +196,9 @@ def main():
     ap.add_argument("--resume", action="store_true", help="append the sample's tasks not yet in tasks.jsonl")
     ap.add_argument("--continuation", type=int, default=None,
                     help="solves of the continuation where no start converged (0: off; default: the config's)")
+    ap.add_argument("--only-rejected", default=None, metavar="TASKS_JSONL",
+                    help="solve only the tasks of the sample that converged but failed the validator in that "
+                         "earlier run's tasks.jsonl (the same --n and --seed): an A/B of a change on them")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "tasks.jsonl")
@@ -208,6 +211,13 @@ def main():
         taus = make_problem(section).task_space.sample(a.n, a.seed)
         done = {json.loads(x)["i"] for x in open(path)} if a.resume and os.path.exists(path) else set()
         jobs = [(i, t) for i, t in enumerate(taus.tolist()) if i not in done]
+        if a.only_rejected:
+            earlier = [json.loads(x) for x in open(a.only_rejected)]
+            keep = {r["i"] for r in earlier if r["outcome"] in ("solved", "acceptable") and not r.get("valid", True)}
+            same = all(np.allclose(r["tau"], taus[r["i"]]) for r in earlier if r["i"] in keep)
+            if not same:
+                raise SystemExit(f"--only-rejected: {a.only_rejected} is not this sample (--n {a.n} --seed {a.seed})")
+            jobs = [(i, t) for i, t in jobs if i in keep]
         with open(path, "a" if a.resume else "w") as f, \
                 ProcessPoolExecutor(a.workers, initializer=_init, initargs=(section, a.k, a.continuation)) as ex:
             for row in ex.map(_job, jobs):

@@ -37,7 +37,7 @@ import math
 
 import numpy as np
 
-from gtl_pipeline.checks import check
+from gtl_pipeline.checks import check, is_number
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS
@@ -115,9 +115,10 @@ OPTIONS = {
     "foot_separation": 0.14,     # m, swing sole centre stays at y <= -foot_separation (no foot collision)
     "max_landing_speed": None,   # m/s per axis, swing sole linear velocity just before impact
     "max_landing_angular_speed": None,  # rad/s per axis, swing sole angular velocity before impact
-    "interior_points": None,     # bool: swing-foot path constraints also at the interval midpoints
-    "interior_wrench": None,     # bool: stance wrench constraints also at the interval midpoints
-    "interior_torque": None,     # bool: joint torque limits also at the interval midpoints (the whole-body
+    "interior_points": None,     # bool: swing-foot path constraints also at the interval midpoints, or a list
+                                 # of fractions of the interval in (0, 1) where they hold ([0.25, 0.5, 0.75])
+    "interior_wrench": None,     # bool | fractions: stance wrench constraints also between the knots
+    "interior_torque": None,     # bool | fractions: joint torque limits also between the knots (the whole-body
                                  # inverse dynamics of the interpolant, as the validator computes it)
     "limit_margin": 0.97,        # fraction of the URDF velocity / torque limits used in the NLP
     "position_limit_margin": None,  # rad, the NLP's joint range is the URDF one shrunk by this at both ends
@@ -175,6 +176,18 @@ def _as_int(opts, key, lo, hi):
     return v
 
 
+def interior_fractions(value, where: str = "problem.interior_*") -> tuple[float, ...]:
+    """The fractions of an interval where a group of path rows holds: false -> none, true -> the
+    midpoint, a list -> those points (strictly increasing, inside (0, 1))."""
+    if isinstance(value, bool):
+        return (0.5,) if value else ()
+    ok = isinstance(value, (list, tuple)) and len(value) > 0 and all(
+        is_number(x) and 0 < float(x) < 1 for x in value)
+    ok = ok and all(float(a) < float(b) for a, b in zip(value, value[1:]))
+    check(ok, where, "must be true, false or a strictly increasing list of fractions in (0, 1)")
+    return tuple(float(x) for x in value)
+
+
 def _positive(opts, key, allow_zero=False, allow_none=False):
     v = opts[key]
     if v is None and allow_none:
@@ -209,8 +222,10 @@ class TalosWalkProblem(Problem):
                     "position_limit_margin", "corner_margin"):
             _positive(opts, key, allow_zero=True)
         _positive(opts, "yaw_torque_mu", allow_none=True)
-        for key in ("impulse_cop", "interior_points", "interior_wrench", "interior_torque", "store_cost_terms"):
+        for key in ("impulse_cop", "store_cost_terms"):
             check(isinstance(opts[key], bool), f"problem.{key}", "must be true or false")
+        for key in ("interior_points", "interior_wrench", "interior_torque"):
+            interior_fractions(opts[key], f"problem.{key}")
         check(opts["cop_margin"] < min(talos.SOLE_HALF_LENGTH, talos.SOLE_HALF_WIDTH), "problem.cop_margin",
               "must be smaller than the sole half-width")
         check(0 < float(opts["limit_margin"]) <= 1, "problem.limit_margin", "must be in (0, 1]")

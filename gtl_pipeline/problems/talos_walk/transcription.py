@@ -27,6 +27,7 @@ from gtl_pipeline.problems.schemes import get_scheme, sample_grid
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import mirror_joints_casadi
 
+from .problem import interior_fractions
 from .profile import corner_margin_profile, swing_profile
 
 NJ = 12
@@ -106,25 +107,32 @@ def transcribe(pb) -> Transcription:
     knot_kind = BlockKind("walk_knot", ca.Function("walk_knot", [z, pk], [f_knot, c_knot]), seg_k)
 
     # ---------------------------------------------------------------- interval kind
+    # path rows between the knots, at the fractions the options name (problem.interior_fractions): the
+    # swing-foot / pelvis / joint-range rows, the stance wrench and the joint torques of the interpolant
+    fr_path, fr_wrench, fr_torque = (interior_fractions(o[key]) for key in
+                                     ("interior_points", "interior_wrench", "interior_torque"))
+    fr_all = sorted(set(fr_path) | set(fr_wrench) | set(fr_torque))
     zi = ca.SX.sym("zi", 6 * NJ + var_T)
     q0, v0, a0, q1, v1, a1 = (zi[i * NJ:(i + 1) * NJ] for i in range(6))
-    pi_ = ca.SX.sym("pi", nm + 3 + 3 + 2 + 1)
-    m_s, g_s, up_s = pi_[0:nm], pi_[nm:nm + 3], pi_[nm + 3:nm + 6]
-    line_m, req_m, h_s = pi_[nm + 6], pi_[nm + 7], pi_[nm + 8]
+    pi_ = ca.SX.sym("pi", nm + 3 + 3 + 1 + 2 * len(fr_path))
+    m_s, g_s, up_s, h_s = pi_[0:nm], pi_[nm:nm + 3], pi_[nm + 3:nm + 6], pi_[nm + 6]
     h_i = zi[6 * NJ] / N if var_T else h_s
     dq, dv = scheme.defects(q0, v0, a0, q1, v1, a1, h_i)
     parts = [("defect_q", dq), ("defect_v", dv)]
-    if o["interior_points"] or o["interior_wrench"] or o["interior_torque"]:
-        qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_i, 0.5)
-        if o["interior_points"]:
+    for fr in fr_all:
+        qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_i, fr)
+        sfx = f"@{fr:g}"
+        if fr in fr_path:
+            j = nm + 7 + 2 * fr_path.index(fr)
             prm, czm, Rbm = fns["swing"](qm, m_s)
-            parts += [("q_mid", qm), ("v_mid", vm_)] + swing_rows(prm, czm, line_m, req_m) + pelvis_rows(Rbm, up_s)
-        if o["interior_wrench"] or o["interior_torque"]:
+            parts += [(n + sfx, e) for n, e in [("q_mid", qm), ("v_mid", vm_)] +
+                      swing_rows(prm, czm, pi_[j], pi_[j + 1]) + pelvis_rows(Rbm, up_s)]
+        if fr in fr_wrench or fr in fr_torque:
             _, _, um, fm = fns["sample"](qm, vm_, am, m_s, g_s)  # whole-body inverse dynamics of the interpolant
-            if o["interior_wrench"]:
-                parts += [("normal_force_mid", fm[2]), ("wrench_mid", pb.wrench_constraints(fm))]
-            if o["interior_torque"]:
-                parts += [("torque_mid", um)]
+            if fr in fr_wrench:
+                parts += [("normal_force_mid" + sfx, fm[2]), ("wrench_mid" + sfx, pb.wrench_constraints(fm))]
+            if fr in fr_torque:
+                parts += [("torque_mid" + sfx, um)]
     c_int, seg_i = _segments(parts)
     f_int = c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(a1 - a0) / h_i / pb.cost_scale
     int_kind = BlockKind("walk_interval", ca.Function("walk_interval", [zi, pi_], [f_int, c_int]), seg_i)
@@ -169,9 +177,11 @@ def transcribe(pb) -> Transcription:
 
     ip = []
     for k in range(N):
-        s = (k + 0.5) / N
-        line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(s, tq["c"])
-        ip.append(ca.vertcat(morph, grav, up, line, req, h_par))
+        pk_i = [morph, grav, up, h_par]
+        for fr in fr_path:
+            s = (k + fr) / N
+            pk_i += swing_profile(s, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(s, tq["c"])
+        ip.append(ca.vertcat(*pk_i))
     gi = nlp.add_group(int_kind, [ivars(k) for k in range(N)], ip)
     sN = N * P_K
     e_idx = (list(range(sN, sN + 24)) + list(range(0, 24)) + list(range(sN + 36, sN + 42)) +
@@ -232,19 +242,21 @@ def transcribe(pb) -> Transcription:
         R = lambda seg, lo, hi, name: nlp.rows(gi, k, seg, lo, hi, name)  # noqa: E731
         R("defect_q", 0, 0, "collocation")
         R("defect_v", 0, 0, "collocation")
-        if o["interior_points"]:
-            R("q_mid", q_lo_m, q_hi, "joint_position_limit_midpoint")
-            R("v_mid", -v_max, v_max, "joint_velocity_limit_midpoint")
-            R("clearance", 0, inf, "clearance_midpoint")
-            R("corners", corner_margin_profile((k + 0.5) / N, cm), inf, "sole_corners_above_terrain_midpoint")
-            R("separation", -inf, -sep, "foot_separation_midpoint")
-            R("tilt", 0, inf, "pelvis_tilt_midpoint")
-            R("yaw", -sin_yaw, sin_yaw, "pelvis_yaw_midpoint")
-        if o["interior_wrench"]:
-            R("normal_force_mid", mu_rows, inf, "min_normal_force_midpoint")
-            R("wrench_mid", 0, inf, "wrench_midpoint")
-        if o["interior_torque"]:
-            R("torque_mid", -tau_max, tau_max, "torque_limit_midpoint")
+        for fr in fr_all:  # between the knots: "<row>_midpoint" at 0.5, "<row>_interior" elsewhere
+            sfx, where = f"@{fr:g}", ("_midpoint" if fr == 0.5 else "_interior")
+            if fr in fr_path:
+                R("q_mid" + sfx, q_lo_m, q_hi, "joint_position_limit" + where)
+                R("v_mid" + sfx, -v_max, v_max, "joint_velocity_limit" + where)
+                R("clearance" + sfx, 0, inf, "clearance" + where)
+                R("corners" + sfx, corner_margin_profile((k + fr) / N, cm), inf, "sole_corners_above_terrain" + where)
+                R("separation" + sfx, -inf, -sep, "foot_separation" + where)
+                R("tilt" + sfx, 0, inf, "pelvis_tilt" + where)
+                R("yaw" + sfx, -sin_yaw, sin_yaw, "pelvis_yaw" + where)
+            if fr in fr_wrench:
+                R("normal_force_mid" + sfx, mu_rows, inf, "min_normal_force" + where)
+                R("wrench_mid" + sfx, 0, inf, "wrench" + where)
+            if fr in fr_torque:
+                R("torque_mid" + sfx, -tau_max, tau_max, "torque_limit" + where)
 
     outputs = _outputs(pb, w, tau, tq, fns, scheme, nlp)
     knee_min = float(o["knee_min"])
