@@ -7,6 +7,7 @@ import pytest
 from gtl_pipeline.config import ConfigError
 from gtl_pipeline.problems.talos_walk import TalosWalkProblem
 from gtl_pipeline.problems.talos_walk.problem import COST_TERMS, cost_split
+from gtl_pipeline.problems.talos_walk.profile import swing_profile
 from gtl_pipeline.problems.talos_walk.validator import VALIDATOR, impact_loss, morphology, validate_walking_trajectory
 from gtl_pipeline.robots import (
     LEFT_SOLE_FRAME, RIGHT_SOLE_FRAME, SOLE_HALF_LENGTH, SOLE_HALF_WIDTH, load_talos_legs, mirror_joints, talos,
@@ -270,24 +271,44 @@ def test_worker_multistart_keeps_the_best_and_records_the_spread(tmp_path):
     assert np.all(g[np.isfinite(g)] >= -1e-12)  # the first start never beats the kept optimum
 
 
-def test_midpoint_torque_and_wrench_rows_are_the_validators_inverse_dynamics():
-    """interior_torque / interior_wrench: at each interval midpoint the NLP bounds the torques and the
-    stance wrench of the interpolant's whole-body inverse dynamics, the quantities the validator
-    checks between knots (recomputed here with Pinocchio from q, v, a of the interpolant)."""
+def _interpolant_dynamics(wm, V, k, h, fr):
+    """Pinocchio's view of the interpolant at fraction fr of interval k: full q, joint torques and the
+    stance wrench of the whole-body inverse dynamics (the base from the stance foot), as the validator has them."""
     from gtl_pipeline.problems.schemes import get_scheme
     from gtl_pipeline.robots.legs_model import base_pose_from_stance
     from tests.walking_reference import contact_split
 
+    qm, vm, am = (np.asarray(x, float).ravel() for x in get_scheme("linear_acceleration").interp(
+        V["q"][:, k], V["v"][:, k], V["a"][:, k], V["q"][:, k + 1], V["v"][:, k + 1], V["a"][:, k + 1], h, fr))
+    qf = wm.full_q(base_pose_from_stance(wm, qm), qm)
+    J = pin.computeFrameJacobian(wm.model, wm.data, qf, wm.left, pin.LOCAL)
+    vf = wm.full_v(-np.linalg.solve(J[:, :6], J[:, wm.idx_v] @ vm), vm)
+    pin.forwardKinematics(wm.model, wm.data, qf, vf, np.zeros(wm.model.nv))
+    drift = pin.getFrameAcceleration(wm.model, wm.data, wm.left, pin.LOCAL).vector
+    af = wm.full_v(-np.linalg.solve(J[:, :6], J[:, wm.idx_v] @ am + drift), am)
+    u, f = contact_split(wm, qf, vf, af)
+    return qf, u, f
+
+
+def _rows_by_group(tr, names):
+    rows = {n: [] for n in names}
+    for n, a, b in tr.constraint_groups:
+        if n in rows:
+            rows[n].append((a, b))
+    return rows
+
+
+def test_midpoint_torque_and_wrench_rows_are_the_validators_inverse_dynamics():
+    """interior_torque / interior_wrench: at each interval midpoint the NLP bounds the torques and the
+    stance wrench of the interpolant's whole-body inverse dynamics, the quantities the validator
+    checks between knots (recomputed here with Pinocchio from q, v, a of the interpolant)."""
     cfg = {**CONFIG, "knots": 4, "solver": {"codegen": "off"}}
     pb = TalosWalkProblem(cfg)
     assert pb.opts["interior_torque"] and pb.opts["interior_wrench"]  # the energy preset
     t, tau = _centre(pb, ground_slope=0.0)
     tr = pb.transcribe()
     groups = {n: (a, b) for n, a, b in tr.constraint_groups if n.endswith("_midpoint")}
-    rows = {n: [] for n in ("torque_limit_midpoint", "wrench_midpoint")}
-    for n, a, b in tr.constraint_groups:
-        if n in rows:
-            rows[n].append((a, b))
+    rows = _rows_by_group(tr, ("torque_limit_midpoint", "wrench_midpoint"))
     assert len(rows["torque_limit_midpoint"]) == pb.N and all(b - a == 12 for a, b in rows["torque_limit_midpoint"])
     w0 = pb.initial_guess(tau, kind="ik")  # moving joints: nonzero v and a at the midpoints
     g = np.asarray(ca.Function("g", [tr.w, tr.tau], [tr.g])(w0, tau)).ravel()
@@ -295,18 +316,9 @@ def test_midpoint_torque_and_wrench_rows_are_the_validators_inverse_dynamics():
     wm = VALIDATOR.model_cache.get(**morphology(t))
     wm.model.gravity = pin.Motion(np.array([0.0, 0.0, -talos.GRAVITY]), np.zeros(3))
     h = t["duration"] / pb.N
-    sch = get_scheme("linear_acceleration")
     lim = talos.joint_limits()["tau_max"]
     for k, ((a, b), (c, d)) in enumerate(zip(rows["torque_limit_midpoint"], rows["wrench_midpoint"])):
-        qm, vm, am = (np.asarray(x, float).ravel() for x in sch.interp(
-            V["q"][:, k], V["v"][:, k], V["a"][:, k], V["q"][:, k + 1], V["v"][:, k + 1], V["a"][:, k + 1], h, 0.5))
-        qf = wm.full_q(base_pose_from_stance(wm, qm), qm)
-        J = pin.computeFrameJacobian(wm.model, wm.data, qf, wm.left, pin.LOCAL)
-        vf = wm.full_v(-np.linalg.solve(J[:, :6], J[:, wm.idx_v] @ vm), vm)
-        pin.forwardKinematics(wm.model, wm.data, qf, vf, np.zeros(wm.model.nv))
-        drift = pin.getFrameAcceleration(wm.model, wm.data, wm.left, pin.LOCAL).vector
-        af = wm.full_v(-np.linalg.solve(J[:, :6], J[:, wm.idx_v] @ am + drift), am)
-        u, f = contact_split(wm, qf, vf, af)
+        _, u, f = _interpolant_dynamics(wm, V, k, h, 0.5)
         assert np.abs(u).max() > 1.0  # a real load, not zeros
         np.testing.assert_allclose(g[a:b], u, atol=1e-6 * np.abs(u).max())
         # the wrench rows: friction, CoP, yaw (>= 0) of that wrench
@@ -319,3 +331,37 @@ def test_midpoint_torque_and_wrench_rows_are_the_validators_inverse_dynamics():
     # off: no such rows
     off = TalosWalkProblem({**cfg, "interior_torque": False}).transcribe()
     assert not any(n == "torque_limit_midpoint" for n, _, _ in off.constraint_groups)
+
+
+def test_interior_rows_at_listed_fractions_are_the_validators_quantities():
+    """interior_points / interior_torque as lists of fractions: the path rows (clearance) and the torque
+    rows hold at those points of every interval, "<row>_interior" off the midpoint, and are Pinocchio's
+    swing-sole height minus the clearance profile and the inverse-dynamics torques there."""
+    from gtl_pipeline.problems.talos_walk.validator import frame_placements
+
+    cfg = {**CONFIG, "knots": 4, "solver": {"codegen": "off"}, "interior_points": [0.25, 0.5, 0.75],
+           "interior_torque": [0.3, 0.5], "interior_wrench": False}
+    pb = TalosWalkProblem(cfg)
+    t, tau = _centre(pb, ground_slope=0.0)
+    tr = pb.transcribe()
+    rows = _rows_by_group(tr, ("clearance_interior", "clearance_midpoint", "torque_limit_interior",
+                               "torque_limit_midpoint", "wrench_midpoint"))
+    assert [len(rows[n]) for n in rows] == [2 * pb.N, pb.N, pb.N, pb.N, 0]
+    w0 = pb.initial_guess(tau, kind="ik")
+    g = np.asarray(ca.Function("g", [tr.w, tr.tau], [tr.g])(w0, tau)).ravel()
+    V = pb.split_numeric(w0)
+    wm = VALIDATOR.model_cache.get(**morphology(t))
+    wm.model.gravity = pin.Motion(np.array([0.0, 0.0, -talos.GRAVITY]), np.zeros(3))
+    h = t["duration"] / pb.N
+    for k in range(pb.N):
+        for fr, (a, b) in zip((0.25, 0.75), rows["clearance_interior"][2 * k:2 * k + 2]):
+            qf, _, _ = _interpolant_dynamics(wm, V, k, h, fr)
+            z = frame_placements(wm, qf[None, :], wm.right)[0].translation[2]
+            _, req = swing_profile(np.array([(k + fr) / pb.N]), t["clearance"], t["step_height"], t["apex_timing"])
+            np.testing.assert_allclose(g[a:b], z - req, atol=1e-9)
+        a, b = rows["torque_limit_interior"][k]
+        _, u, _ = _interpolant_dynamics(wm, V, k, h, 0.3)
+        np.testing.assert_allclose(g[a:b], u, atol=1e-6 * np.abs(u).max())
+    for bad in ([0.5, 0.25], [0.0, 0.5], [], "yes", [0.5, 1.0]):
+        with pytest.raises(ConfigError, match="problem.interior_points"):
+            TalosWalkProblem({**cfg, "interior_points": bad})

@@ -106,36 +106,40 @@ def transcribe(pb) -> Transcription:
     f_knot = c_e * wtrap_s * h_k * e_knot / pb.cost_scale
     knot_kind = BlockKind("walk_knot", ca.Function("walk_knot", [z, pk], [f_knot, c_knot]), seg_k)
 
-    # ---------------------------------------------------------------- interval kind
-    # path rows between the knots, at the fractions the options name (problem.interior_fractions): the
-    # swing-foot / pelvis / joint-range rows, the stance wrench and the joint torques of the interpolant
-    fr_path, fr_wrench, fr_torque = (interior_fractions(o[key]) for key in
-                                     ("interior_points", "interior_wrench", "interior_torque"))
-    fr_all = sorted(set(fr_path) | set(fr_wrench) | set(fr_torque))
+    # ---------------------------------------------------------------- interval kind: the collocation
     zi = ca.SX.sym("zi", 6 * NJ + var_T)
     q0, v0, a0, q1, v1, a1 = (zi[i * NJ:(i + 1) * NJ] for i in range(6))
-    pi_ = ca.SX.sym("pi", nm + 3 + 3 + 1 + 2 * len(fr_path))
-    m_s, g_s, up_s, h_s = pi_[0:nm], pi_[nm:nm + 3], pi_[nm + 3:nm + 6], pi_[nm + 6]
-    h_i = zi[6 * NJ] / N if var_T else h_s
+    h_p = ca.SX.sym("h")
+    h_i = zi[6 * NJ] / N if var_T else h_p
     dq, dv = scheme.defects(q0, v0, a0, q1, v1, a1, h_i)
-    parts = [("defect_q", dq), ("defect_v", dv)]
-    for fr in fr_all:
-        qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_i, fr)
-        sfx = f"@{fr:g}"
-        if fr in fr_path:
-            j = nm + 7 + 2 * fr_path.index(fr)
-            prm, czm, Rbm = fns["swing"](qm, m_s)
-            parts += [(n + sfx, e) for n, e in [("q_mid", qm), ("v_mid", vm_)] +
-                      swing_rows(prm, czm, pi_[j], pi_[j + 1]) + pelvis_rows(Rbm, up_s)]
-        if fr in fr_wrench or fr in fr_torque:
-            _, _, um, fm = fns["sample"](qm, vm_, am, m_s, g_s)  # whole-body inverse dynamics of the interpolant
-            if fr in fr_wrench:
-                parts += [("normal_force_mid" + sfx, fm[2]), ("wrench_mid" + sfx, pb.wrench_constraints(fm))]
-            if fr in fr_torque:
-                parts += [("torque_mid" + sfx, um)]
-    c_int, seg_i = _segments(parts)
+    c_int, seg_i = _segments([("defect_q", dq), ("defect_v", dv)])
     f_int = c_e * float(o["jerk_weight"]) * tr2 * ca.sumsqr(a1 - a0) / h_i / pb.cost_scale
-    int_kind = BlockKind("walk_interval", ca.Function("walk_interval", [zi, pi_], [f_int, c_int]), seg_i)
+    int_kind = BlockKind("walk_interval", ca.Function("walk_interval", [zi, h_p], [f_int, c_int]), seg_i)
+
+    # ---------------------------------------------------------------- interior-point kinds: rows between knots
+    # at the fractions the options name (problem.interior_fractions), the fraction a parameter, so that one
+    # compiled kind serves every point: the swing-foot / pelvis / joint-range rows of the interpolant, and
+    # its whole-body inverse dynamics (stance wrench, joint torques), the validator's quantities there.
+    fr_path, fr_wrench, fr_torque = (interior_fractions(o[key]) for key in
+                                     ("interior_points", "interior_wrench", "interior_torque"))
+    fr_dyn = tuple(sorted(set(fr_wrench) | set(fr_torque)))
+    fr_all = sorted(set(fr_path) | set(fr_dyn))
+    pp = ca.SX.sym("pp", nm + 3 + 4)
+    m_s, up_s, h_s, s_s, line_m, req_m = pp[0:nm], pp[nm:nm + 3], pp[nm + 3], pp[nm + 4], pp[nm + 5], pp[nm + 6]
+    h_m = zi[6 * NJ] / N if var_T else h_s
+    qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_m, s_s)
+    prm, czm, Rbm = fns["swing"](qm, m_s)
+    c_path, seg_p = _segments([("q_mid", qm), ("v_mid", vm_)] + swing_rows(prm, czm, line_m, req_m) +
+                              pelvis_rows(Rbm, up_s))
+    path_kind = BlockKind("walk_interior_path", ca.Function("walk_interior_path", [zi, pp], [ca.SX(0), c_path]), seg_p)
+    pd = ca.SX.sym("pd", nm + 3 + 2)
+    m_s, g_s, h_s, s_s = pd[0:nm], pd[nm:nm + 3], pd[nm + 3], pd[nm + 4]
+    h_m = zi[6 * NJ] / N if var_T else h_s
+    qm, vm_, am = scheme.interp(q0, v0, a0, q1, v1, a1, h_m, s_s)
+    _, _, um, fm = fns["sample"](qm, vm_, am, m_s, g_s)
+    c_dyn, seg_d = _segments([("normal_force_mid", fm[2]), ("wrench_mid", pb.wrench_constraints(fm)), ("torque_mid", um)])
+    dyn_kind = BlockKind("walk_interior_dynamics", ca.Function("walk_interior_dynamics", [zi, pd], [ca.SX(0), c_dyn]),
+                         seg_d)
 
     # ---------------------------------------------------------------- impact kind (the last knot)
     ze = ca.SX.sym("ze", 4 * NJ + 6 + 18 + 6)
@@ -175,14 +179,19 @@ def transcribe(pb) -> Transcription:
         s0, s1 = k * P_K, (k + 1) * P_K
         return list(range(s0, s0 + 3 * NJ)) + list(range(s1, s1 + 3 * NJ)) + ([iT] if var_T else [])
 
-    ip = []
-    for k in range(N):
-        pk_i = [morph, grav, up, h_par]
-        for fr in fr_path:
-            s = (k + fr) / N
-            pk_i += swing_profile(s, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(s, tq["c"])
-        ip.append(ca.vertcat(*pk_i))
-    gi = nlp.add_group(int_kind, [ivars(k) for k in range(N)], ip)
+    gi = nlp.add_group(int_kind, [ivars(k) for k in range(N)], [h_par] * N)
+    gp = gd = None  # the interior points, interval by interval, fraction by fraction
+    if fr_path:
+        pp_ = []
+        for k in range(N):
+            for fr in fr_path:
+                s = (k + fr) / N
+                line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(s, tq["c"])
+                pp_.append(ca.vertcat(morph, up, h_par, fr, line, req))
+        gp = nlp.add_group(path_kind, [ivars(k) for k in range(N) for _ in fr_path], pp_)
+    if fr_dyn:
+        gd = nlp.add_group(dyn_kind, [ivars(k) for k in range(N) for _ in fr_dyn],
+                           [ca.vertcat(morph, grav, h_par, fr) for _ in range(N) for fr in fr_dyn])
     sN = N * P_K
     e_idx = (list(range(sN, sN + 24)) + list(range(0, 24)) + list(range(sN + 36, sN + 42)) +
              list(range(iT + 1, iT + 25)))
@@ -243,20 +252,25 @@ def transcribe(pb) -> Transcription:
         R("defect_q", 0, 0, "collocation")
         R("defect_v", 0, 0, "collocation")
         for fr in fr_all:  # between the knots: "<row>_midpoint" at 0.5, "<row>_interior" elsewhere
-            sfx, where = f"@{fr:g}", ("_midpoint" if fr == 0.5 else "_interior")
+            where = "_midpoint" if fr == 0.5 else "_interior"
             if fr in fr_path:
-                R("q_mid" + sfx, q_lo_m, q_hi, "joint_position_limit" + where)
-                R("v_mid" + sfx, -v_max, v_max, "joint_velocity_limit" + where)
-                R("clearance" + sfx, 0, inf, "clearance" + where)
-                R("corners" + sfx, corner_margin_profile((k + fr) / N, cm), inf, "sole_corners_above_terrain" + where)
-                R("separation" + sfx, -inf, -sep, "foot_separation" + where)
-                R("tilt" + sfx, 0, inf, "pelvis_tilt" + where)
-                R("yaw" + sfx, -sin_yaw, sin_yaw, "pelvis_yaw" + where)
-            if fr in fr_wrench:
-                R("normal_force_mid" + sfx, mu_rows, inf, "min_normal_force" + where)
-                R("wrench_mid" + sfx, 0, inf, "wrench" + where)
-            if fr in fr_torque:
-                R("torque_mid" + sfx, -tau_max, tau_max, "torque_limit" + where)
+                P = lambda seg, lo, hi, name: nlp.rows(gp, k * len(fr_path) + fr_path.index(fr), seg, lo, hi,  # noqa: E731
+                                                       name + where)
+                P("q_mid", q_lo_m, q_hi, "joint_position_limit")
+                P("v_mid", -v_max, v_max, "joint_velocity_limit")
+                P("clearance", 0, inf, "clearance")
+                P("corners", corner_margin_profile((k + fr) / N, cm), inf, "sole_corners_above_terrain")
+                P("separation", -inf, -sep, "foot_separation")
+                P("tilt", 0, inf, "pelvis_tilt")
+                P("yaw", -sin_yaw, sin_yaw, "pelvis_yaw")
+            if fr in fr_dyn:
+                D = lambda seg, lo, hi, name: nlp.rows(gd, k * len(fr_dyn) + fr_dyn.index(fr), seg, lo, hi,  # noqa: E731
+                                                       name + where)
+                if fr in fr_wrench:
+                    D("normal_force_mid", mu_rows, inf, "min_normal_force")
+                    D("wrench_mid", 0, inf, "wrench")
+                if fr in fr_torque:
+                    D("torque_mid", -tau_max, tau_max, "torque_limit")
 
     outputs = _outputs(pb, w, tau, tq, fns, scheme, nlp)
     knee_min = float(o["knee_min"])
