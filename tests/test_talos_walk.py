@@ -365,3 +365,51 @@ def test_interior_rows_at_listed_fractions_are_the_validators_quantities():
     for bad in ([0.5, 0.25], [0.0, 0.5], [], "yes", [0.5, 1.0]):
         with pytest.raises(ConfigError, match="problem.interior_points"):
             TalosWalkProblem({**cfg, "interior_points": bad})
+
+
+@pytest.mark.parametrize("apex", [0.3, 0.5, 0.7])
+def test_rational_apex_warp_peaks_at_apex_and_starts_like_s_squared(apex):
+    """apex_warp 'rational': the clearance profile peaks (height c) at apex_timing, as 'power' does, equals
+    'power' at apex 1/2, and rises as O(s^2) after lift-off (a sole leaving the ground at rest can follow
+    it) where 'power' rises as s^(2 gamma) for apex < 1/2. numpy and CasADi give the same numbers."""
+    c, h = 0.06, 0.02
+    s = np.linspace(0.0, 1.0, 2001)
+    for warp in ("power", "rational"):
+        line, req = swing_profile(s, c, h, apex, warp)
+        k = int(np.argmax(req - line))
+        assert abs(s[k] - apex) < 1e-3 and abs((req - line)[k] - c) < 1e-6
+        sym = [float(swing_profile(float(x), c, h, ca.SX(apex), warp)[1]) for x in (0.1, 0.37, 0.9)]
+        np.testing.assert_allclose(sym, swing_profile(np.array([0.1, 0.37, 0.9]), c, h, apex, warp)[1], rtol=1e-12)
+    tiny = np.array([1e-4, 1e-3])
+    ratio = {w: (swing_profile(tiny, c, 0.0, apex, w)[1] / tiny ** 2) for w in ("power", "rational")}
+    assert ratio["rational"][0] == pytest.approx(ratio["rational"][1], rel=0.05)  # ~ const * s^2
+    if apex < 0.5:
+        assert ratio["power"][0] > 3 * ratio["power"][1]  # steeper than s^2: unbounded acceleration
+    if apex == 0.5:
+        np.testing.assert_allclose(swing_profile(s, c, h, apex, "rational")[1], swing_profile(s, c, h, apex, "power")[1],
+                                   atol=1e-12)
+    with pytest.raises(ValueError, match="warp"):
+        swing_profile(s, c, h, apex, "cubic")
+
+
+def test_apex_warp_reaches_the_nlp_and_the_validator():
+    """The option goes to the NLP's clearance rows and to the validator's profile (WalkingValidator.tolerances)."""
+    with pytest.raises(ConfigError, match="problem.apex_warp"):
+        TalosWalkProblem({**CONFIG, "apex_warp": "cubic"})
+    assert VALIDATOR.tolerances({**CONFIG, "apex_warp": "rational"}).apex_warp == "rational"
+    assert VALIDATOR.tolerances(CONFIG).apex_warp == "power"
+    cfg = {**CONFIG, "knots": 4, "solver": {"codegen": "off"}}
+    rows, w0 = {}, None
+    for warp in ("power", "rational"):
+        pb = TalosWalkProblem({**cfg, "apex_warp": warp})
+        t, tau = _centre(pb, apex_timing=0.3)
+        w0 = pb.initial_guess(tau, kind="ik") if w0 is None else w0  # one trajectory for both
+        tr = pb.transcribe()
+        g = np.asarray(ca.Function("g", [tr.w, tr.tau], [tr.g])(w0, tau)).ravel()
+        rows[warp] = np.array([g[a] for n, a, b in tr.constraint_groups if n == "clearance_midpoint"])
+        s = (np.arange(pb.N) + 0.5) / pb.N
+        height = rows[warp] + swing_profile(s, t["clearance"], t["step_height"], 0.3, warp)[1]
+        rows[warp + "_height"] = height
+    # the same swing sole, a different required height: the rows differ by the two profiles' difference
+    np.testing.assert_allclose(rows["power_height"], rows["rational_height"], atol=1e-9)
+    assert np.abs(rows["power"] - rows["rational"]).max() > 1e-3

@@ -44,7 +44,7 @@ from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS
 
 from .ik import stance_ik
 from .morphology import F_SCALE, NJ, morphology
-from .profile import swing_profile
+from .profile import WARPS, swing_profile
 
 SQRT2 = math.sqrt(2.0)
 
@@ -122,6 +122,8 @@ OPTIONS = {
                                  # inverse dynamics of the interpolant, as the validator computes it)
     "limit_margin": 0.97,        # fraction of the URDF velocity / torque limits used in the NLP
     "position_limit_margin": None,  # rad, the NLP's joint range is the URDF one shrunk by this at both ends
+    "apex_warp": "power",        # the clearance profile's time warp (profile.swing_profile): 'power' (the earlier
+                                 # definition, steep at lift-off for apex_timing < 1/2) | 'rational' (O(s^2) at both ends)
     "corner_margin": 0.0,        # m, the swing sole's corners at least this far above the terrain line at the
                                  # interior knots (and midpoints), faded out over the last 10% of the step
                                  # (profile.corner_margin_profile): room for the tracking error of an executed swing
@@ -236,6 +238,7 @@ class TalosWalkProblem(Problem):
         check(opts["motor_constants"] in ("effort_limit", "uniform"), "problem.motor_constants",
               "must be 'effort_limit' or 'uniform'")
         check(opts["touchdown"] in ("bound", "equality"), "problem.touchdown", "must be 'bound' or 'equality'")
+        check(opts["apex_warp"] in WARPS, "problem.apex_warp", f"must be one of {', '.join(WARPS)}")
         from gtl_pipeline.problems.multistart import parse as parse_multistart
         parse_multistart(opts["multistart"])  # checked with the config
         supported, default_ranges = TASK_SETS[opts["tasks"]]
@@ -525,7 +528,7 @@ class TalosWalkProblem(Problem):
         out = np.zeros((NJ, self.N + 1))
         periodic = getattr(self, "_ik_lateral", "periodic") == "periodic"
         for k, s in enumerate(np.linspace(0.0, 1.0, self.N + 1)):
-            line, req = swing_profile(np.array(s), t["clearance"], h, t.get("apex_timing", 0.5))
+            line, req = swing_profile(np.array(s), t["clearance"], h, t.get("apex_timing", 0.5), self.opts["apex_warp"])
             b = 3 * s ** 2 - 2 * s ** 3
             target = pin.SE3(np.eye(3), np.array([-L + 2 * L * b, -W, float(req) + 0.005 * (0 < s < 1)]))
             # lateral COM: mirror-periodic (y(0) = y(T) = -W/2, the mid-point of the two feet) with the

@@ -169,8 +169,9 @@ def transcribe(pb) -> Transcription:
     rot = ca.sin(tn["pelvic_rotation"]) if pb.gait16 else 0.0
     land = ca.vertcat(tq["L"], -tq["W"], tq["h"])
     kp = []
+    warp = o["apex_warp"]
     for k in range(N + 1):
-        line, req = swing_profile(k / N, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(k / N, tq["c"])
+        line, req = swing_profile(k / N, tq["c"], tq["h"], tq["apex"], warp) if pb.gait16 else swing_profile(k / N, tq["c"])
         wtrap = 0.5 if k in (0, N) else 1.0
         kp.append(ca.vertcat(morph, grav, up, fwd, line, req, land, td, rot, wtrap, h_par))
     gk = nlp.add_group(knot_kind, [knot_vars(k) for k in range(N + 1)], kp)
@@ -186,7 +187,7 @@ def transcribe(pb) -> Transcription:
         for k in range(N):
             for fr in fr_path:
                 s = (k + fr) / N
-                line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"]) if pb.gait16 else swing_profile(s, tq["c"])
+                line, req = swing_profile(s, tq["c"], tq["h"], tq["apex"], warp) if pb.gait16 else swing_profile(s, tq["c"])
                 pp_.append(ca.vertcat(morph, up, h_par, fr, line, req))
         gp = nlp.add_group(path_kind, [ivars(k) for k in range(N) for _ in fr_path], pp_)
     if fr_dyn:

@@ -83,6 +83,7 @@ class WalkingTolerances(Tolerances):
     max_landing_speed: float | None = 1.0        # m/s per axis, swing sole before impact
     max_landing_angular_speed: float | None = 3.0  # rad/s per axis
     min_impulse: float = 0.0                     # N s, normal impact impulse
+    apex_warp: str = "power"                     # the clearance profile's time warp (profile.swing_profile)
     # tolerances, one per check (the names of the report entries)
     # inverse-dynamics residual r = M a + h - S^T U - J^T f (stored solutions only), by row group.
     # A trapezoidal solution's samples (v piecewise linear, U and f linear between knots) carry an
@@ -409,7 +410,7 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
     s = sd.t / T
     clearance = _task_value(tau, "clearance")
     line, req = swing_profile(s, clearance if clearance is not None else 0.0, sh,
-                              float(tau.get("apex_timing", 0.5)))
+                              float(tau.get("apex_timing", 0.5)), tol.apex_warp)
     details["swing_height_mid"] = float(np.interp(0.5 * T, sd.t, P[:, 2]))
     details["swing_height_max"] = float(P[:, 2].max())
     if clearance is not None:  # the clearance profile over the whole swing (all samples)
@@ -509,6 +510,8 @@ class WalkingValidator(Validator):
                 from_cfg.pop("friction_mu", None)
             if from_cfg.get("min_impulse") is None:
                 from_cfg.pop("min_impulse", None)
+            if opts.get("apex_warp") is not None:
+                from_cfg["apex_warp"] = str(opts["apex_warp"])
             return WalkingTolerances.from_dict({**from_cfg, **dict(overrides or {})})
         return super().tolerances(problem_config, overrides)
 
