@@ -43,10 +43,13 @@ problem:
   knee_min: 0.2                  # rad, stance knee lower bound
   max_pelvis_tilt: 0.3           # rad, from the vertical (gravity)
   max_pelvis_yaw: 0.3            # rad
-  foot_separation: 0.14          # m, swing sole centre at y <= -0.14 (knots and interval midpoints)
+  foot_separation: 0.14          # m, swing sole centre at y <= -0.14 (knots and interior points)
   max_landing_speed: 1.0         # m/s per axis (a safety bound: the impact loss keeps the landing soft)
   max_landing_angular_speed: 3.0 # rad/s per axis
   limit_margin: 0.97             # fraction of the URDF velocity / torque limits used in the NLP
+  apex_warp: rational            # clearance profile O(s^2) at lift-off for every apex_timing ('power', the earlier
+                                 # one, rose as s^1.15 at apex 0.3: 31 of the 1000 tasks' 46 rejections, docs/walking.md)
+  interior_points: [0.25, 0.5, 0.75]  # swing foot, pelvis and joint-range rows at the quarter points too (1.19x CPU)
   interior_wrench: true          # stance wrench (normal force, friction, CoP, yaw torque) also at the interval midpoints,
   interior_torque: true          # and the joint torque limits: the validator's between-knot failures of fast steps (docs/walking.md)
   position_limit_margin: 0.005   # rad, URDF joint range shrunk at both ends (the samples between knots stay inside)
