@@ -37,13 +37,14 @@ import math
 
 import numpy as np
 
-from gtl_pipeline.checks import check, is_number
+from gtl_pipeline.checks import check
 from gtl_pipeline.problems.base import Problem, TaskParameter, TaskSpace, Transcription, merge_options
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import JOINT_PERM, JOINT_SIGNS
 
 from .ik import stance_ik
 from .morphology import F_SCALE, NJ, morphology
+from .points import interior_fractions
 from .profile import WARPS, swing_profile
 
 SQRT2 = math.sqrt(2.0)
@@ -176,18 +177,6 @@ def _as_int(opts, key, lo, hi):
     check(isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi, f"problem.{key}",
           f"must be an integer in [{lo}, {hi}], got {v!r}")
     return v
-
-
-def interior_fractions(value, where: str = "problem.interior_*") -> tuple[float, ...]:
-    """The fractions of an interval where a group of path rows holds: false -> none, true -> the
-    midpoint, a list -> those points (strictly increasing, inside (0, 1))."""
-    if isinstance(value, bool):
-        return (0.5,) if value else ()
-    ok = isinstance(value, (list, tuple)) and len(value) > 0 and all(
-        is_number(x) and 0 < float(x) < 1 for x in value)
-    ok = ok and all(float(a) < float(b) for a, b in zip(value, value[1:]))
-    check(ok, where, "must be true, false or a strictly increasing list of fractions in (0, 1)")
-    return tuple(float(x) for x in value)
 
 
 def _positive(opts, key, allow_zero=False, allow_none=False):

@@ -27,7 +27,7 @@ from gtl_pipeline.problems.schemes import get_scheme, sample_grid
 from gtl_pipeline.robots import talos
 from gtl_pipeline.robots.mirror import mirror_joints_casadi
 
-from .problem import interior_fractions
+from .points import interior_fractions
 from .profile import corner_margin_profile, swing_profile
 
 NJ = 12
