@@ -3,7 +3,7 @@
 The variable layout is the problem's (`TalosWalkProblem._split`): per knot q, v, a, base twist,
 base acceleration, stance wrench; then T, the post-impact velocity and the impact impulse. Every
 constraint of the step is an output of one block instance (a knot's dynamics, contact, pelvis and
-swing-foot rows; an interval's collocation defects and midpoint path rows; the impact and
+swing-foot rows; an interval's collocation defects; the path and inverse-dynamics rows at interior points; the impact and
 periodicity), or a weighted sum over knots (the gait features imposed as means over the step).
 Outputs a row does not use (the landing rows of an interior knot) are computed and dropped: one
 knot kind means one compiled knot Hessian.
@@ -117,7 +117,7 @@ def transcribe(pb) -> Transcription:
     int_kind = BlockKind("walk_interval", ca.Function("walk_interval", [zi, h_p], [f_int, c_int]), seg_i)
 
     # ---------------------------------------------------------------- interior-point kinds: rows between knots
-    # at the fractions the options name (problem.interior_fractions), the fraction a parameter, so that one
+    # at the fractions the options name (points.interior_fractions), the fraction a parameter, so that one
     # compiled kind serves every point: the swing-foot / pelvis / joint-range rows of the interpolant, and
     # its whole-body inverse dynamics (stance wrench, joint torques), the validator's quantities there.
     fr_path, fr_wrench, fr_torque = (interior_fractions(o[key]) for key in
