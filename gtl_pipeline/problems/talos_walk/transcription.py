@@ -1,10 +1,11 @@
-"""The walking NLP as blocks: one knot kind (21 instances), one interval kind (20), one impact kind (1).
+"""The walking NLP as blocks: one knot kind (21 instances), one interval kind (20), one impact kind (1),
+and two interior-point kinds (path rows, inverse-dynamics rows; one instance per interval and fraction).
 
 The variable layout is the problem's (`TalosWalkProblem._split`): per knot q, v, a, base twist,
 base acceleration, stance wrench; then T, the post-impact velocity and the impact impulse. Every
 constraint of the step is an output of one block instance (a knot's dynamics, contact, pelvis and
-swing-foot rows; an interval's collocation defects; the path and inverse-dynamics rows at interior points; the impact and
-periodicity), or a weighted sum over knots (the gait features imposed as means over the step).
+swing-foot rows; an interval's collocation defects; the path and inverse-dynamics rows at points
+between knots; the impact and periodicity), or a weighted sum over knots (the gait features imposed as means over the step).
 Outputs a row does not use (the landing rows of an interior knot) are computed and dropped: one
 knot kind means one compiled knot Hessian.
 
