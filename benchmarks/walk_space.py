@@ -27,6 +27,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -214,9 +215,10 @@ def main():
         if a.only_rejected:
             earlier = [json.loads(x) for x in open(a.only_rejected)]
             keep = {r["i"] for r in earlier if r["outcome"] in ("solved", "acceptable") and not r.get("valid", True)}
-            same = all(np.allclose(r["tau"], taus[r["i"]]) for r in earlier if r["i"] in keep)
+            same = all(r["i"] < len(taus) and np.allclose(r["tau"], taus[r["i"]]) for r in earlier if r["i"] in keep)
             if not same:
-                raise SystemExit(f"--only-rejected: {a.only_rejected} is not this sample (--n {a.n} --seed {a.seed})")
+                print(f"--only-rejected: {a.only_rejected} is not this sample (--n {a.n} --seed {a.seed})", file=sys.stderr)
+                raise SystemExit(2)
             jobs = [(i, t) for i, t in jobs if i in keep]
         with open(path, "a" if a.resume else "w") as f, \
                 ProcessPoolExecutor(a.workers, initializer=_init, initargs=(section, a.k, a.continuation)) as ex:
