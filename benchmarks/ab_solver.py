@@ -2,7 +2,9 @@
 
     OMP_NUM_THREADS=1 python benchmarks/ab_solver.py --n 12 --b mumps_pivot_order=0 [--a mumps_pivot_order=5]
 
-A and B are Ipopt options over the config's (`problem.solver.options`); every task is solved cold
+A and B are Ipopt options over the config's (`problem.solver.options`); `--b-drop-hessian KIND...`
+gives B an inexact Newton matrix instead: the curvature of those block kinds' rows left out of the
+Lagrangian Hessian (`BlockNLP.compiled(drop_hessian=...)`), their Jacobian exact. Every task is solved cold
 by A then by B, so both see the same machine load. Prints per task the CPU s of each and how far
 B's optimum is from A's (max joint-position difference), then the median of the per-task ratios:
 a load-robust speed ratio where the levers table (one lever after the other) is not.
@@ -27,9 +29,14 @@ def main():
     ap.add_argument("--n", type=int, default=12)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--a", nargs="*", default=[], help="KEY=VALUE Ipopt options of A (default: the config's)")
-    ap.add_argument("--b", nargs="+", required=True, help="KEY=VALUE Ipopt options of B")
+    ap.add_argument("--b", nargs="*", default=[], help="KEY=VALUE Ipopt options of B")
+    ap.add_argument("--b-drop-hessian", nargs="+", default=[], metavar="KIND",
+                    help="block kinds whose rows' curvature B leaves out of the Hessian (e.g. walk_interior_dynamics)")
     a = ap.parse_args()
+    if not a.b and not a.b_drop_hessian:
+        ap.error("B needs --b options or --b-drop-hessian kinds")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from gtl_pipeline.problems.blocks import BlockNLP
     from gtl_pipeline.problems.registry import make_problem
 
     base = yaml.safe_load(open(a.config))["problem"]
@@ -38,7 +45,13 @@ def main():
         sec = copy.deepcopy(base)
         sec.setdefault("solver", {}).setdefault("options", {}).update(over)
         pb = make_problem(sec)
-        solvers[name] = pb.build()
+        compiled = BlockNLP.compiled
+        if name == "B" and a.b_drop_hessian:  # the solver's NLP is made in build(): B's with the kinds dropped
+            BlockNLP.compiled = lambda s, *args, **kw: compiled(s, *args, drop_hessian=tuple(a.b_drop_hessian), **kw)
+        try:
+            solvers[name] = pb.build()
+        finally:
+            BlockNLP.compiled = compiled
     T, ratio = {"A": [], "B": []}, []
     for i, tau in enumerate(pb.task_space.sample(a.n, a.seed)):
         res = {k: s.solve(tau) for k, s in solvers.items()}
@@ -50,7 +63,7 @@ def main():
             ratio.append(T["A"][-1] / T["B"][-1])
         print(f"task {i}: A {T['A'][-1]:.2f} s ({res['A'].iterations} it)  B {T['B'][-1]:.2f} s "
               f"({res['B'].iterations} it)  max dq {dq:.1e}", flush=True)
-    print(f"A {a.a or 'config'} median {np.nanmedian(T['A']):.3f} CPU s; B {a.b} median {np.nanmedian(T['B']):.3f}; "
+    print(f"A {a.a or 'config'} median {np.nanmedian(T['A']):.3f} CPU s; B {a.b + [f'drop_hessian={k}' for k in a.b_drop_hessian]} median {np.nanmedian(T['B']):.3f}; "
           f"A/B per task: median {np.median(ratio):.2f} (min {np.min(ratio):.2f}, max {np.max(ratio):.2f}) "
           f"over {len(ratio)} tasks both solved")
 

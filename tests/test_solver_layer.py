@@ -61,6 +61,36 @@ def test_compiled_blocks_evaluate_the_same_nlp_as_the_inlined_graph(tmp_path):
     assert [n for n, _, _ in nlp.constraint_groups()] == ["defect", "circle", "mean"]
 
 
+def test_dropped_hessian_kinds_leave_out_their_curvature_and_keep_the_optimum(tmp_path):
+    """drop_hessian: the Lagrangian Hessian without one kind's rows and cost (an inexact Newton
+    matrix, the benchmark's lever), the Jacobian exact, and Ipopt still reaching the same optimum."""
+    nlp = _toy()
+    exact = nlp.compiled(cache_dir=tmp_path, flags=("-O0",))["options"]
+    drop = nlp.compiled(cache_dir=tmp_path, flags=("-O0",), drop_hessian=("toy_point",))
+    x, p = ca.SX.sym("x", nlp.n_w), ca.SX.sym("p", 2)
+    sigma, lam = ca.SX.sym("s"), ca.SX.sym("lam", nlp.n_g)
+    n_k = nlp.n_w // 2
+    # the point kind's part of sigma f + lam' g: its cost, its circle rows (after the 2 (n_k - 1) defect rows), its share of the mean (the last row)
+    L_point = sum(sigma * 0.1 * ca.sumsqr(x[2 * k:2 * k + 2]) + lam[2 * (n_k - 1) + k] * (x[2 * k] ** 2 + x[2 * k + 1] ** 2)
+                  + lam[nlp.n_g - 1] / n_k * ca.exp(x[2 * k + 1]) for k in range(n_k))
+    H_point = ca.Function("hp", [x, p, sigma, lam], [ca.triu(ca.hessian(L_point, x)[0])])
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        xv, pv, lv = rng.standard_normal(nlp.n_w), rng.standard_normal(2), rng.standard_normal(nlp.n_g)
+        he = ca.densify(exact["hess_lag"](xv, pv, 0.7, lv))
+        hd = ca.densify(drop["options"]["hess_lag"](xv, pv, 0.7, lv))
+        assert float(ca.norm_inf(he - H_point(xv, pv, 0.7, lv) - hd)) < 1e-12
+        je, jd = exact["jac_g"](xv, pv)[1], drop["options"]["jac_g"](xv, pv)[1]
+        assert float(ca.norm_inf(ca.densify(je) - ca.densify(jd))) < 1e-14
+    opts = {"ipopt": {"print_level": 0, "sb": "yes"}, "print_time": False, "calc_lam_p": False}
+    E = ca.nlpsol("e", "ipopt", nlp.compiled(cache_dir=tmp_path, flags=("-O0",))["nlp"], {**exact, **opts})
+    D = ca.nlpsol("d", "ipopt", drop["nlp"], {**drop["options"], **opts})
+    bounds = dict(x0=np.full(nlp.n_w, 0.1), lbg=nlp.lbg, ubg=nlp.ubg, p=[0.3, 0.2])
+    re_, rd = E(**bounds), D(**bounds)
+    assert E.stats()["success"] and D.stats()["success"]
+    np.testing.assert_allclose(np.asarray(rd["x"]), np.asarray(re_["x"]), atol=1e-6)
+
+
 def test_compiled_code_is_cached_by_digest(tmp_path, monkeypatch):
     logs = []
     _toy().library(cache_dir=tmp_path, flags=("-O0",), log=logs.append)

@@ -264,8 +264,11 @@ class BlockNLP:
         os.replace(tmp, path)
         return spJ, spH
 
-    def compiled(self, extra=None, **library_kw) -> dict:
+    def compiled(self, extra=None, drop_hessian=(), **library_kw) -> dict:
         """NLP dict (MX) and nlpsol options {grad_f, jac_g, hess_lag} over the compiled block code.
+
+        drop_hessian: names of block kinds whose rows' curvature is left out of hess_lag (their
+        Jacobian stays exact): an inexact Newton matrix with fewer couplings between knots.
 
         extra: (w_sym, p_extra_sym, f_expr): an SX objective term of (w_sym, self.p, p_extra_sym)
         added to the blocks' (the guidance penalty); the NLP's parameters are then
@@ -293,10 +296,15 @@ class BlockNLP:
             g_tot = g_tot + ca.mtimes(A, ca.vec(Cg))
             grad_tot += ca.mtimes(self._scatter(grp), ca.vec(ext[f"{k.name}_grad"].map(n)(Xg, Pg)))
             jac_vals.append(ca.vec(ext[f"{k.name}_jac"].map(n)(Xg, Pg)))
+            if k.name in drop_hessian:
+                hess_vals.append(ca.MX(0, 1))
+                continue
             lam_c = ca.reshape(ca.mtimes(A.T, lam_g), k.nc, n)
             hess_vals.append(ca.vec(ext[f"{k.name}_hess"].map(n)(Xg, Pg, ca.repmat(sigma, 1, n), lam_c)))
         spJ, MJ = self._assembly("jac", lib["sparsity"])
-        spH, MH = self._assembly("hess", lib["sparsity"])
+        sp_h = [(sj, ca.Sparsity(g.kind.nx, g.kind.nx) if g.kind.name in drop_hessian else sh)
+                for (sj, sh), g in zip(lib["sparsity"], self.groups)]
+        spH, MH = self._assembly("hess", sp_h, key=tuple(sorted(drop_hessian)))
         J = ca.MX(spJ, sum(ca.mtimes(M, v) for M, v in zip(MJ, jac_vals)))
         H = ca.MX(spH, sum(ca.mtimes(M, v) for M, v in zip(MH, hess_vals)))
         if extra is not None:
@@ -316,12 +324,12 @@ class BlockNLP:
         }
         return {"nlp": nlp, "options": opts, "libraries": lib["paths"]}
 
-    def _assembly(self, which: str, sparsity):
+    def _assembly(self, which: str, sparsity, key=()):
         cache = self.__dict__.setdefault("_assembly_cache", {})
-        if which not in cache:
+        if (which, key) not in cache:
             parts = [(gi, sp[0] if which == "jac" else sp[1]) for gi, sp in enumerate(sparsity)]
-            cache[which] = self._assemble_jac(parts) if which == "jac" else self._assemble_hess(parts)
-        return cache[which]
+            cache[which, key] = self._assemble_jac(parts) if which == "jac" else self._assemble_hess(parts)
+        return cache[which, key]
 
     def _scatter(self, grp: BlockGroup) -> ca.DM:
         """[n_w, nx * n]: adds each instance's gradient into w's entries."""
@@ -358,7 +366,7 @@ class BlockNLP:
         for gi, sp in parts:
             grp = self.groups[gi]
             n, nnz = grp.n, sp.nnz()
-            rl, cl = (np.asarray(v) for v in sp.get_triplet())
+            rl, cl = (np.asarray(v, dtype=np.int64) for v in sp.get_triplet())
             gr, gc = grp.var_idx[:, rl], grp.var_idx[:, cl]  # [n, nnz]
             R.append(np.minimum(gr, gc).reshape(-1))
             C.append(np.maximum(gr, gc).reshape(-1))
