@@ -15,15 +15,16 @@ iterations of the original NLP; one table row per
 model (walks without a fall, tracking p95, CoP beyond the margin, speed ratio) and the JSON of every
 walk. fixture: the optimum of the centre task on a flat floor (step_height = ground_slope = 0), in
 the file format of `gtl plan --out`, with the model mass it was solved for (the tests' fixture).
-balance: the optimum of each task (cold solves of the config's problem, kept in DIR: one pickle per
-walk, so that a rerun or another controller re-simulates the very same plans) executed by several
+balance: the optimum of each task (cold solves of the config's problem, kept in DIR: one .npz per
+walk, data only (simulation/plan_store.py), so that a rerun or another controller re-simulates the very same plans) executed by several
 controllers on the same walks: 'joint' (the joint tracker alone) and 'balance' (the tracker plus
 simulation/balance.py with its default gains) unless --controller NAME=SPEC gives others, SPEC
 'off', 'default' or 'key:value,...' over BalanceGains' fields. Prints every walk, one row per
 controller with the fall-free count and its 95% Clopper-Pearson interval, and the walks on which
 the controllers disagree or all fall (with whether the plan of the step it fell in converged).
 --repeat-first executes each walk's first plan --steps times instead (the same solves, no task
-change): what the controller does with one periodic plan. --walk-plan fallback | full executes the
+change): what the controller does with one periodic plan; --first-only does so solving the first
+tasks only. --by PARAM prints the falls against a task parameter of each walk's first task. --walk-plan fallback | full executes the
 walks as simulation/walk_plan.py plans them from the same periodic optima (a failed solve replaced by
 a continuation, the nearest solvable task or the previous step; 'full' adds transition steps where
 the task changes), also kept in DIR; 'periodic' (default) executes the periodic optima as solved,
@@ -133,19 +134,19 @@ def compare(args) -> None:
         for i, seq in enumerate(seqs):
             planned = None
             if args.cache:
-                import pickle
+                import hashlib
                 import re
 
-                import hashlib
+                from gtl_pipeline.simulation.plan_store import save_walk
 
                 tasks_key = hashlib.sha256(json.dumps(seq, sort_keys=True).encode()).hexdigest()[:16]
-                cpath = Path(args.cache) / f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_{tasks_key}.pkl"  # the tasks' digest
+                cpath = Path(args.cache) / f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_{tasks_key}.npz"  # the tasks' digest
                 if cpath.is_file():
-                    planned = pickle.loads(cpath.read_bytes())
+                    planned = _load_plans(cpath, seq)["steps"]
                 else:  # what run_walk would plan: the optimum's walk as a whole, a planner's step by step
                     planned = src.plan_walk(seq) if hasattr(src, "plan_walk") else [src(t) for t in seq]
                     cpath.parent.mkdir(parents=True, exist_ok=True)
-                    cpath.write_bytes(pickle.dumps(planned))
+                    save_walk(cpath, planned, tasks=seq)
             step_source = src if planned is None else _Replay(planned, src)
             log, m, sim = run_walk(seq, step_source, sim_cache=cache, balance=None if args.balance == "off" else _gains(args.balance))
             m["walk"] = i
@@ -176,8 +177,13 @@ def compare(args) -> None:
             "walks within 5% of the speed | plans |\n|---|---|---|---|---|---|---|---|---|")
     print(head)
     print("\n".join(lines))
+    for param in args.by or []:
+        print(falls_by_task(param, [r["tasks"][0] for r in recs], results))
     print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
     if args.out:
+        for r in results.values():  # each walk's first task beside its metrics (the task parameters that do not vary)
+            for row, rec in zip(r["walks"], recs):
+                row["task"] = dict(rec["tasks"][0])
         Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
                                              default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
                                              else str(o)))
@@ -200,9 +206,8 @@ def _gains(spec: str):
 def planned_walks(config: str, walks: int, steps: int, seed: int, plans_dir: Path, vary: str = "step_length,duration",
                   log=print) -> list[dict]:
     """The optimum's plans of each walk (solved once, kept in plans_dir): [{tasks, steps, cpu_s}]."""
-    import pickle
-
     from gtl_pipeline.config import load_config
+    from gtl_pipeline.simulation.plan_store import save_walk
     from gtl_pipeline.simulation.runner import walk_sequences
     from gtl_pipeline.simulation.sources import OptimumSource
 
@@ -211,17 +216,15 @@ def planned_walks(config: str, walks: int, steps: int, seed: int, plans_dir: Pat
     plans_dir.mkdir(parents=True, exist_ok=True)
     src, out = None, []
     for i, seq in enumerate(seqs):
-        f = plans_dir / f"walk_seed{seed}_{i:03d}_steps{steps}.pkl"
+        f = plans_dir / f"walk_seed{seed}_{i:03d}_steps{steps}.npz"
         if f.is_file():
-            rec = pickle.loads(f.read_bytes())
-            if rec["tasks"] != seq:
-                raise SystemExit(f"{f}: its tasks are not this walk's (another config or --vary?): remove it")
+            rec = _load_plans(f, seq, "(another config or --vary?)")
         else:
             src = src or OptimumSource(problem)
             t0, n0 = time.perf_counter(), len(src.cpu_s)
             planned = [src(t) for t in seq]
             rec = {"tasks": seq, "steps": planned, "cpu_s": src.cpu_s[n0:]}
-            f.write_bytes(pickle.dumps(rec))
+            save_walk(f, planned, tasks=seq, cpu_s=rec["cpu_s"])
             log(f"walk {i}: planned {sum(bool(s.converged) for s in planned)}/{len(planned)} converged, "
                 f"{time.perf_counter() - t0:.0f} s wall, load {os.getloadavg()[0]:.1f}", flush=True)
         out.append(rec)
@@ -231,33 +234,65 @@ def planned_walks(config: str, walks: int, steps: int, seed: int, plans_dir: Pat
 def walk_plans(config: str, recs: list[dict], seed: int, plans_dir: Path, mode: str, log=print) -> list[dict]:
     """Each walk's executed steps by simulation/walk_plan.py from its cached periodic optima (mode
     'fallback': failed solves replaced; 'full': and transition steps), kept in plans_dir too."""
-    import pickle
-
     from gtl_pipeline.config import load_config
+    from gtl_pipeline.simulation.plan_store import save_walk
     from gtl_pipeline.simulation.walk_plan import WalkPlanner, plan_summary
 
     wp, out = None, []
     for i, rec in enumerate(recs):
-        f = plans_dir / f"walkplan_{mode}_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.pkl"
+        f = plans_dir / f"walkplan_{mode}_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.npz"
         if f.is_file():
-            new = pickle.loads(f.read_bytes())
-            if new["tasks"] != rec["tasks"]:
-                raise SystemExit(f"{f}: its tasks are not this walk's: remove it")
+            new = _load_plans(f, rec["tasks"])
         else:
             periodic = rec["steps"]
-            fb = plans_dir / f"walkplan_fallback_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.pkl"
+            fb = plans_dir / f"walkplan_fallback_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.npz"
             if mode == "full" and fb.is_file():  # the fallbacks are the same (they follow the periodic steps)
-                periodic = pickle.loads(fb.read_bytes())["steps"]
+                periodic = _load_plans(fb, rec["tasks"])["steps"]
             wp = wp or WalkPlanner(load_config(config).make_problem(), fallback=True, transitions=mode == "full")
             t0, c0, n0 = time.perf_counter(), time.process_time(), len(wp.cpu_s)
             steps = wp.plan_walk(rec["tasks"], periodic=periodic)
             new = {"tasks": rec["tasks"], "steps": steps, "cpu_s": wp.cpu_s[n0:], "summary": plan_summary(steps)}
-            f.write_bytes(pickle.dumps(new))
+            save_walk(f, steps, tasks=new["tasks"], cpu_s=new["cpu_s"], summary=new["summary"])
             log(f"walk {i}: {mode} plan {new['summary']}, {sum(new['cpu_s']):.1f} solver CPU s "
                 f"({time.process_time() - c0:.1f} CPU s, {time.perf_counter() - t0:.0f} s wall), "
                 f"load {os.getloadavg()[0]:.1f}", flush=True)
         out.append(new)
     return out
+
+
+def _load_plans(path: Path, tasks, hint: str = "") -> dict:
+    """A kept walk (simulation/plan_store.py: data only), refused with one line if it is not one or
+    holds another walk's tasks."""
+    from gtl_pipeline.simulation.plan_store import PlanStoreError, load_walk
+
+    try:
+        rec = load_walk(path)
+    except PlanStoreError as exc:
+        print(f"{exc}: remove it", file=sys.stderr)
+        raise SystemExit(2) from None
+    if rec.get("tasks") != tasks:
+        print(f"{path}: its tasks are not this walk's {hint}: remove it".replace(" :", ":"), file=sys.stderr)
+        raise SystemExit(2)
+    return rec
+
+
+def falls_by_task(param: str, first_tasks: list[dict], results: dict) -> str:
+    """Falls against one task parameter of each walk's first task: the walks in the order of that
+    parameter ('.' walked, 'F' fell) and the fall-free count below and from its median on, per controller."""
+    if not first_tasks or param not in first_tasks[0]:
+        known = ", ".join(first_tasks[0]) if first_tasks else "none"
+        print(f"--by {param}: not a task parameter (known: {known})", file=sys.stderr)
+        raise SystemExit(2)
+    vals = np.array([t[param] for t in first_tasks], float)
+    order, med = np.argsort(vals, kind="stable"), float(np.median(vals))
+    lines = [f"by {param} (first task of each walk; median {med:.3f}): values "
+             + " ".join(f"{vals[i]:.3f}" for i in order)]
+    for name, r in results.items():
+        fell = np.array([w["fell"] for w in r["walks"]])
+        low, high = vals < med, vals >= med
+        lines.append(f"  {name}: {''.join('F' if fell[i] else '.' for i in order)}   walked {int((~fell & low).sum())}/"
+                     f"{int(low.sum())} below {med:.3f}, {int((~fell & high).sum())}/{int(high.sum())} from it on")
+    return "\n".join(lines)
 
 
 def _plan_note(steps) -> str:
@@ -272,9 +307,19 @@ def balance(args) -> None:
     from gtl_pipeline.simulation.model import SimModel, morphology_of
     from gtl_pipeline.simulation.walk import simulate_walk
 
-    recs = planned_walks(args.config, args.walks, args.steps, args.seed, Path(args.plans), args.vary)
+    if args.first_only:  # each walk's first task only (it does not depend on --steps), repeated below
+        if args.walk_plan != "periodic":
+            print("--first-only plans one task per walk: --walk-plan must be periodic", file=sys.stderr)
+            raise SystemExit(2)
+        args.repeat_first = True
+        recs = [dict(r, steps=r["steps"] * args.steps, tasks=r["tasks"] * args.steps)
+                for r in planned_walks(args.config, args.walks, 1, args.seed, Path(args.plans), args.vary)]
+    else:
+        recs = planned_walks(args.config, args.walks, args.steps, args.seed, Path(args.plans), args.vary)
     if args.walk_plan != "periodic":
         recs = walk_plans(args.config, recs, args.seed, Path(args.plans), args.walk_plan)
+    for param in args.by or []:  # refused before anything is simulated
+        falls_by_task(param, [r["tasks"][0] for r in recs], {})
     if args.solve_only:
         return
     if args.repeat_first:  # each walk's first plan, repeated: the same solves, no task change
@@ -319,8 +364,13 @@ def balance(args) -> None:
             print(f"walk {i}: " + ", ".join(f"{n} {'fell in step ' + str(results[n]['walks'][i]['steps_completed'] + 1) if f else 'walked'}"
                                             f"{'' if not f else (' (its plan converged)' if results[n]['walks'][i]['fell_in_step_converged'] else ' (its plan did NOT converge)')}"
                                             for n, f in falls.items()))
+    for param in args.by or []:
+        print(falls_by_task(param, [r["tasks"][0] for r in recs], results))
     print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
     if args.out:
+        for r in results.values():  # each walk's first task beside its metrics (the task parameters that do not vary)
+            for row, rec in zip(r["walks"], recs):
+                row["task"] = dict(rec["tasks"][0])
         Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
                                              default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
                                              else str(o)))
@@ -345,7 +395,7 @@ def main(argv=None) -> None:
                    help="balance feedback for every model: default (as `gtl simulate`), off (joint tracking "
                         "alone) or key:value,... over BalanceGains' fields")
     c.add_argument("--out")
-    c.add_argument("--cache", help="keep each walk's planned steps here (pickles): a rerun only re-simulates")
+    c.add_argument("--cache", help="keep each walk's planned steps here (.npz, data only): a rerun only re-simulates")
     c.add_argument("--mcap")
     c.add_argument("--png")
     f = sub.add_parser("fixture")
@@ -357,7 +407,7 @@ def main(argv=None) -> None:
     b.add_argument("--steps", type=int, default=20)
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--vary", default="step_length,duration")
-    b.add_argument("--plans", required=True, help="folder of the solved walks (one pickle per walk)")
+    b.add_argument("--plans", required=True, help="folder of the solved walks (one .npz per walk)")
     b.add_argument("--solve-only", action="store_true")
     b.add_argument("--repeat-first", action="store_true",
                    help="execute each walk's first plan --steps times (no task change; the same solves)")
@@ -366,6 +416,11 @@ def main(argv=None) -> None:
                    help="periodic: the tasks' periodic optima as solved, failed solves executed (the earlier "
                         "measurement); fallback: failed solves replaced (simulation/walk_plan.py); full: and "
                         "transition steps between tasks")
+    b.add_argument("--first-only", action="store_true",
+                   help="solve only each walk's first task and execute it --steps times (--repeat-first without "
+                        "the other steps' solves)")
+    b.add_argument("--by", action="append", metavar="PARAM",
+                   help="also print the falls against this task parameter of each walk's first task (repeatable)")
     b.add_argument("--out")
     args = ap.parse_args(argv)
     {"compare": compare, "fixture": fixture, "balance": balance}[args.cmd](args)
