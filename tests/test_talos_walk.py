@@ -413,3 +413,64 @@ def test_apex_warp_reaches_the_nlp_and_the_validator():
     # the same swing sole, a different required height: the rows differ by the two profiles' difference
     np.testing.assert_allclose(rows["power_height"], rows["rational_height"], atol=1e-9)
     assert np.abs(rows["power"] - rows["rational"]).max() > 1e-3
+
+
+def test_pelvis_roll_rows_are_the_lateral_lean_the_validator_checks():
+    """max_pelvis_roll: at every knot and listed interior point the NLP bounds the lateral (world y)
+    component of the pelvis z axis by sin(max_pelvis_roll), the lean the validator measures from the
+    stance foot with Pinocchio; unset (the default), the NLP has no such rows and the validator no check."""
+    from gtl_pipeline.problems.schemes import get_scheme
+    from gtl_pipeline.robots.legs_model import base_pose_from_stance
+
+    fr = [0.25, 0.5, 0.75]
+    cfg = {**CONFIG, "knots": 4, "solver": {"codegen": "off"}, "max_pelvis_roll": 0.1, "interior_points": fr}
+    pb = TalosWalkProblem(cfg)
+    t, tau = _centre(pb, ground_slope=0.0, pelvis_sway=0.05)
+    tr = pb.transcribe()
+    rows = _rows_by_group(tr, ("pelvis_roll", "pelvis_roll_interior", "pelvis_roll_midpoint"))
+    assert len(rows["pelvis_roll"]) == pb.N + 1
+    assert len(rows["pelvis_roll_interior"]) + len(rows["pelvis_roll_midpoint"]) == pb.N * len(fr)
+    w0 = pb.initial_guess(tau, kind="ik")
+    V = pb.split_numeric(w0)
+    rng = np.random.default_rng(0)
+    V["q"] = V["q"] + 0.1 * rng.standard_normal(V["q"].shape)  # a lean of either sign at every point
+    w = np.asarray(w0, float).copy()
+    P = pb.PER_KNOT
+    for k in range(pb.N + 1):
+        w[k * P:k * P + 12] = V["q"][:, k]
+    g = np.asarray(ca.Function("g", [tr.w, tr.tau], [tr.g])(w, tau)).ravel()
+    wm = VALIDATOR.model_cache.get(**morphology(t))
+
+    def lean(qj):
+        R = pin.XYZQUATToSE3(base_pose_from_stance(wm, np.asarray(qj, float).ravel())).rotation
+        return R[1, 2]
+
+    for k, (a, b) in enumerate(rows["pelvis_roll"]):
+        assert b - a == 1
+        assert g[a] == pytest.approx(lean(V["q"][:, k]), abs=1e-9)
+    h = t["duration"] / pb.N
+    interior = sorted(rows["pelvis_roll_interior"] + rows["pelvis_roll_midpoint"])
+    for (a, _), (k, f) in zip(interior, [(k, f) for k in range(pb.N) for f in fr]):
+        qm = get_scheme("linear_acceleration").interp(V["q"][:, k], V["v"][:, k], V["a"][:, k],
+                                                      V["q"][:, k + 1], V["v"][:, k + 1], V["a"][:, k + 1], h, f)[0]
+        assert g[a] == pytest.approx(lean(qm), abs=1e-9)
+    assert max(abs(g[a]) for a, _ in rows["pelvis_roll"]) > np.sin(0.1)  # the perturbed q leans past the bound
+    _, _, lbg, ubg = tr.bounds(tau)
+    a, _ = rows["pelvis_roll"][0]
+    assert (lbg[a], ubg[a]) == pytest.approx((-np.sin(0.1), np.sin(0.1)))
+    # the validator: the same lean, checked where the problem bounds it
+    X = np.zeros((pb.N + 1, 24))
+    X[:, :12] = V["q"].T
+    rolls = [abs(lean(q)) for q in V["q"].T]
+    tol = VALIDATOR.tolerances(cfg)
+    assert tol.max_pelvis_roll == pytest.approx(0.1)
+    rep = validate_walking_trajectory(VALIDATOR.model_cache, t, X, t["duration"], tol=tol)
+    assert rep.details["max_pelvis_roll"] == pytest.approx(np.arcsin(max(rolls)), abs=1e-9)
+    assert "pelvis_roll" in rep.failed_checks
+    off = TalosWalkProblem(CONFIG)
+    assert not any(n.startswith("pelvis_roll") for n, _, _ in off.transcribe().constraint_groups)
+    assert VALIDATOR.tolerances(CONFIG).max_pelvis_roll is None
+    assert "pelvis_roll" not in validate_walking_trajectory(VALIDATOR.model_cache, t, X, t["duration"],
+                                                            tol=VALIDATOR.tolerances(CONFIG)).failed_checks
+    with pytest.raises(ConfigError):
+        TalosWalkProblem({**CONFIG, "max_pelvis_roll": -0.1})

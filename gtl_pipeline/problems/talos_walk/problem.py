@@ -113,6 +113,8 @@ OPTIONS = {
     "knee_min": 0.2,             # rad, stance knee lower bound (no straight-knee singularity)
     "max_pelvis_tilt": 0.3,      # rad, angle between the pelvis z axis and the vertical (gravity)
     "max_pelvis_yaw": 0.3,       # rad (as |sin| of the heading)
+    "max_pelvis_roll": None,     # rad, lateral lean: |asin| of the pelvis z axis's lateral component (None: the
+                                 # tilt bound alone; at low pelvis_sway the optimum leans sideways to it, docs/simulation.md)
     "foot_separation": 0.14,     # m, swing sole centre stays at y <= -foot_separation (no foot collision)
     "max_landing_speed": None,   # m/s per axis, swing sole linear velocity just before impact
     "max_landing_angular_speed": None,  # rad/s per axis, swing sole angular velocity before impact
@@ -213,6 +215,7 @@ class TalosWalkProblem(Problem):
                     "position_limit_margin", "corner_margin"):
             _positive(opts, key, allow_zero=True)
         _positive(opts, "yaw_torque_mu", allow_none=True)
+        _positive(opts, "max_pelvis_roll", allow_none=True)
         for key in ("impulse_cop", "store_cost_terms"):
             check(isinstance(opts[key], bool), f"problem.{key}", "must be true or false")
         for key in ("interior_points", "interior_wrench", "interior_torque"):

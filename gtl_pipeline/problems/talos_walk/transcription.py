@@ -61,6 +61,8 @@ def transcribe(pb) -> Transcription:
     tau_max = lim["tau_max"] * float(o["limit_margin"])
     cos_tilt = math.cos(float(o["max_pelvis_tilt"]))
     sin_yaw = math.sin(float(o["max_pelvis_yaw"]))
+    roll_max = o.get("max_pelvis_roll")
+    sin_roll = None if roll_max is None else math.sin(min(float(roll_max), math.pi / 2))
     sep = float(o["foot_separation"])
     c_e, tr2 = float(o["effort_coefficient"]), float(o["torque_ref"]) ** 2
     q_ref = ca.DM(pb.q_reference())
@@ -76,7 +78,9 @@ def transcribe(pb) -> Transcription:
         return [("clearance", pr[2] - req), ("corners", cz - line), ("separation", pr[1])]
 
     def pelvis_rows(Rb, up_vec):
-        return [("tilt", ca.dot(Rb[6:9], up_vec) - cos_tilt), ("yaw", Rb[1])]
+        rows = [("tilt", ca.dot(Rb[6:9], up_vec) - cos_tilt), ("yaw", Rb[1])]
+        # the z axis's lateral (world y) component: the sideways lean apart from the forward one (rows only where bounded)
+        return rows + ([("roll", Rb[7])] if sin_roll is not None else [])
 
     # ---------------------------------------------------------------- knot kind
     z = ca.SX.sym("z", P_K + var_T)
@@ -218,6 +222,8 @@ def transcribe(pb) -> Transcription:
             R("yaw_torque", 0, inf, "yaw_torque")
         R("tilt", 0, inf, "pelvis_tilt")
         R("yaw", -sin_yaw, sin_yaw, "pelvis_yaw")
+        if sin_roll is not None:
+            R("roll", -sin_roll, sin_roll, "pelvis_roll")
         if 0 < k < N:
             R("clearance", 0, inf, "clearance")
             R("corners", corner_margin_profile(k / N, cm), inf, "sole_corners_above_terrain")
@@ -265,6 +271,8 @@ def transcribe(pb) -> Transcription:
                 P("separation", -inf, -sep, "foot_separation")
                 P("tilt", 0, inf, "pelvis_tilt")
                 P("yaw", -sin_yaw, sin_yaw, "pelvis_yaw")
+                if sin_roll is not None:
+                    P("roll", -sin_roll, sin_roll, "pelvis_roll")
             if fr in fr_dyn:
                 D = lambda seg, lo, hi, name: nlp.rows(gd, k * len(fr_dyn) + fr_dyn.index(fr), seg, lo, hi,  # noqa: E731
                                                        name + where)

@@ -79,6 +79,7 @@ class WalkingTolerances(Tolerances):
     knee_min: float | None = 0.2                 # rad, stance (left) knee lower bound
     max_pelvis_tilt: float | None = 0.3          # rad, pelvis z axis from the vertical (gravity)
     max_pelvis_yaw: float | None = 0.3           # rad, |asin R[1,0]|
+    max_pelvis_roll: float | None = None         # rad, |asin| of the pelvis z axis's lateral component
     min_foot_separation: float | None = 0.14     # m, swing sole centre at y <= -min_foot_separation
     max_landing_speed: float | None = 1.0        # m/s per axis, swing sole before impact
     max_landing_angular_speed: float | None = 3.0  # rad/s per axis
@@ -113,6 +114,7 @@ class WalkingTolerances(Tolerances):
     stance_knee: float = 1e-3                # rad below knee_min
     pelvis_tilt: float = 1e-3                # rad beyond max_pelvis_tilt
     pelvis_yaw: float = 1e-3                 # rad beyond max_pelvis_yaw
+    pelvis_roll: float = 1e-3                # rad beyond max_pelvis_roll
     foot_separation: float = 1e-3            # m, swing sole centre closer than min_foot_separation
     landing_speed: float = 1e-2              # m/s beyond max_landing_speed (per axis)
     landing_angular_speed: float = 1e-2      # rad/s beyond max_landing_angular_speed
@@ -393,6 +395,10 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
         viol["pelvis_yaw"] = max(0.0, float(np.abs(yaw).max() - tol.max_pelvis_yaw))
     details["max_pelvis_tilt"] = float(tilt.max())
     details["max_pelvis_yaw"] = float(np.abs(yaw).max())
+    roll = np.arcsin(np.clip(np.abs(Rb[:, 1, 2]), 0.0, 1.0))
+    if tol.max_pelvis_roll is not None:
+        viol["pelvis_roll"] = max(0.0, float(roll.max() - tol.max_pelvis_roll))
+    details["max_pelvis_roll"] = float(roll.max())
 
     # swing foot (on the FK-derived base: the stance foot is at the origin)
     Mr = frame_placements(wm, sd.q, wm.right)
@@ -470,7 +476,7 @@ def validate_walking_trajectory(model_cache: ModelCache | None, tau: Mapping[str
 
 # problem option -> tolerance field (the NLP's modelling bounds, checked as the NLP has them)
 CONFIG_TOLERANCES = {"friction_mu": "friction_mu", "yaw_torque_mu": "yaw_torque_mu", "knee_min": "knee_min",
-                     "max_pelvis_tilt": "max_pelvis_tilt", "max_pelvis_yaw": "max_pelvis_yaw",
+                     "max_pelvis_tilt": "max_pelvis_tilt", "max_pelvis_yaw": "max_pelvis_yaw", "max_pelvis_roll": "max_pelvis_roll",
                      "foot_separation": "min_foot_separation", "max_landing_speed": "max_landing_speed",
                      "max_landing_angular_speed": "max_landing_angular_speed", "min_impulse": "min_impulse"}
 
