@@ -1041,6 +1041,8 @@ def _prepare(a) -> dict:
     root = Path(a.root)
     if root.exists() and not root.is_dir():
         raise CampaignError(f"--root {root}: is a file, not a folder of runs")
+    if a.sweep != 0 and not 3 <= a.sweep <= 2000:
+        raise CampaignError(f"--sweep {a.sweep}: 0 (no continuity sweep) or 3 to 2000 values")
     for flag, values in (("--n", [a.n]), ("--ns", a.ns)):
         bad = [n for n in values if n < 2]
         if bad:
@@ -1087,7 +1089,8 @@ def main(argv=None):
     ap.add_argument("--rho", type=float, default=1.0)
     ap.add_argument("--rhos", type=float, nargs="+", default=[0.3, 1, 3, 10, 30])
     ap.add_argument("--alpha", type=float, default=1.0)
-    ap.add_argument("--sweep", type=int, default=101)
+    ap.add_argument("--sweep", type=int, default=101,
+                    help="values of the report's continuity sweep (table2); 0: none (no sweep solves)")
     ap.add_argument("--threads", type=int, default=2, help="regression-curve, training-seeds: torch threads")
     ap.add_argument("--pool-seeds", type=int, nargs="+", default=None,
                     help="regression-curve: pool the original optima of these solve seeds' runs (in this order; "

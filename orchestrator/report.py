@@ -522,37 +522,39 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     axes[0, 0].legend(fontsize="x-small")
     fig.savefig(out / "fig_trajectories.png", dpi=110)
 
-    # Fig. 4: continuity along a sweep
-    values, sweep = _sweep(ctx, parameter, n_sweep, sweep_range, sweep_at)
+    # Fig. 4: continuity along a sweep (n_sweep = 0: none, e.g. a walking campaign that cannot spare its solves)
     from storage.atomic import sha256_file
 
-    key = sha256_file(rd.checkpoint(last))[:10]
-    prefix = _set_prefix(rd, f"sweep_{parameter}_{n_sweep}", sweep, legacy=None if custom else f"sweep_{parameter}")
-    sw_fields = _fields(ctx, prefix, sweep, nets, last_name, key)
-    metric_idx = bundle.error_indices(problem)
-    sweep_counts = _sweep_counts(values, sw_fields, metric_idx, thr)
-    ch = channels[0]
-    ci = problem.state_names.index(ch)
-    at = int(round(PHASE * (problem.L_T - 1)))
-    if custom:  # a sweep across a jump: the curve where the original optima jump most
-        place = _largest_jump_place(values, sw_fields, metric_idx, thr)
-        if place is not None:
-            at, ci = place[0], metric_idx[place[1]]
-            ch = problem.state_names[ci]
-    curves = {k: np.where(ok, X[:, at, ci], np.nan) for k, (X, ok, _) in sw_fields.items()}
-    fig = Figure(figsize=(7, 4), layout="constrained")
-    ax = fig.subplots()
-    where = f"{at / max(problem.L_T - 1, 1):.0%}"
-    jumps = plot_sweep(ax, values, curves, parameter, f"{ch} at {where} of the step", thr,
-                       unit if ch in metric_channels else "")
-    for x in sweep_counts["original optima"]["trend_jumps"]:
-        ax.axvline(x, color="0.3", lw=0.8, ls=":")
-    ax.set_title(", ".join(f"{k} = {v:g}" for k, v in sweep_at.items()) or "the other parameters at the centre",
-                 fontsize="small")
-    fig.savefig(out / "fig_continuity.png", dpi=110)
-    sweep_info = {"parameter": parameter, "range": [float(values[0]), float(values[-1])], "n": int(n_sweep),
-                  "at": sweep_at, "folder": prefix, "channel": ch, "sample": int(at), "threshold": thr,
-                  "counts": sweep_counts}
+    key = sha256_file(rd.checkpoint(last))[:10]  # the last model's solves are keyed by its checkpoint
+    jumps, sweep_info, sweep_counts, values, prefix = {}, None, None, None, None
+    if n_sweep:
+        values, sweep = _sweep(ctx, parameter, n_sweep, sweep_range, sweep_at)
+        prefix = _set_prefix(rd, f"sweep_{parameter}_{n_sweep}", sweep, legacy=None if custom else f"sweep_{parameter}")
+        sw_fields = _fields(ctx, prefix, sweep, nets, last_name, key)
+        metric_idx = bundle.error_indices(problem)
+        sweep_counts = _sweep_counts(values, sw_fields, metric_idx, thr)
+        ch = channels[0]
+        ci = problem.state_names.index(ch)
+        at = int(round(PHASE * (problem.L_T - 1)))
+        if custom:  # a sweep across a jump: the curve where the original optima jump most
+            place = _largest_jump_place(values, sw_fields, metric_idx, thr)
+            if place is not None:
+                at, ci = place[0], metric_idx[place[1]]
+                ch = problem.state_names[ci]
+        curves = {k: np.where(ok, X[:, at, ci], np.nan) for k, (X, ok, _) in sw_fields.items()}
+        fig = Figure(figsize=(7, 4), layout="constrained")
+        ax = fig.subplots()
+        where = f"{at / max(problem.L_T - 1, 1):.0%}"
+        jumps = plot_sweep(ax, values, curves, parameter, f"{ch} at {where} of the step", thr,
+                           unit if ch in metric_channels else "")
+        for x in sweep_counts["original optima"]["trend_jumps"]:
+            ax.axvline(x, color="0.3", lw=0.8, ls=":")
+        ax.set_title(", ".join(f"{k} = {v:g}" for k, v in sweep_at.items()) or "the other parameters at the centre",
+                     fontsize="small")
+        fig.savefig(out / "fig_continuity.png", dpi=110)
+        sweep_info = {"parameter": parameter, "range": [float(values[0]), float(values[-1])], "n": int(n_sweep),
+                      "at": sweep_at, "folder": prefix, "channel": ch, "sample": int(at), "threshold": thr,
+                      "counts": sweep_counts}
 
     # the map over two task parameters (optional: n^2 original and n^2 guided solves)
     map_info = None
@@ -626,9 +628,11 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
                "run's tasks), so it includes the spread between seeds, not only the task sample of one network "
                "(`metrics.seed_paired_ci`; failed guided solves left out of both). Negative: the last model's "
                "errors are smaller.", "", _markdown_seed_comparisons(seed_rows, unit), ""]
-    md += [
-          "## Figures", "",
-          "![trajectories](fig_trajectories.png)", "",
+    md += ["## Figures", "", "![trajectories](fig_trajectories.png)", ""]
+    if sweep_info is None:
+        md += ["No continuity sweep (n_sweep = 0).", ""]
+    else:
+        md += [
           "![continuity](fig_continuity.png)", "",
           f"Jumps (adjacent differences > {thr} {unit} and > 5x the median one) along {parameter} ({n_sweep} values): "
           + ", ".join(f"{k}: {v}" for k, v in jumps.items()), "",

@@ -253,6 +253,7 @@ def test_slurm_dry_run_prints_the_sbatch_script_submitit_submits(tmp_path, pull)
     (["--set", "trainig.steps=10"], "--set trainig.steps=10: unknown config section 'trainig'"),
     (["--set", "training.steps"], "--set training.steps: expected SECTION.KEY=VALUE"),
     (["--n", "1"], "--n 1: N must be at least 2"),
+    (["--sweep", "2"], "--sweep 2: 0 (no continuity sweep) or 3 to 2000 values"),
     (["--set", "gtl.shard_size=0"], "gtl.shard_size"),
     (["--executor", "nosuch"], "execution.executor"),
     ("FILE", "is a file, not a folder of runs"),

@@ -64,6 +64,14 @@ def test_report_of_two_seeds(tmp_path, tiny_config):
     before = len(RunDir(runs[0]).shards())
     _gtl("report", runs[0], "--out", out, "--sweep", 7, "--no-progress")
     assert len(RunDir(runs[0]).shards()) == before
+    # no sweep (experiments.py --sweep 0): the report without the continuity figure, and no solves
+    from orchestrator.report import write_report
+
+    out0 = tmp_path / "report_no_sweep"
+    md0 = write_report([runs[0]], out0, n_sweep=0, show_progress=False).read_text()
+    assert "No continuity sweep" in md0 and "## Feasibility" in md0 and not (out0 / "fig_continuity.png").exists()
+    assert json.loads((out0 / "report.json").read_text())["sweep"] is None
+    assert len(RunDir(runs[0]).shards()) == before
 
 
 def test_jump_count_separates_jumps_from_slopes():
