@@ -103,6 +103,8 @@ def compare(args) -> None:
     problem = first.problem
     seqs = walk_sequences(problem.task_space, args.walks, args.steps, args.seed,
                           vary=[v for v in args.vary.split(",") if v])
+    for param in args.by or []:  # refused before anything is planned
+        falls_by_task(param, [seq[0] for seq in seqs], {})
     method = str(rd.config().get("gtl", {}).get("method", "")) if hasattr(rd, "config") else ""
     method = {"gtl0": "GTL-0", "gtl": "full GTL", "regression": "Regression"}.get(method, method or "W")
     models = []
@@ -178,12 +180,12 @@ def compare(args) -> None:
     print(head)
     print("\n".join(lines))
     for param in args.by or []:
-        print(falls_by_task(param, [r["tasks"][0] for r in recs], results))
+        print(falls_by_task(param, [seq[0] for seq in seqs], results))
     print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
     if args.out:
         for r in results.values():  # each walk's first task beside its metrics (the task parameters that do not vary)
-            for row, rec in zip(r["walks"], recs):
-                row["task"] = dict(rec["tasks"][0])
+            for row, seq in zip(r["walks"], seqs):
+                row["task"] = dict(seq[0])
         Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
                                              default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
                                              else str(o)))
@@ -394,6 +396,8 @@ def main(argv=None) -> None:
     c.add_argument("--balance", default="default",
                    help="balance feedback for every model: default (as `gtl simulate`), off (joint tracking "
                         "alone) or key:value,... over BalanceGains' fields")
+    c.add_argument("--by", action="append", metavar="PARAM",
+                   help="print each model's falls against this task parameter of each walk's first task (repeatable)")
     c.add_argument("--out")
     c.add_argument("--cache", help="keep each walk's planned steps here (.npz, data only): a rerun only re-simulates")
     c.add_argument("--mcap")

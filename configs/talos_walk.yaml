@@ -43,6 +43,7 @@ problem:
   knee_min: 0.2                  # rad, stance knee lower bound
   max_pelvis_tilt: 0.3           # rad, from the vertical (gravity)
   max_pelvis_yaw: 0.3            # rad
+  # max_pelvis_roll: 0.15        # rad, sideways lean bound (off: the tilt bound alone; at 0.15 the same closed-loop walks fell, docs/simulation.md)
   foot_separation: 0.14          # m, swing sole centre at y <= -0.14 (knots and interior points)
   max_landing_speed: 1.0         # m/s per axis (a safety bound: the impact loss keeps the landing soft)
   max_landing_angular_speed: 3.0 # rad/s per axis
