@@ -526,7 +526,7 @@ def write_report(run_dirs, out_dir: str | os.PathLike | None = None, n_sweep: in
     from storage.atomic import sha256_file
 
     key = sha256_file(rd.checkpoint(last))[:10]  # the last model's solves are keyed by its checkpoint
-    jumps, sweep_info, sweep_counts, values, prefix = {}, None, None, None, None
+    jumps, sweep_info = {}, None
     if n_sweep:
         values, sweep = _sweep(ctx, parameter, n_sweep, sweep_range, sweep_at)
         prefix = _set_prefix(rd, f"sweep_{parameter}_{n_sweep}", sweep, legacy=None if custom else f"sweep_{parameter}")
