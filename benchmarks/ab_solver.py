@@ -4,7 +4,7 @@
 
 A and B are Ipopt options over the config's (`problem.solver.options`); `--b-drop-hessian KIND...`
 gives B an inexact Newton matrix instead: the curvature of those block kinds' rows left out of the
-Lagrangian Hessian (`BlockNLP.compiled(drop_hessian=...)`), their Jacobian exact. Every task is solved cold
+Lagrangian Hessian (`problem.solver.drop_hessian`), their Jacobian exact. Every task is solved cold
 by A then by B, so both see the same machine load. Prints per task the CPU s of each and how far
 B's optimum is from A's (max joint-position difference), then the median of the per-task ratios:
 a load-robust speed ratio where the levers table (one lever after the other) is not.
@@ -36,7 +36,6 @@ def main():
     if not a.b and not a.b_drop_hessian:
         ap.error("B needs --b options or --b-drop-hessian kinds")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from gtl_pipeline.problems.blocks import BlockNLP
     from gtl_pipeline.problems.registry import make_problem
 
     base = yaml.safe_load(open(a.config))["problem"]
@@ -44,14 +43,10 @@ def main():
     for name, over in (("A", _opts(a.a)), ("B", _opts(a.b))):
         sec = copy.deepcopy(base)
         sec.setdefault("solver", {}).setdefault("options", {}).update(over)
+        if name == "B" and a.b_drop_hessian:
+            sec["solver"]["drop_hessian"] = list(a.b_drop_hessian)
         pb = make_problem(sec)
-        compiled = BlockNLP.compiled
-        if name == "B" and a.b_drop_hessian:  # the solver's NLP is made in build(): B's with the kinds dropped
-            BlockNLP.compiled = lambda s, *args, **kw: compiled(s, *args, drop_hessian=tuple(a.b_drop_hessian), **kw)
-        try:
-            solvers[name] = pb.build()
-        finally:
-            BlockNLP.compiled = compiled
+        solvers[name] = pb.build()
     T, ratio = {"A": [], "B": []}, []
     for i, tau in enumerate(pb.task_space.sample(a.n, a.seed)):
         res = {k: s.solve(tau) for k, s in solvers.items()}

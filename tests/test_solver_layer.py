@@ -89,6 +89,13 @@ def test_dropped_hessian_kinds_leave_out_their_curvature_and_keep_the_optimum(tm
     re_, rd = E(**bounds), D(**bounds)
     assert E.stats()["success"] and D.stats()["success"]
     np.testing.assert_allclose(np.asarray(rd["x"]), np.asarray(re_["x"]), atol=1e-6)
+    # the config's way in: problem.solver.drop_hessian, a list of kind names, checked against the NLP's kinds
+    assert parse_solver_section({"drop_hessian": ["toy_point"]})["drop_hessian"] == ["toy_point"]
+    assert parse_solver_section(None)["drop_hessian"] == []
+    with pytest.raises(ConfigError, match="problem.solver.drop_hessian"):
+        parse_solver_section({"drop_hessian": "toy_point"})
+    with pytest.raises(ConfigError, match="'nosuch' is not a block kind of this NLP"):
+        nlp.compiled(cache_dir=tmp_path, flags=("-O0",), drop_hessian=("nosuch",))
 
 
 def test_compiled_code_is_cached_by_digest(tmp_path, monkeypatch):

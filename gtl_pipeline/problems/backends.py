@@ -20,10 +20,12 @@ from typing import ClassVar
 
 from gtl_pipeline.checks import ConfigError, check
 
-SOLVER_KEYS = ("backend", "codegen", "codegen_flags", "options", "warm_mu_init", "guided_max_iter")
+SOLVER_KEYS = ("backend", "codegen", "codegen_flags", "options", "warm_mu_init", "guided_max_iter", "drop_hessian")
 # guided_max_iter None: the problem's own budget (Problem.guided_max_iter); 0: no budget of its own
 SOLVER_DEFAULTS = {"backend": "ipopt", "codegen": "auto", "codegen_flags": ["-O1"], "options": {}, "warm_mu_init": None,
-                   "guided_max_iter": None}
+                   "guided_max_iter": None, "drop_hessian": []}
+# drop_hessian: block kinds whose rows' curvature the compiled NLP leaves out of hess_lag (an inexact
+# Newton matrix, the Jacobian exact; blocks.BlockNLP.compiled); measured slower on walking (README)
 CODEGEN_MODES = ("auto", "on", "off")
 
 
@@ -52,7 +54,11 @@ def parse_solver_section(value) -> dict:
     if budget is not None:
         check(isinstance(budget, int) and not isinstance(budget, bool) and budget >= 0, "problem.solver.guided_max_iter",
               f"must be an integer >= 0 (0: no budget of its own), got {budget!r}")
+    drop = out["drop_hessian"]
+    check(isinstance(drop, (list, tuple)) and all(isinstance(k, str) for k in drop), "problem.solver.drop_hessian",
+          "must be a list of block kind names such as walk_interior_dynamics")
     out["codegen_flags"] = list(flags)
+    out["drop_hessian"] = list(drop)
     return out
 
 

@@ -268,11 +268,19 @@ class BlockNLP:
         """NLP dict (MX) and nlpsol options {grad_f, jac_g, hess_lag} over the compiled block code.
 
         drop_hessian: names of block kinds whose rows' curvature is left out of hess_lag (their
-        Jacobian stays exact): an inexact Newton matrix with fewer couplings between knots.
+        Jacobian stays exact): an inexact Newton matrix with fewer couplings between knots
+        (`problem.solver.drop_hessian`); a name that is not one of the NLP's kinds is a ConfigError.
 
         extra: (w_sym, p_extra_sym, f_expr): an SX objective term of (w_sym, self.p, p_extra_sym)
         added to the blocks' (the guidance penalty); the NLP's parameters are then
         vertcat(self.p, p_extra_sym). Its derivatives are SX (it is small: quadratic in w)."""
+        kinds = sorted({g.kind.name for g in self.groups})
+        unknown = sorted(set(drop_hessian) - set(kinds))
+        if unknown:
+            from gtl_pipeline.checks import ConfigError
+
+            raise ConfigError(f"problem.solver.drop_hessian: {unknown[0]!r} is not a block kind of this NLP "
+                              f"(kinds: {', '.join(kinds)})")
         lib = self.library(**library_kw)
         ext = lib["ext"]
         n_extra = 0 if extra is None else extra[1].numel()

@@ -78,6 +78,9 @@ class ProblemSolver:
         self.P = ca.vertcat(tr.tau, self._guide)
         self._penalty = rho / 2 * D
         self.mode = self._choose_mode(log)
+        if self.mode != "compiled" and self.spec["drop_hessian"]:
+            warn(f"{self.problem.name}: problem.solver.drop_hessian applies to the compiled NLP only: the exact "
+                 "Hessian is used")
         self._solvers: dict[tuple[bool, str | None], ca.Function] = {}
         self._outputs = self._make_outputs(D)
         self._solver(guided=False, warm=None)  # the original NLP now: what a build time should count
@@ -145,7 +148,8 @@ class ProblemSolver:
     def _nlp(self, guided: bool) -> tuple[dict, dict]:
         tr, pb = self.tr, self.problem
         if self.mode == "compiled":
-            c = tr.blocks.compiled(extra=(tr.w, self._guide, self._penalty) if guided else None)
+            c = tr.blocks.compiled(extra=(tr.w, self._guide, self._penalty) if guided else None,
+                                   drop_hessian=tuple(self.spec["drop_hessian"]))
             return c["nlp"], {**c["options"], "calc_lam_p": False}
         f = tr.J / pb.cost_scale + (self._penalty if guided else 0)
         return {"x": tr.w, "p": self.P if guided else tr.tau, "f": f, "g": tr.g}, {}
