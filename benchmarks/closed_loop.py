@@ -183,12 +183,18 @@ def compare(args) -> None:
         print(falls_by_task(param, [seq[0] for seq in seqs], results))
     print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
     if args.out:
-        for r in results.values():  # each walk's first task beside its metrics (the task parameters that do not vary)
-            for row, seq in zip(r["walks"], seqs):
-                row["task"] = dict(seq[0])
-        Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
-                                             default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
-                                             else str(o)))
+        _write_results(args, results, [seq[0] for seq in seqs])
+
+
+def _write_results(args, results: dict, first_tasks: list[dict]) -> None:
+    """args.out: the arguments and every walk's metrics, each beside its walk's first task (the task
+    parameters that do not vary); non-finite numbers as null."""
+    for r in results.values():
+        for row, task in zip(r["walks"], first_tasks):
+            row["task"] = dict(task)
+    Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
+                                         default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
+                                         else str(o)))
 
 
 def _gains(spec: str):
@@ -370,12 +376,7 @@ def balance(args) -> None:
         print(falls_by_task(param, [r["tasks"][0] for r in recs], results))
     print(f"total {time.perf_counter() - t_all:.0f} s; load {os.getloadavg()}")
     if args.out:
-        for r in results.values():  # each walk's first task beside its metrics (the task parameters that do not vary)
-            for row, rec in zip(r["walks"], recs):
-                row["task"] = dict(rec["tasks"][0])
-        Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
-                                             default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
-                                             else str(o)))
+        _write_results(args, results, [rec["tasks"][0] for rec in recs])
 
 
 def main(argv=None) -> None:
