@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from storage.atomic import atomic_path
+
 from .walk import PlannedStep
 
 FORMAT = "gtl-planned-walk/1"
@@ -45,10 +47,8 @@ def save_walk(path: str | os.PathLike, steps: list[PlannedStep], **record) -> Pa
                            "fallback": str(s.fallback), "transition": bool(s.transition),
                            "has_base_v0": s.base_v0 is not None})
     meta = json.dumps({"format": FORMAT, "record": record, "steps": meta_steps})
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # the folder's temp file, renamed on success
         np.savez(fh, meta=np.array(meta), **arrays)
-    os.replace(tmp, path)
     return path
 
 
