@@ -28,7 +28,10 @@ tasks only. --by PARAM prints the falls against a task parameter of each walk's 
 walks as simulation/walk_plan.py plans them from the same periodic optima (a failed solve replaced by
 a continuation, the nearest solvable task or the previous step; 'full' adds transition steps where
 the task changes), also kept in DIR; 'periodic' (default) executes the periodic optima as solved,
-failed ones included (the earlier measurement).
+failed ones included (the earlier measurement). --replan measured | planned re-solves each step from
+the measured joint state as it starts (simulation/replan.py; --replan-end orbit | free), and
+--velocity-blend starts each step's velocity reference at the measured velocities
+(simulation/walk.py); docs/simulation.md, "A replan from the measured state".
 """
 from __future__ import annotations
 
@@ -309,6 +312,16 @@ def _plan_note(steps) -> str:
     return (f"; transitions {tr}" if tr else "") + (f"; fallbacks {', '.join(fb)}" if fb else "")
 
 
+def _replan_note(r) -> str:
+    if not r:
+        return ""
+    return (f"; replanned {r['converged']}/{r['calls']} ({r['cpu_s_median']:.2f} CPU s median, start off the plan "
+            f"by {r['dq_start_median']:.3f} rad / {r['dv_start_median']:.3f} rad/s median"
+            f"{', end free ' + str(r['end_free']) if r['end_free'] else ''}"
+            f"{', kept (orbit not known) ' + str(r['kept_end_unknown']) if r.get('kept_end_unknown') else ''})"
+            if r["calls"] else "; replanned 0")
+
+
 def balance(args) -> None:
     from gtl_pipeline.simulation.balance import BalanceFeedback
     from gtl_pipeline.simulation.metrics import summarise, walk_metrics
@@ -333,6 +346,13 @@ def balance(args) -> None:
     if args.repeat_first:  # each walk's first plan, repeated: the same solves, no task change
         recs = [dict(r, steps=[r["steps"][0]] * len(r["steps"]), tasks=[r["tasks"][0]] * len(r["tasks"])) for r in recs]
     ctrls = [c.split("=", 1) for c in (args.controller or ["joint=off", "balance=default"])]
+    solver = None
+    if args.replan != "off":
+        from gtl_pipeline.config import load_config
+        from gtl_pipeline.simulation.replan import StateReplanner
+
+        replan_problem = load_config(args.config).make_problem()
+        solver = replan_problem.build()
     results, t_all = {}, time.perf_counter()
     for name, spec in ctrls:
         gains = _gains(spec)
@@ -340,9 +360,15 @@ def balance(args) -> None:
         for i, rec in enumerate(recs):
             sim = SimModel.build(morphology_of(rec["tasks"][0]))
             c0 = time.process_time()
+            rp = None if solver is None else StateReplanner(replan_problem, rec["steps"], velocity=args.replan,
+                                                            end=args.replan_end, max_iter=args.replan_iter,
+                                                            solver=solver)
             log = simulate_walk(sim, rec["steps"], balance=BalanceFeedback(sim, gains),
-                                execute_unconverged=args.walk_plan == "periodic")
+                                execute_unconverged=args.walk_plan == "periodic", replan=rp,
+                                velocity_blend=args.velocity_blend)
             m = walk_metrics(log)
+            if rp is not None:
+                m["replan"] = rp.summary()
             m.update(walk=i, steps_planned=len(rec["steps"]), sim_cpu_s=time.process_time() - c0,
                      plans_converged=sum(bool(s.converged) for s in rec["steps"]),
                      plans_fallback=[s.fallback for s in rec["steps"]],
@@ -354,7 +380,7 @@ def balance(args) -> None:
                   f"tracking p95 {m['tracking_p95_rad']:.4f} rad (servo {m['servo_p95_rad']:.4f}, correction "
                   f"{m['correction_p95_rad']:.4f}); CoP at the edge {100 * m['cop_at_edge']:.1f}%; speed ratio "
                   f"{m['speed_ratio']:.3f}; plans converged {m['plans_converged']}/{len(rec['steps'])}"
-                  f"{_plan_note(rec['steps'])}", flush=True)
+                  f"{_plan_note(rec['steps'])}{_replan_note(m.get('replan'))}", flush=True)
         results[name] = {"spec": spec, "gains": vars(gains), "summary": summarise(rows), "walks": rows}
     print(f"\n| controller | walks without a fall | 95% interval | tracking p95 vs plan [rad] (median) | "
           "servo p95 [rad] | correction p95 [rad] | CoP at the edge (median) | speed ratio (median) | "
@@ -424,6 +450,15 @@ def main(argv=None) -> None:
     b.add_argument("--first-only", action="store_true",
                    help="solve only each walk's first task and execute it --steps times (--repeat-first without "
                         "the other steps' solves)")
+    b.add_argument("--replan", choices=("off", "measured", "planned"), default="off",
+                   help="re-solve each step from the measured joint state as it starts (simulation/replan.py): "
+                        "measured: positions and velocities; planned: measured positions, the plan's velocities")
+    b.add_argument("--velocity-blend", action="store_true",
+                   help="the velocity reference of each step from the measured velocities to the plan's over the blend "
+                        "window (simulation/walk.py: the plan's impact velocity jump is not MuJoCo's)")
+    b.add_argument("--replan-end", choices=("orbit", "free"), default="orbit",
+                   help="a replanned step ends on the planned orbit (default) or where the task's rows let it")
+    b.add_argument("--replan-iter", type=int, default=150, help="Ipopt iteration budget of a replan")
     b.add_argument("--by", action="append", metavar="PARAM",
                    help="also print the falls against this task parameter of each walk's first task (repeatable)")
     b.add_argument("--out")

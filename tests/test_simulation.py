@@ -154,3 +154,42 @@ def test_simulate_command_runs_a_plan_file_and_refuses_bad_input(tmp_path):
         r = runner.invoke(simulate, args)
         assert r.exit_code == 2, (args, r.output)
         assert words in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
+def test_a_replan_hook_gets_the_measured_state_in_the_steps_frame_and_its_step_is_executed(centre):
+    from gtl_pipeline.robots.mirror import mirror_q
+
+    step, sim = centre
+    seen = []
+
+    def replan(k, state, planned):
+        seen.append((k, state.copy()))
+        if k == 2:  # step 2 replaced: the same plan under another name, executed from where the robot is
+            return planned.with_record(source="replanned")
+        return None
+
+    log = simulate_walk(sim, [step] * 3, replan=replan)
+    assert [k for k, _ in seen] == [1, 2] and not log.fell
+    for k, state in seen:
+        assert state.shape == (24,)
+        # the robot at the switch is near where the periodic plan starts, in the step's left-stance frame
+        # (mirrored on odd steps): positions within the tracking error; the unmirrored state is not
+        assert np.max(np.abs(state[:12] - step.X[0, :12])) < 0.03
+        if k % 2:
+            assert np.max(np.abs(mirror_q(state[:12]) - step.X[0, :12])) > 0.1
+    assert [s.source for s in log.steps] == ["", "", "replanned"]
+
+
+def test_the_velocity_blend_softens_the_damping_at_a_switch_and_nothing_else(centre):
+    step, sim = centre
+    plain = simulate_walk(sim, [step] * 2)
+    soft = simulate_walk(sim, [step] * 2, velocity_blend=True)
+    assert not plain.fell and not soft.fell
+    first = plain.step_index == 0
+    np.testing.assert_array_equal(plain.torque[first], soft.torque[first])  # step 0 is not blended
+    at_switch = np.flatnonzero(plain.step_index == 1)[0]
+    # the plan's impact jump meets the damping term in the plain walk (measured 110 N m at the switch;
+    # the two walks diverge afterwards, as any two controllers' do)
+    assert np.abs(plain.torque[at_switch] - soft.torque[at_switch]).max() > 50.0
+    none = simulate_walk(sim, [step] * 2, velocity_blend=True, blend=0.0)  # no window: nothing to blend
+    np.testing.assert_array_equal(none.torque, simulate_walk(sim, [step] * 2, blend=0.0).torque)

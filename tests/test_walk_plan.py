@@ -147,3 +147,77 @@ def test_corner_margin_raises_the_swing_soles_corner_rows_and_fades_before_touch
         for a, b in groups[name]:
             other[a:b] = False
     np.testing.assert_array_equal(lbg[other], lbg0[other])  # nothing else changes
+
+
+def test_transition_bounds_with_a_free_end_a_clipped_start_and_released_start_rows():
+    pb = TalosWalkProblem(CONFIG)
+    tr = pb.transcribe()
+    t = _centre(pb)
+    tau = np.array([t[n] for n in pb.task_space.names])
+    lbw0, ubw0, lbg0, ubg0 = tr.bounds(tau)
+    lo0 = pb.split_numeric(lbw0)
+    start = np.concatenate([lo0["q"][:, 0] - 1e-3, np.zeros(12)])  # 1 mrad below the joint bounds: a measurement
+    with pytest.raises(ValueError, match="start state is 0.001 outside"):
+        transition_bounds(pb, tr, tau, start, None)
+    lbw, ubw, lbg, ubg = transition_bounds(pb, tr, tau, start, None, start_tolerance=np.inf,
+                                           release_at_start=("trailing_foot_lift", "pelvis_tilt"))
+    np.testing.assert_allclose(pb.split_numeric(lbw)["q"][:, 0], lo0["q"][:, 0])  # clipped into the box
+    changed = np.flatnonzero((lbw != lbw0) | (ubw != ubw0))
+    assert len(changed) == 24  # q0, v0 only: the end is free
+    released = np.flatnonzero(np.isinf(lbg) & np.isinf(ubg) & ~(np.isinf(lbg0) & np.isinf(ubg0)))
+    groups = [(n, a, b) for n, a, b in tr.constraint_groups]
+    lift = [(a, b) for n, a, b in groups if n == "trailing_foot_lift"]
+    tilt = [(a, b) for n, a, b in groups if n == "pelvis_tilt"]
+    periodic = [(a, b) for n, a, b in groups if n in PERIODIC_ROWS]
+    expected = sorted(i for a, b in [lift[0], tilt[0], *periodic] for i in range(a, b))
+    assert released.tolist() == expected  # knot 0's lift and tilt rows, the periodicity: nothing else
+    assert len(tilt) > 1 and np.isfinite(lbg[tilt[1][0]])  # the tilt rows of the other knots stay
+    with pytest.raises(ValueError, match="no row groups"):
+        transition_bounds(pb, tr, tau, start, None, start_tolerance=np.inf, release_at_start=("no_such_rows",))
+    with pytest.raises(ValueError, match="start state"):
+        transition_bounds(pb, tr, tau, np.full(24, np.nan), None, start_tolerance=np.inf)  # NaN: refused
+
+
+def test_orbit_ends_of_periodic_and_transition_steps():
+    from gtl_pipeline.simulation.replan import orbit_ends
+
+    def step(x0, tau, transition=False):
+        X = np.full((5, 24), float(x0))
+        return PlannedStep(tau=tau, X=X, T=0.9, U=np.zeros((5, 12)), converged=True, transition=transition)
+
+    a, b, c = {"step_length": 0.1}, {"step_length": 0.2}, {"step_length": 0.3}
+    steps = [step(1, a), step(2, b, True), step(3, b), step(4, c, True), step(5, a, True), step(6, a),
+             step(7, b, True)]
+    ends = orbit_ends(steps)
+    assert ends[0][0] == 1  # periodic: its own start
+    assert ends[1][0] == 3  # a transition onto b's orbit: the next periodic step of b starts there
+    assert ends[2][0] == 3
+    assert ends[3][0] == 5  # the next step is a transition out of c's orbit: it starts on it
+    assert ends[4][0] == 6
+    assert ends[5][0] == 6
+    assert ends[6] is None  # the last transition: its orbit is not known here, the end is free
+
+
+@pytest.mark.slow  # walking solves
+def test_a_step_replanned_from_a_perturbed_state_starts_there_and_ends_on_its_orbit(planner):
+    from gtl_pipeline.simulation.replan import StateReplanner
+
+    pb = planner.problem
+    a = _centre(pb, step_length=0.12, duration=0.95)
+    p = planner.periodic(a)
+    assert p.converged
+    rng = np.random.default_rng(1)
+    state = p.X[0].copy()
+    state[:12] += rng.uniform(-3e-3, 3e-3, 12)  # a measured start: off the plan by the tracking error
+    state[12:] += rng.uniform(-0.05, 0.05, 12)
+    for velocity in ("measured", "planned"):
+        rp = StateReplanner(pb, [p, p], velocity=velocity, solver=planner.solver)
+        out = rp(1, state, p)
+        rec = rp.records[-1]
+        assert out is not None and rec.converged and rec.end_fixed, rec
+        np.testing.assert_allclose(out.X[0, :12], state[:12], atol=1e-8)
+        np.testing.assert_allclose(out.X[0, 12:], state[12:] if velocity == "measured" else p.X[0, 12:], atol=1e-8)
+        np.testing.assert_allclose(out.X[-1, :12], p.X[-1, :12], atol=1e-6)  # back on the orbit at the end
+        assert rec.dq_start == pytest.approx(np.max(np.abs(state[:12] - p.X[0, :12])))
+    with pytest.raises(ValueError, match="velocity"):
+        StateReplanner(pb, [p], velocity="guessed", solver=planner.solver)

@@ -164,7 +164,8 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                   switch_on_contact: float | None = None, balance=None,
                   push: tuple[float, float, float, float] | None = None, late_touchdown: float = 0.0,
                   descent_speed: float = 0.15, transition: str = "position",
-                  touchdown_load: float = TOUCHDOWN_LOAD, execute_unconverged: bool = False) -> WalkLog:
+                  touchdown_load: float = TOUCHDOWN_LOAD, execute_unconverged: bool = False,
+                  replan=None, velocity_blend: bool = False) -> WalkLog:
     """Execute `steps` one after the other (mirrored on odd steps); see the module docstring.
 
     balance: a `balance.BalanceFeedback` whose joint-target corrections are added to the tracker's
@@ -181,7 +182,16 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     velocities, torques and the phase rate (1/T_old -> 1/T_new) alike (no better on the tuning
     walks, docs/simulation.md).
     execute_unconverged: a step whose solve did not converge (converged False) raises
-    `UnconvergedPlan` unless this is True (raw predictions, converged None, are executed)."""
+    `UnconvergedPlan` unless this is True (raw predictions, converged None, are executed).
+    replan: a callable (k, state [24], step) -> PlannedStep | None, called as step k >= 1 starts with
+    the measured joint state (positions, velocities) in that step's left-stance frame (mirrored on odd
+    steps): a step it returns is executed instead of `step` from where the robot is, without the blend
+    (`replan.StateReplanner`: the step re-solved from the measured state); None keeps `step`.
+    velocity_blend: from step 1 on, the velocity reference starts at the measured joint velocities and
+    reaches the plan's over the same `blend` window (a smoothstep), positions as planned: at the
+    switch the plan's velocities jump by its plastic impact (2-3 rad/s on the new stance ankle's
+    roll) while MuJoCo makes that impact a few ms later, and the damping term turns the difference
+    into a torque spike (80 N m s/rad on that ankle). Measured: no fewer falls (docs/simulation.md)."""
     import mujoco
 
     if not steps:
@@ -206,13 +216,22 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     starts = []
     desired_distance = desired_time = 0.0
     act = sim.act
+    executed = list(steps)
     for k, step in enumerate(steps):
+        replanned = False
+        if replan is not None and k > 0:
+            qm, vm = d.qpos[sim.qadr].copy(), d.qvel[sim.vadr].copy()
+            if k % 2:
+                qm, vm = mirror_q(qm), mirror_q(vm)
+            new = replan(k, np.concatenate([qm, vm]), step)
+            if new is not None:
+                step, executed[k], replanned = new, new, True
         q_plan, v_plan, u_plan = _mirrored(step, odd=bool(k % 2))
         L = q_plan.shape[0]
         grid = np.arange(L)
         old = None
-        if transition == "phase" and k > 0 and blend > 0:
-            prev = steps[k - 1]
+        if transition == "phase" and k > 0 and blend > 0 and not replanned:
+            prev = executed[k - 1]
             old = _mirrored(prev, odd=bool(k % 2)) + (prev.T,)  # the previous task's own next step
         if old is None:
             n = max(1, int(round(step.T / dt)))
@@ -225,7 +244,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
             qr, vr, ur, s = _phase_blend(old, (q_plan, v_plan, u_plan, step.T), dt, blend)
             n = len(qr)
             ref_start = qr[0].copy()
-        if prev_end is not None and blend > 0:
+        if prev_end is not None and blend > 0 and not replanned:  # a replanned step starts where the robot is
             delta = prev_end - ref_start  # where the last step's reference ended vs where this one starts
             tb = blend * step.T
             tt = np.arange(n) * dt
@@ -234,6 +253,11 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
             db = np.where(tt < tb, 6 * x * (1 - x) / tb, 0.0)
             qr = qr + (1 - b)[:, None] * delta
             vr = vr - db[:, None] * delta
+        if velocity_blend and k > 0 and blend > 0:
+            tb = blend * step.T
+            x = np.clip(np.arange(n) * dt / tb, 0.0, 1.0)
+            b = 3 * x ** 2 - 2 * x ** 3
+            vr = vr + (1 - b)[:, None] * (d.qvel[sim.vadr] - vr[0])[None, :]
         n_plan = n
         if switch_on_contact is not None and late_touchdown > 0:
             from .balance import swing_descent
@@ -306,7 +330,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     arr = {k: np.asarray(v) for k, v in rec.items()}
     return WalkLog(t=arr["t"], step_index=arr["k"], q=arr["q"], v=arr["v"], q_ref=arr["qr"], torque=arr["u"],
                    saturated=arr["sat"], base_q=arr["bq"], cop=arr["cop"].reshape(-1, 2, 2),
-                   normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], correction=arr["dq"].reshape(-1, NJ), steps=list(steps[:len(starts)]),
+                   normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], correction=arr["dq"].reshape(-1, NJ), steps=executed[:len(starts)],
                    step_start=np.asarray(starts), fell=fell, fall_time=fall_time, steps_completed=done,
                    desired_distance=desired_distance, desired_time=desired_time)
 

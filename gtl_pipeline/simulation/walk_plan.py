@@ -45,24 +45,38 @@ PERIODIC_ROWS = ("periodicity", "impact_periodicity")
 DEFAULT_FREE = ("step_length", "duration")
 
 
-def transition_bounds(problem, tr, tau, start: np.ndarray, end: np.ndarray):
+def transition_bounds(problem, tr, tau, start: np.ndarray, end: np.ndarray | None, *,
+                      start_tolerance: float = 1e-6, release_at_start: Sequence[str] = ()):
     """(lbw, ubw, lbg, ubg) of the walking NLP for a step from state `start` [24] (q0, v0 of the
     step) to the state `end` [24] where the next step starts (in this step's left-stance frame: the
-    mirror of q_N and of the joint part of v+), the periodicity rows released."""
+    mirror of q_N and of the joint part of v+), the periodicity rows released. `end` None: the end
+    is free (only the task's rows). `start_tolerance`: how far outside the variable bounds the start
+    may be and still be clipped into them (a measured state, replan.py); beyond it a ValueError.
+    `release_at_start`: row groups whose knot-0 rows are released (rows that the fixed start alone
+    decides, such as the trailing foot's lift: a measured start may violate them, and no other
+    variable can change them)."""
     lbw, ubw, lbg, ubg = (np.array(b, float, copy=True) for b in tr.bounds(tau))
     N, P = problem.N, problem.PER_KNOT
     iT = (N + 1) * P
-    start, end = np.asarray(start, float), np.asarray(end, float)
-    fixed = {**{i: start[i] for i in range(2 * NJ)},  # q0, v0 (knot 0)
-             **{N * P + j: mirror_q(end[:NJ])[j] for j in range(NJ)},  # q_N
-             **{iT + 1 + 6 + j: mirror_q(end[NJ:2 * NJ])[j] for j in range(NJ)}}  # v+ (joints)
-    idx = np.fromiter(fixed, int)
-    val = np.fromiter(fixed.values(), float)
-    out = np.maximum(lbw[idx] - val, val - ubw[idx])
-    if np.any(out > 1e-6):
-        raise ValueError(f"the boundary state is {out.max():.2g} outside the NLP's variable bounds")
-    val = np.clip(val, lbw[idx], ubw[idx])  # a solver's iterate sits within ~1e-8 of its bounds, either side
-    lbw[idx] = ubw[idx] = val
+    start = np.asarray(start, float)
+    fixed_start = {i: start[i] for i in range(2 * NJ)}  # q0, v0 (knot 0)
+    fixed_end = {}
+    if end is not None:
+        end = np.asarray(end, float)
+        fixed_end = {**{N * P + j: mirror_q(end[:NJ])[j] for j in range(NJ)},  # q_N
+                     **{iT + 1 + 6 + j: mirror_q(end[NJ:2 * NJ])[j] for j in range(NJ)}}  # v+ (joints)
+    for fixed, tol, what in ((fixed_start, start_tolerance, "start"), (fixed_end, 1e-6, "end")):
+        if not fixed:
+            continue
+        idx = np.fromiter(fixed, int)
+        val = np.fromiter(fixed.values(), float)
+        if not np.all(np.isfinite(val)):
+            raise ValueError(f"the {what} state is not finite")
+        out = np.maximum(lbw[idx] - val, val - ubw[idx])
+        if np.any(out > tol):
+            raise ValueError(f"the {what} state is {out.max():.2g} outside the NLP's variable bounds")
+        val = np.clip(val, lbw[idx], ubw[idx])  # a solver's iterate sits within ~1e-8 of its bounds, either side
+        lbw[idx] = ubw[idx] = val
     released = 0
     for name, a, b in tr.constraint_groups:
         if name in PERIODIC_ROWS:
@@ -70,6 +84,15 @@ def transition_bounds(problem, tr, tau, start: np.ndarray, end: np.ndarray):
             released += b - a
     if released != 2 * NJ:
         raise ValueError(f"expected {2 * NJ} periodicity rows, found {released}")
+    first = {}
+    for name, a, b in tr.constraint_groups:  # rows come knot by knot: a group's first rows are knot 0's
+        first.setdefault(name, (a, b))
+    missing = [n for n in release_at_start if n not in first]
+    if missing:
+        raise ValueError(f"no row groups {missing} in the NLP")
+    for n in release_at_start:
+        a, b = first[n]
+        lbg[a:b], ubg[a:b] = -np.inf, np.inf
     return lbw, ubw, lbg, ubg
 
 
