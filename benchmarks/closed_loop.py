@@ -378,7 +378,8 @@ def balance(args) -> None:
             rows.append(m)
             print(f"{name} walk {i}: {'FELL in step ' + str(m['steps_completed'] + 1) if m['fell'] else 'walked'}; "
                   f"tracking p95 {m['tracking_p95_rad']:.4f} rad (servo {m['servo_p95_rad']:.4f}, correction "
-                  f"{m['correction_p95_rad']:.4f}); CoP at the edge {100 * m['cop_at_edge']:.1f}%; speed ratio "
+                  f"{m['correction_p95_rad']:.4f}); CoP at the edge {100 * m['cop_at_edge']:.1f}%; trailing sole's load "
+                  f"{m['trailing_load_max']:.2f} (step {m['trailing_load_worst_step']}); speed ratio "
                   f"{m['speed_ratio']:.3f}; plans converged {m['plans_converged']}/{len(rec['steps'])}"
                   f"{_plan_note(rec['steps'])}{_replan_note(m.get('replan'))}", flush=True)
         results[name] = {"spec": spec, "gains": vars(gains), "summary": summarise(rows), "walks": rows}

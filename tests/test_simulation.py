@@ -193,3 +193,26 @@ def test_the_velocity_blend_softens_the_damping_at_a_switch_and_nothing_else(cen
     assert np.abs(plain.torque[at_switch] - soft.torque[at_switch]).max() > 50.0
     none = simulate_walk(sim, [step] * 2, velocity_blend=True, blend=0.0)  # no window: nothing to blend
     np.testing.assert_array_equal(none.torque, simulate_walk(sim, [step] * 2, blend=0.0).torque)
+
+
+def test_the_trailing_soles_load_at_lift_off_is_measured_per_step(centre):
+    from dataclasses import replace
+
+    from gtl_pipeline.simulation.metrics import TRAILING_WINDOW, trailing_load
+
+    step, sim = centre
+    log = simulate_walk(sim, [step] * 3)
+    m = walk_metrics(log)
+    assert len(m["trailing_load_steps"]) == 3
+    assert m["trailing_load_max"] < 0.2  # the centre task's optimum, joint tracking alone: measured 0.095
+    # the same walk with step 1's trailing (left) sole carrying a third of the total early in the step
+    fz = log.normal_force.copy()
+    t1 = log.step_start[1]
+    w = (log.step_index == 1) & (log.t - t1 >= 0.01) & (log.t - t1 <= TRAILING_WINDOW * step.T)
+    assert w.sum() >= 10
+    total = fz[w].sum(axis=1)
+    fz[w, 0], fz[w, 1] = total / 3, 2 * total / 3
+    forced = trailing_load(replace(log, normal_force=fz))
+    assert forced["trailing_load_steps"][1] == pytest.approx(1 / 3)
+    assert forced["trailing_load_worst_step"] == 1 and forced["trailing_load_max"] == pytest.approx(1 / 3)
+    assert forced["trailing_load_steps"][0] == pytest.approx(m["trailing_load_steps"][0])

@@ -10,6 +10,11 @@
 - tracking error: |q - q_ref| over the 12 joints and all samples, p95 and max [rad], q_ref being the
   plan's reference (blended at the step switches); with balance feedback also against the commanded
   target q_ref + dq (`servo_p95_rad`) and the size of the correction dq (`correction_p95_rad`).
+- trailing load: the plan lifts the trailing sole at the step's start (no double support); the share
+  of the weight that sole still carries over the first `TRAILING_WINDOW` of each step (its normal
+  force over both soles', from 10 ms on: the switch itself aside), the largest over the steps
+  (`trailing_load_max`) and the step it is largest in. A sole that keeps pushing on the floor is a
+  lift-off that failed (docs/simulation.md, "The trailing sole at lift-off").
 - speed: achieved = forward (world x) pelvis displacement / elapsed time; desired = sum of the
   executed steps' step lengths / sum of their durations (the footprints advance one step length per
   step). Only for walks that did not fall.
@@ -25,6 +30,7 @@ from gtl_pipeline.robots import talos
 from .walk import CONTACT_MIN_FORCE, WalkLog
 
 EDGE_BAND = 0.005  # m
+TRAILING_WINDOW = 0.15  # fraction of each step over which the trailing sole's load is measured
 
 
 def walk_metrics(log: WalkLog, cop_margin: float = 0.02) -> dict:
@@ -54,6 +60,7 @@ def walk_metrics(log: WalkLog, cop_margin: float = 0.02) -> dict:
         "correction_p95_rad": float(np.percentile(np.abs(dq), 95)) if n else math.nan,
         "cop_outside_margin": frac_out, "cop_at_edge": frac_edge, "cop_excursion_m": excursion,
         "torque_saturated": float(np.mean(log.saturated > 0)) if n else math.nan,
+        **trailing_load(log),
         "achieved_speed": math.nan, "desired_speed": math.nan, "speed_ratio": math.nan,
     }
     if not log.fell and n > 1 and log.desired_time > 0:
@@ -62,6 +69,21 @@ def walk_metrics(log: WalkLog, cop_margin: float = 0.02) -> dict:
         out["desired_speed"] = log.desired_distance / log.desired_time
         out["speed_ratio"] = out["achieved_speed"] / out["desired_speed"]
     return out
+
+
+def trailing_load(log: WalkLog) -> dict:
+    """The trailing sole's share of the weight early in each step (module docstring)."""
+    loads = []
+    for k, t0 in enumerate(log.step_start):
+        T = log.steps[k].T if k < len(log.steps) else math.nan
+        w = (log.step_index == k) & (log.t - t0 >= 0.01) & (log.t - t0 <= TRAILING_WINDOW * T)
+        total = log.normal_force[w].sum()
+        swing = 1 - int(k % 2)
+        loads.append(float(log.normal_force[w, swing].sum() / total) if total > 0 else math.nan)
+    finite = [x for x in loads if math.isfinite(x)]
+    worst = int(np.nanargmax(loads)) if finite else None
+    return {"trailing_load_max": max(finite) if finite else math.nan, "trailing_load_worst_step": worst,
+            "trailing_load_steps": loads}
 
 
 def summarise(rows: list[dict]) -> dict:
