@@ -99,6 +99,7 @@ def compare(args) -> None:
     from gtl_pipeline.simulation.sources import OptimumSource, PlannerSource
     from storage import RunDir
 
+    args.lift_assist = _lift(args)  # the number, in the results' arguments
     rd = RunDir(Path(args.run_dir))
     rd.load()
     iterations = sorted({int(e["iteration"]) for e in rd.shards(kind="checkpoint").values()})
@@ -153,7 +154,8 @@ def compare(args) -> None:
                     cpath.parent.mkdir(parents=True, exist_ok=True)
                     save_walk(cpath, planned, tasks=seq)
             step_source = src if planned is None else _Replay(planned, src)
-            log, m, sim = run_walk(seq, step_source, sim_cache=cache, balance=None if args.balance == "off" else _gains(args.balance))
+            log, m, sim = run_walk(seq, step_source, sim_cache=cache, balance=None if args.balance == "off" else _gains(args.balance),
+                                   lift_assist=_lift(args))
             m["walk"] = i
             rows.append(m)
             if i == 0 and args.mcap and name == "optimum":
@@ -198,6 +200,12 @@ def _write_results(args, results: dict, first_tasks: list[dict]) -> None:
     Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=1,
                                          default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
                                          else str(o)))
+
+
+def _lift(args) -> float:
+    from gtl_pipeline.simulation.walk import DEFAULT_LIFT_ASSIST
+
+    return DEFAULT_LIFT_ASSIST if args.lift_assist is None else float(args.lift_assist)
 
 
 def _gains(spec: str):
@@ -328,6 +336,7 @@ def balance(args) -> None:
     from gtl_pipeline.simulation.model import SimModel, morphology_of
     from gtl_pipeline.simulation.walk import simulate_walk
 
+    args.lift_assist = _lift(args)  # the number, in the results' arguments
     if args.first_only:  # each walk's first task only (it does not depend on --steps), repeated below
         if args.walk_plan != "periodic":
             print("--first-only plans one task per walk: --walk-plan must be periodic", file=sys.stderr)
@@ -365,7 +374,7 @@ def balance(args) -> None:
                                                             solver=solver)
             log = simulate_walk(sim, rec["steps"], balance=BalanceFeedback(sim, gains),
                                 execute_unconverged=args.walk_plan == "periodic", replan=rp,
-                                velocity_blend=args.velocity_blend)
+                                velocity_blend=args.velocity_blend, lift_assist=_lift(args))
             m = walk_metrics(log)
             if rp is not None:
                 m["replan"] = rp.summary()
@@ -424,6 +433,8 @@ def main(argv=None) -> None:
     c.add_argument("--balance", default="default",
                    help="balance feedback for every model: default (as `gtl simulate`), off (joint tracking "
                         "alone) or key:value,... over BalanceGains' fields")
+    c.add_argument("--lift-assist", type=float, default=None, metavar="M",
+                   help="the trailing sole's early lift in the controller (default walk.DEFAULT_LIFT_ASSIST; 0: off)")
     c.add_argument("--by", action="append", metavar="PARAM",
                    help="print each model's falls against this task parameter of each walk's first task (repeatable)")
     c.add_argument("--out")
@@ -459,6 +470,9 @@ def main(argv=None) -> None:
                         "window (simulation/walk.py: the plan's impact velocity jump is not MuJoCo's)")
     b.add_argument("--replan-end", choices=("orbit", "free"), default="orbit",
                    help="a replanned step ends on the planned orbit (default) or where the task's rows let it")
+    b.add_argument("--lift-assist", type=float, default=None, metavar="M",
+                   help="raise the trailing sole's reference by M metres early in each step (simulation/walk.py; "
+                        "default walk.DEFAULT_LIFT_ASSIST, 0.01; 0: the plans' references alone, as before 2026-12-22)")
     b.add_argument("--replan-iter", type=int, default=150, help="Ipopt iteration budget of a replan")
     b.add_argument("--by", action="append", metavar="PARAM",
                    help="also print the falls against this task parameter of each walk's first task (repeatable)")

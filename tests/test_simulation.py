@@ -145,12 +145,17 @@ def test_simulate_command_runs_a_plan_file_and_refuses_bad_input(tmp_path):
     assert r.exit_code == 0, r.output
     d = json.loads(r.output)
     assert d["summary"]["no_fall"] == 1 and d["walks"][0]["steps_completed"] == 2 and out.is_file()
+    assert d["summary"]["lift_assist_m"] == 0.01 and "lift-off assist" in d["summary"]["controller"]  # the default
+    r = runner.invoke(simulate, ["--plan-file", str(FIXTURE), "--steps", "2", "--json", "--lift-assist", "0"])
+    off = json.loads(r.output)["summary"]
+    assert r.exit_code == 0 and off["lift_assist_m"] == 0.0 and off["controller"] == "joint PD + balance"
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a step")
     for args, words in ((["--steps", "2"], "nothing to simulate"),
                         (["--plan-file", str(bad)], "not a step file"),
                         (["--plan-file", str(FIXTURE), "--repair"], "already planned"),
-                        (["--run-dir", str(tmp_path / "missing")], "no such directory")):
+                        (["--run-dir", str(tmp_path / "missing")], "no such directory"),
+                        (["--plan-file", str(FIXTURE), "--lift-assist", "0.5"], "--lift-assist")):
         r = runner.invoke(simulate, args)
         assert r.exit_code == 2, (args, r.output)
         assert words in r.output and len(r.output.strip().splitlines()) == 1, r.output
@@ -216,3 +221,29 @@ def test_the_trailing_soles_load_at_lift_off_is_measured_per_step(centre):
     assert forced["trailing_load_steps"][1] == pytest.approx(1 / 3)
     assert forced["trailing_load_worst_step"] == 1 and forced["trailing_load_max"] == pytest.approx(1 / 3)
     assert forced["trailing_load_steps"][0] == pytest.approx(m["trailing_load_steps"][0])
+
+
+def test_the_lift_assist_raises_the_trailing_soles_reference_early_in_each_step_only(centre):
+    from gtl_pipeline.simulation.balance import swing_descent
+    from gtl_pipeline.simulation.walk import LIFT_END, LIFT_HOLD, _lift_profile
+
+    s = np.linspace(0.0, 1.0, 2001)
+    p, dp = _lift_profile(s)
+    assert p[0] == 0.0 and p[s >= LIFT_END].max() == 0.0 and np.all((p >= 0) & (p <= 1))
+    assert p[np.searchsorted(s, LIFT_HOLD) - 1] == pytest.approx(1.0)
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (dp[1:] + dp[:-1]) * np.diff(s))])
+    np.testing.assert_allclose(integral, p, atol=1e-4)  # dp is p's derivative
+    step, sim = centre
+    plain = simulate_walk(sim, [step] * 2, stop_on_fall=False)
+    lifted = simulate_walk(sim, [step] * 2, stop_on_fall=False, lift_assist=0.01)
+    assert not lifted.fell
+    up = -swing_descent(sim, step.X[0, :12], stance=0)  # step 0: left stance, the right sole trails
+    assert np.abs(up[:6]).max() == 0 and np.abs(up[6:]).max() > 0
+    t0 = lifted.step_start[0]
+    w = (lifted.step_index == 0) & (lifted.t - t0 <= 0.9 * LIFT_HOLD * step.T) & (lifted.t - t0 >= 0.1 * step.T)
+    n = min(len(plain.t), len(lifted.t))
+    d = (lifted.q_ref[:n] - plain.q_ref[:n])[w[:n]]
+    np.testing.assert_allclose(d, np.outer(d @ up / (up @ up), up), atol=1e-9)  # along the lift direction only
+    np.testing.assert_allclose(d[len(d) // 2], 0.01 * up, atol=1e-9)  # held at the full lift
+    late = (lifted.step_index[:n] == 0) & (lifted.t[:n] - t0 >= LIFT_END * step.T)
+    np.testing.assert_allclose(lifted.q_ref[:n][late], plain.q_ref[:n][late], atol=1e-12)  # the landing is the plan's

@@ -57,6 +57,9 @@ def _load_plan_file(path: str):
     return PlannedStep(tau=tau, X=X, T=T, U=U, base_v0=bv, source=Path(path).name)
 
 
+MAX_LIFT_ASSIST = 0.05  # m: more lifts the trailing sole past what the plans' swing needs early on
+
+
 def _fmt(v, spec=".3g") -> str:
     return "nan" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
@@ -93,9 +96,12 @@ def _walk_line(i: int, m: dict) -> str:
 @click.option("--balance/--no-balance", default=True, show_default=True,
               help="Add the balance feedback (simulation/balance.py: pelvis attitude through the stance leg, "
                    "swing-foot placement on the capture point) to the joint tracker.")
+@click.option("--lift-assist", type=float, default=None,
+              help="Metres the trailing sole's reference is raised early in each step [default: "
+                   "walk.DEFAULT_LIFT_ASSIST, 0.01; 0: the plan's references alone].")
 @click.option("--json", "as_json", is_flag=True, help="Print every walk's metrics and the summary as JSON.")
 def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_iterations, walks, n_steps, seed, vary,
-             mcap_path, png_path, balance, as_json):
+             mcap_path, png_path, balance, lift_assist, as_json):
     """Closed-loop walks in MuJoCo: falls, CoP, tracking error and speed (docs/simulation.md)."""
     sources = [bool(run_dir), bool(checkpoint), bool(plan_files)]
     if sum(sources) > 1:
@@ -119,6 +125,11 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
 
     from .balance import BalanceGains
     from .runner import run_walk, walk_sequences
+    from .walk import DEFAULT_LIFT_ASSIST
+
+    lift = DEFAULT_LIFT_ASSIST if lift_assist is None else float(lift_assist)
+    if not (0.0 <= lift <= MAX_LIFT_ASSIST):  # NaN too
+        raise SimulateError(f"--lift-assist {lift_assist}: metres in [0, {MAX_LIFT_ASSIST}]")
 
     rows, first = [], None
     if plan_files:
@@ -142,7 +153,8 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
     for i, seq in enumerate(sequences):
         tasks, src = source_for(seq)
         try:
-            log, m, sim = run_walk(tasks, src, sim_cache=cache, balance=BalanceGains() if balance else None)
+            log, m, sim = run_walk(tasks, src, sim_cache=cache, balance=BalanceGains() if balance else None,
+                                   lift_assist=lift)
         except Exception as exc:
             from gtl_pipeline.planner import PlannerError
 
@@ -157,7 +169,8 @@ def simulate(run_dir, k, checkpoint, config_path, plan_files, repair, repair_ite
             click.echo(_walk_line(i, m))
     from .metrics import summarise
 
-    summary = summarise(rows) | {"source": source_name, "controller": "joint PD + balance" if balance else "joint PD"}
+    controller = ("joint PD + balance" if balance else "joint PD") + (f" + {1000 * lift:g} mm lift-off assist" if lift else "")
+    summary = summarise(rows) | {"source": source_name, "controller": controller, "lift_assist_m": lift}
     written = {}
     if first is not None and mcap_path:
         from .recording import write_walk

@@ -1,23 +1,23 @@
 """Each step of a walk re-solved from the state the robot is in when it starts (step-level feedback).
 
 A planned walk (walk_plan.plan_walk) is open loop: step k starts where the plan says step k-1 ends,
-and the joint tracker with the balance feedback absorbs whatever the robot did instead. In
-MuJoCo the walks that fall are those whose tasks change (docs/simulation.md): the deviations pile
-up at the switches. `StateReplanner` closes the loop once per step, as the exoskeleton's planner
-could: as step k starts, the executor (`walk.simulate_walk(replan=...)`) hands it the measured
-joint state in the step's left-stance frame, and it solves the step's task as the transition NLP
-of walk_plan (`transition_bounds`) from that state (clipped into the NLP's variable bounds) to the
-planned step's end on its task's periodic orbit, warm-started from the planned step. The stance
-sole is assumed flat and still, which makes the joint state the whole state of the model.
+and the joint tracker with the balance feedback absorbs whatever the robot did instead.
+`StateReplanner` closes the loop once per step, as an exoskeleton's planner could: as step k
+starts, the executor (`walk.simulate_walk(replan=...)`) hands it the measured joint state in the
+step's left-stance frame, and it solves the step's task as the transition NLP of walk_plan
+(`transition_bounds`) from that state (clipped into the NLP's variable bounds) to the planned
+step's end on its task's periodic orbit, warm-started from the planned step. The stance sole is
+assumed flat and still, which makes the joint state the whole state of the model.
 
 velocity: ``measured`` fixes q0 and v0 to the measurement; ``planned`` fixes q0 to the measured
-positions and v0 to the plan's (the measured velocities at the switch still carry the impact's
-transient in MuJoCo's soft contact). end: ``orbit`` fixes the end on the planned orbit
-(`orbit_ends`; where that is not known, the planned step is kept), ``free`` leaves it to the
-task's rows (landing, means over the step) alone. Knot 0's
-rows that the fixed start alone decides (`START_ROWS`) are released. A solve that does not converge keeps the planned step, and
-every call is recorded (`records`). Not real time: a solve is ~1 CPU s here, so this measures what
-a per-step replan would buy, not a controller that runs on the robot as it is.
+positions and v0 to the plan's (at the switch MuJoCo has not made the impact yet: the measured
+velocities are the pre-impact ones, benchmarks/switch_state.py). end: ``orbit`` fixes the end on
+the planned orbit (`orbit_ends`; where that is not known, the planned step is kept), ``free``
+leaves it to the task's rows (landing, means over the step) alone. Knot 0's rows that the fixed
+start alone decides (`START_ROWS`) are released. A solve that does not converge keeps the planned
+step, and every call is recorded (`records`). Not real time (a solve is ~0.7 CPU s here): it
+measures what a per-step replan would buy. Measured: nothing (docs/simulation.md, "A replan from
+the measured state").
 """
 from __future__ import annotations
 

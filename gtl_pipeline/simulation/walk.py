@@ -36,6 +36,9 @@ FALL_HEIGHT = 0.55  # m: the pelvis below this height above the lower sole is a 
 FALL_TILT = 0.7  # rad: the pelvis z axis this far from the vertical is a fall
 CONTACT_MIN_FORCE = 20.0  # N: a sole carrying less is not in contact (no CoP)
 TOUCHDOWN_LOAD = 0.2  # fraction of the weight on the swing sole that counts as its touchdown
+# m, simulate_walk's lift_assist as `gtl simulate` and runner.run_walk use it (chosen on seed 3's walks
+# among 3, 5, 10 and 20 mm, tested on seeds 5, 6 and 7: docs/simulation.md, "The trailing sole at lift-off")
+DEFAULT_LIFT_ASSIST = 0.010
 
 
 class UnconvergedPlan(ValueError):
@@ -165,7 +168,7 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                   push: tuple[float, float, float, float] | None = None, late_touchdown: float = 0.0,
                   descent_speed: float = 0.15, transition: str = "position",
                   touchdown_load: float = TOUCHDOWN_LOAD, execute_unconverged: bool = False,
-                  replan=None, velocity_blend: bool = False) -> WalkLog:
+                  replan=None, velocity_blend: bool = False, lift_assist: float = 0.0) -> WalkLog:
     """Execute `steps` one after the other (mirrored on odd steps); see the module docstring.
 
     balance: a `balance.BalanceFeedback` whose joint-target corrections are added to the tracker's
@@ -191,7 +194,13 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
     reaches the plan's over the same `blend` window (a smoothstep), positions as planned: at the
     switch the plan's velocities jump by its plastic impact (2-3 rad/s on the new stance ankle's
     roll) while MuJoCo makes that impact a few ms later, and the damping term turns the difference
-    into a torque spike (80 N m s/rad on that ankle). Measured: no fewer falls (docs/simulation.md)."""
+    into a torque spike (80 N m s/rad on that ankle). Measured: no fewer falls (docs/simulation.md).
+    lift_assist [m]: the trailing sole's reference raised by this much early in every step (through
+    the swing leg's Jacobian at the step's first sample, the sole's orientation kept): in over the
+    first `LIFT_RAMP` of the step, held to `LIFT_HOLD`, out by `LIFT_END`, so that the landing is the
+    plan's. The plans lift that sole by < 1 mm over the first 10% of a low-sway step, which MuJoCo's
+    soft contact and the tracking error turn into a sole pushing on the floor (docs/simulation.md,
+    "The trailing sole at lift-off"); 0: off."""
     import mujoco
 
     if not steps:
@@ -258,6 +267,13 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
             x = np.clip(np.arange(n) * dt / tb, 0.0, 1.0)
             b = 3 * x ** 2 - 2 * x ** 3
             vr = vr + (1 - b)[:, None] * (d.qvel[sim.vadr] - vr[0])[None, :]
+        if lift_assist:
+            from .balance import swing_descent
+
+            up = -swing_descent(sim, q_plan[0], stance=k % 2)  # joint motion per m of sole rise
+            p, dp = _lift_profile(np.arange(n) * dt / step.T)
+            qr = qr + lift_assist * p[:, None] * up[None, :]
+            vr = vr + lift_assist * (dp / step.T)[:, None] * up[None, :]
         n_plan = n
         if switch_on_contact is not None and late_touchdown > 0:
             from .balance import swing_descent
@@ -333,6 +349,21 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
                    normal_force=arr["fz"].reshape(-1, 2), stance=arr["st"], correction=arr["dq"].reshape(-1, NJ), steps=executed[:len(starts)],
                    step_start=np.asarray(starts), fell=fell, fall_time=fall_time, steps_completed=done,
                    desired_distance=desired_distance, desired_time=desired_time)
+
+
+LIFT_RAMP, LIFT_HOLD, LIFT_END = 0.08, 0.3, 0.5  # fractions of the step (lift_assist)
+
+
+def _lift_profile(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """lift_assist's profile over the step fraction s and its derivative d/ds: a smoothstep up over
+    [0, LIFT_RAMP], 1 to LIFT_HOLD, a smoothstep down to 0 at LIFT_END."""
+    s = np.asarray(s, float)
+    x_up = np.clip(s / LIFT_RAMP, 0.0, 1.0)
+    x_dn = np.clip((s - LIFT_HOLD) / (LIFT_END - LIFT_HOLD), 0.0, 1.0)
+    up, dn = 3 * x_up ** 2 - 2 * x_up ** 3, 3 * x_dn ** 2 - 2 * x_dn ** 3
+    d_up = np.where((s > 0) & (s < LIFT_RAMP), 6 * x_up * (1 - x_up) / LIFT_RAMP, 0.0)
+    d_dn = np.where((s > LIFT_HOLD) & (s < LIFT_END), 6 * x_dn * (1 - x_dn) / (LIFT_END - LIFT_HOLD), 0.0)
+    return up * (1 - dn), d_up * (1 - dn) - up * d_dn
 
 
 def _phase_blend(old, new, dt: float, blend: float):
