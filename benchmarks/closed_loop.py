@@ -155,7 +155,7 @@ def compare(args) -> None:
                     save_walk(cpath, planned, tasks=seq)
             step_source = src if planned is None else _Replay(planned, src)
             log, m, sim = run_walk(seq, step_source, sim_cache=cache, balance=None if args.balance == "off" else _gains(args.balance),
-                                   lift_assist=_lift(args))
+                                   lift_assist=args.lift_assist)
             m["walk"] = i
             rows.append(m)
             if i == 0 and args.mcap and name == "optimum":
@@ -374,7 +374,7 @@ def balance(args) -> None:
                                                             solver=solver)
             log = simulate_walk(sim, rec["steps"], balance=BalanceFeedback(sim, gains),
                                 execute_unconverged=args.walk_plan == "periodic", replan=rp,
-                                velocity_blend=args.velocity_blend, lift_assist=_lift(args))
+                                velocity_blend=args.velocity_blend, lift_assist=args.lift_assist)
             m = walk_metrics(log)
             if rp is not None:
                 m["replan"] = rp.summary()

@@ -32,6 +32,7 @@ from .walk_plan import transition_bounds
 
 VELOCITY_MODES = ("measured", "planned")
 END_MODES = ("orbit", "free")
+KEPT_END_UNKNOWN = "orbit end not known"  # a record's status where the planned step was kept unsolved
 # knot-0 rows that the fixed start alone decides (with the base twist that the stance sole's rows
 # make a function of it): a measured start violates them by a little (MuJoCo's soft contact leaves the
 # trailing sole's corners moving down at a few mm/s), and nothing the solver can change fixes that
@@ -81,9 +82,8 @@ class StateReplanner:
             raise ValueError(f"end must be one of {END_MODES}, not {end!r}")
         self.problem, self.velocity, self.max_iter = problem, velocity, int(max_iter)
         self.solver = solver if solver is not None else problem.build()
-        self.steps = list(steps)
         self.end = end
-        self.ends = orbit_ends(self.steps) if end == "orbit" else [None] * len(self.steps)
+        self.ends = orbit_ends(steps) if end == "orbit" else [None] * len(steps)
         self.records: list[ReplanRecord] = []
         groups = {n for n, _, _ in self.solver.tr.constraint_groups}
         self.release = tuple(n for n in START_ROWS if n in groups)
@@ -102,7 +102,7 @@ class StateReplanner:
         dv = float(np.max(np.abs(state[NJ:] - step.X[0, NJ:2 * NJ])))
         end = self.ends[k]
         if end is None and self.end == "orbit":  # the orbit is not known (a walk's last transition): keep the plan
-            self.records.append(ReplanRecord(k, False, 0.0, 0, dq, dv, clipped, False, "orbit end not known"))
+            self.records.append(ReplanRecord(k, False, 0.0, 0, dq, dv, clipped, False, KEPT_END_UNKNOWN))
             return None
         c0 = time.process_time()
         try:
@@ -127,5 +127,5 @@ class StateReplanner:
                 "dq_start_median": float(np.median([x.dq_start for x in r])) if r else None,
                 "dv_start_median": float(np.median([x.dv_start for x in r])) if r else None,
                 "clipped_max": float(max((x.clipped for x in r), default=0.0)),
-                "end_free": sum(not x.end_fixed and x.status != "orbit end not known" for x in r),
-                "kept_end_unknown": sum(x.status == "orbit end not known" for x in r)}
+                "end_free": sum(not x.end_fixed and x.status != KEPT_END_UNKNOWN for x in r),
+                "kept_end_unknown": sum(x.status == KEPT_END_UNKNOWN for x in r)}

@@ -256,16 +256,11 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
         if prev_end is not None and blend > 0 and not replanned:  # a replanned step starts where the robot is
             delta = prev_end - ref_start  # where the last step's reference ended vs where this one starts
             tb = blend * step.T
-            tt = np.arange(n) * dt
-            x = np.clip(tt / tb, 0.0, 1.0)
-            b = 3 * x ** 2 - 2 * x ** 3
-            db = np.where(tt < tb, 6 * x * (1 - x) / tb, 0.0)
+            b, db_dx = _smoothstep(np.arange(n) * dt / tb)
             qr = qr + (1 - b)[:, None] * delta
-            vr = vr - db[:, None] * delta
+            vr = vr - (db_dx / tb)[:, None] * delta
         if velocity_blend and k > 0 and blend > 0:
-            tb = blend * step.T
-            x = np.clip(np.arange(n) * dt / tb, 0.0, 1.0)
-            b = 3 * x ** 2 - 2 * x ** 3
+            b, _ = _smoothstep(np.arange(n) * dt / (blend * step.T))
             vr = vr + (1 - b)[:, None] * (d.qvel[sim.vadr] - vr[0])[None, :]
         if lift_assist:
             from .balance import swing_descent
@@ -354,16 +349,19 @@ def simulate_walk(sim: SimModel, steps: list[PlannedStep], controller: JointTrac
 LIFT_RAMP, LIFT_HOLD, LIFT_END = 0.08, 0.3, 0.5  # fractions of the step (lift_assist)
 
 
+def _smoothstep(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """3 x^2 - 2 x^3 of x clipped to [0, 1], and its derivative d/dx (0 outside (0, 1))."""
+    x = np.clip(np.asarray(x, float), 0.0, 1.0)
+    return 3 * x ** 2 - 2 * x ** 3, 6 * x * (1 - x)
+
+
 def _lift_profile(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """lift_assist's profile over the step fraction s and its derivative d/ds: a smoothstep up over
     [0, LIFT_RAMP], 1 to LIFT_HOLD, a smoothstep down to 0 at LIFT_END."""
     s = np.asarray(s, float)
-    x_up = np.clip(s / LIFT_RAMP, 0.0, 1.0)
-    x_dn = np.clip((s - LIFT_HOLD) / (LIFT_END - LIFT_HOLD), 0.0, 1.0)
-    up, dn = 3 * x_up ** 2 - 2 * x_up ** 3, 3 * x_dn ** 2 - 2 * x_dn ** 3
-    d_up = np.where((s > 0) & (s < LIFT_RAMP), 6 * x_up * (1 - x_up) / LIFT_RAMP, 0.0)
-    d_dn = np.where((s > LIFT_HOLD) & (s < LIFT_END), 6 * x_dn * (1 - x_dn) / (LIFT_END - LIFT_HOLD), 0.0)
-    return up * (1 - dn), d_up * (1 - dn) - up * d_dn
+    up, d_up = _smoothstep(s / LIFT_RAMP)
+    dn, d_dn = _smoothstep((s - LIFT_HOLD) / (LIFT_END - LIFT_HOLD))
+    return up * (1 - dn), d_up / LIFT_RAMP * (1 - dn) - up * d_dn / (LIFT_END - LIFT_HOLD)
 
 
 def _phase_blend(old, new, dt: float, blend: float):
