@@ -283,34 +283,36 @@ static inline float dot(const float *restrict w, const float *restrict x, int n)
                f"  if (!isfinite(Tp)) return -1;\n"
                f"  float Td = Tp > {floor:.9g}f ? Tp : {floor:.9g}f, inv = 1.0f / Td;\n"]
         support = _banded(B, D, 4)
+        streamable = False
         if support is not None:
             # a cubic B-spline sample has at most 4 nonzero basis functions: X row l is an affine
             # combination of 4 consecutive coefficient rows (unit-stride over the channels)
             k0, Bs, Ds = support
             src += [f"static const int sp_k0[{len(k0)}] = {{{','.join(str(int(x)) for x in k0)}}};\n",
                     _arr("sp_b", Bs), _arr("sp_d", Ds)]
-            # each row: q and v of the NP (padded) channels in registers, stored as two overlapping
-            # NP-wide writes (the padding lands in the velocity half, then in the next row, both
-            # overwritten after); the last rows, where a write would pass the end of X, channel by channel
-            tail = -(-(n + NP) // p) - 1
-            out.append(f"  for (int l = 0; l < {L_T}; ++l) {{\n"
-                       f"    const float *restrict A = a + sp_k0[l] * {NP};\n"
+            # each row X[l] = [q (n), v (n)] as one p-wide unit-stride sum over 4 rows of
+            # aa [K][p] = [a_k, a_k / T] (built per task), with the basis value (positions) or its
+            # derivative (velocities) per lane, the mean added to the positions' lanes (zero elsewhere)
+            qm = np.zeros(p)
+            qm[:n] = _t(net.x_mean)[:n]
+            src.append(_arr("sp_qm", qm))
+            out.append(f"  for (int k = 0; k < {K}; ++k)\n"
+                       f"    for (int c = 0; c < {n}; ++c) {{ const float u = a[k * {NP} + c]; aa[k * {p} + c] = u; aa[k * {p} + {n} + c] = u * inv; }}\n"
+                       f"  for (int l = 0; l < {L_T}; ++l) {{\n"
+                       f"    const float *restrict A = aa + sp_k0[l] * {p};\n"
                        f"    const float *bl = sp_b + 4 * l, *dl = sp_d + 4 * l;\n"
-                       f"    const float b0 = bl[0], b1 = bl[1], b2 = bl[2], b3 = bl[3];\n"
-                       f"    const float d0 = dl[0] * inv, d1 = dl[1] * inv, d2 = dl[2] * inv, d3 = dl[3] * inv;\n"
-                       f"    float q[{NP}], v[{NP}];\n"
-                       f"    for (int c = 0; c < {NP}; ++c) {{\n"
-                       f"      q[c] = q_mean[c] + (b0 * A[c] + b1 * A[{NP} + c] + b2 * A[{2 * NP} + c] + b3 * A[{3 * NP} + c]);\n"
-                       f"      v[c] = d0 * A[c] + d1 * A[{NP} + c] + d2 * A[{2 * NP} + c] + d3 * A[{3 * NP} + c];\n"
+                       f"    const float b0 = bl[0], b1 = bl[1], b2 = bl[2], b3 = bl[3], d0 = dl[0], d1 = dl[1], d2 = dl[2], d3 = dl[3];\n"
+                       f"    float *restrict xr = X + l * {p}, o[{p}];\n"
+                       f"    for (int j = 0; j < {p}; ++j) {{\n"
+                       f"      const int pos = j < {n};\n"
+                       f"      const float c0 = pos ? b0 : d0, c1 = pos ? b1 : d1, c2 = pos ? b2 : d2, c3 = pos ? b3 : d3;\n"
+                       f"      o[j] = sp_qm[j] + MADD(c3, A[{3 * p} + j], MADD(c2, A[{2 * p} + j], MADD(c1, A[{p} + j], c0 * A[j])));\n"
                        f"    }}\n"
-                       f"    float *xr = X + l * {p};\n"
-                       f"    if (l + {tail} < {L_T}) {{\n"
-                       f"      for (int c = 0; c < {NP}; ++c) xr[c] = q[c];\n"
-                       f"      for (int c = 0; c < {NP}; ++c) xr[{n} + c] = v[c];\n"
-                       f"    }} else {{\n"
-                       f"      for (int c = 0; c < {n}; ++c) {{ xr[c] = q[c]; xr[{n} + c] = v[c]; }}\n"
-                       f"    }}\n"
+                       + (f"    if (stream) {{ for (int j = 0; j < {p}; j += 4) SP_STREAM4(xr + j, o + j); }}\n    else\n"
+                          if p % 4 == 0 else "")
+                       + f"    for (int j = 0; j < {p}; ++j) xr[j] = o[j];\n"
                        f"  }}\n  return 0;\n")
+            streamable = p % 4 == 0
         else:
             src += [_arr("basis", B), _arr("basis_ds", D)]
             out.append(f"  for (int l = 0; l < {L_T}; ++l)\n    for (int c = 0; c < {n}; ++c) {{\n"
@@ -319,13 +321,32 @@ static inline float dot(const float *restrict w, const float *restrict x, int n)
                        f"d += basis_ds[l * {K} + k] * a[k * {NP} + c]; }}\n"
                        f"      X[l * {p} + c] = q + x_mean[c];\n"
                        f"      X[l * {p} + {n} + c] = d * inv;\n    }}\n  return 0;\n")
+        # large batches write X with non-temporal stores (x86 SSE, 16-byte aligned rows): the 19 kB of
+        # each task's rows go to memory without first reading the lines in (a batch of 1000 tasks is
+        # 19 MB, past the caches anyway); a small batch, or a target without them, stores as usual
+        src.append(f"""
+#include <stdint.h>
+#if defined(__SSE__) || defined(__x86_64__) || defined(_M_X64)
+#include <xmmintrin.h>
+#define SP_CAN_STREAM 1
+#define SP_STREAM4(d, s) _mm_stream_ps(d, _mm_loadu_ps(s))
+#define SP_FENCE() _mm_sfence()
+#else
+#define SP_CAN_STREAM 0
+#define SP_STREAM4(d, s) {{ (d)[0] = (s)[0]; (d)[1] = (s)[1]; (d)[2] = (s)[2]; (d)[3] = (s)[3]; }}
+#define SP_FENCE() ((void)0)
+#endif
+#ifndef {P}_STREAM_MIN_BYTES  /* a batch call whose X is at least this large streams it (when its rows are 16-byte aligned) */
+#define {P}_STREAM_MIN_BYTES 4194304L
+#endif
+""")
         src.append("\n/* coefficients a [K][n] (physical units less the mean) and T -> X; 0, or -1 when not finite */\n"
-                   "static int spline_out(const float *restrict a, float Tp, float *restrict X) {\n" + "".join(out) + "}\n")
+                   "static int spline_out(const float *restrict a, float Tp, float *restrict X, float *restrict aa, int stream) {\n" + "".join(out) + "}\n")
         body.append(f"  float *a = work + {work};\n"
                     f"  dense(c_wt, c_b, h, a, {width}, {AP}, 0);\n"
                     f"  float Tp = a[{KNP}] * t_std[0] + t_mean[0];\n  *T = Tp;\n"
-                    f"  return spline_out(a, Tp, X);\n")
-        work += AP
+                    f"  return spline_out(a, Tp, X, work + {work + AP}, 0);\n")
+        work += AP + K * p  # a, then aa
         check_outputs = None  # returned above
         # the batch: NB tasks at a time through the dense layers, then each task's spline
         bb = [f"  int i = 0;\n  for (; i + {NB} <= n; i += {NB}) {{\n"
@@ -342,10 +363,18 @@ static inline float dot(const float *restrict w, const float *restrict x, int n)
                   f"    for (int t = 0; t < {NB}; ++t) {{\n"
                   f"      float Tp = a[t * {AP} + {KNP}] * t_std[0] + t_mean[0];\n"
                   f"      T[i + t] = Tp;\n"
-                  f"      if (spline_out(a + t * {AP}, Tp, X + (long)(i + t) * {L_T * p})) return -(i + t + 1);\n"
+                  f"      if (spline_out(a + t * {AP}, Tp, X + (long)(i + t) * {L_T * p}, a + {NB * AP}, stream)) return -(i + t + 1);\n"
                   f"    }}\n  }}\n")
-        batch = "".join(bb)
-        work = max(work, 2 * NB * HP + NB * AP)
+        bb.append(f"  for (; i < n; ++i)\n"
+                  f"    if ({prefix}_predict(tau + (long)i * {m}, X + (long)i * {L_T * p}, T + i, work)) return -(i + 1);\n"
+                  f"  return 0;\n}}\n")
+        src.append(f"\nstatic int batch_core(int n, const float *tau, float *X, float *T, float *work, int stream) {{\n" + "".join(bb))
+        batch = (f"  const int stream = {int(streamable)} && SP_CAN_STREAM && (long long)n * {L_T * p * 4} >= {P}_STREAM_MIN_BYTES\n"
+                 f"                     && ((uintptr_t)X & 15) == 0;\n"
+                 f"  const int rc = batch_core(n, tau, X, T, work, stream);\n"
+                 f"  if (stream) SP_FENCE();  /* the streamed stores ordered before whatever the caller does next */\n"
+                 f"  return rc;\n}}\n")
+        work = max(work, 2 * NB * HP + NB * AP + K * p)
         check_outputs = False  # finite coefficients and T: X is finite (affine combinations of them)
     else:
         src.append(_arr("t_w", _t(net.t_head.weight)) + _arr("t_b", _t(net.t_head.bias)))
@@ -432,10 +461,9 @@ static void conv_same(const float *w, const float *b, const float *xp, float *y,
         body.append("  return 0;\n")
     src.append(f"\nint {prefix}_predict(const float *tau, float *X, float *T, float *work) {{\n" + "".join(body) + "}\n")
     src.append(f"\nint {prefix}_predict_batch(int n, const float *tau, float *X, float *T, float *work) {{\n"
-               + (batch or "  int i = 0;\n")
-               + f"  for (; i < n; ++i)\n"
-               f"    if ({prefix}_predict(tau + (long)i * {m}, X + (long)i * {L_T * p}, T + i, work)) return -(i + 1);\n"
-               f"  return 0;\n}}\n")
+               + (batch or f"  for (int i = 0; i < n; ++i)\n"
+                  f"    if ({prefix}_predict(tau + (long)i * {m}, X + (long)i * {L_T * p}, T + i, work)) return -(i + 1);\n"
+                  f"  return 0;\n}}\n"))
     names = meta.get("param_names") or [f"tau{i}" for i in range(m)]
     states = meta.get("state_names") or [f"x{i}" for i in range(p)]
 

@@ -101,18 +101,21 @@ def test_the_spline_head_reads_only_the_bases_band_and_falls_back_to_the_dense_s
 def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite(tmp_path, head, hidden, p):
     """21 tasks: two blocks of the 8-task kernel and 5 single calls; the hidden widths put every
     kind of last tile (16, 32, 48 outputs, none) in the dense layers; p = 10 gives the spline head
-    5 positions in rows padded to 8 (the overlapping stores)."""
+    5 positions (rows of 10 floats, not a multiple of 4: no streamed stores). The third and fourth
+    builds stream every batch's X (GTL_STREAM_MIN_BYTES=0: non-temporal stores where the rows are
+    16-byte aligned), so that path is checked on these 21 tasks too."""
     from gtl_pipeline.export_c import NATIVE_FLAGS, PORTABLE_FLAGS
 
     net = _net(head, hidden_size=hidden, p=p)
     rec = export_c(net, tmp_path)
     tau = np.random.default_rng(3).uniform([0.1, -2.0, 5.0], [0.3, 2.0, 9.0], (21, 3)).astype(np.float32)
     outs = []
-    for i, flags in enumerate((PORTABLE_FLAGS, NATIVE_FLAGS)):
+    stream = ("-DGTL_STREAM_MIN_BYTES=0",)
+    for i, flags in enumerate((PORTABLE_FLAGS, NATIVE_FLAGS, PORTABLE_FLAGS + stream, NATIVE_FLAGS + stream)):
         try:
             lib = compile_shared(tmp_path, "gtl", tmp_path / f"lib{i}.so", flags)
         except CExportError:
-            if flags is NATIVE_FLAGS:
+            if "-march=native" in flags:
                 continue  # a compiler without -march=native
             raise
         cp = CPredictor(lib, 3, p, 30, rec["workspace"])
@@ -130,6 +133,12 @@ def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite
         cp.predict_batch(tau, gb[:21 * 30 * p].reshape(21, 30, p), np.zeros(21, np.float32))
         np.testing.assert_array_equal(gb[:21 * 30 * p].reshape(21, 30, p), Xs)
         assert np.all(gb[21 * 30 * p:] == 7.0)
+        for off in (0, 1):  # X 16-byte aligned (streamed where the rows allow it) and not (stored as usual)
+            buf = np.zeros(21 * 30 * p + 8, np.float32)
+            start = (-buf.ctypes.data // 4) % 4 + off
+            Xo = buf[start:start + 21 * 30 * p].reshape(21, 30, p)
+            cp.predict_batch(tau, Xo, np.zeros(21, np.float32))
+            np.testing.assert_array_equal(Xo, Xs)
         for row in (4, 19):  # in the 8-task kernel, in the single calls after it
             bad = tau.copy()
             bad[row, 1] = np.inf
