@@ -4,7 +4,8 @@
 
 writes ``DIR/<prefix>_predictor.c`` and ``DIR/<prefix>_predictor.h``: the weights as ``static const
 float`` arrays and the forward pass (normalisation, hidden layers, either head, denormalisation) in
-plain C99 with <math.h> only: no allocation, no threads, no library to link, so an embedded
+plain C99 with <math.h> only (and, on x86, <xmmintrin.h> for the non-temporal stores of large
+batches): no allocation, no threads, no library to link, so an embedded
 controller compiles it with its own toolchain (``cc -O3 -c gtl_predictor.c``; ``-march=native`` or
 the target's ``-mcpu`` for its vector units). The call is
 
@@ -15,17 +16,20 @@ the target's ``-mcpu`` for its vector units). The call is
 
 ``gtl_predict_batch(n, tau, X, T, work)`` does n tasks (rows of tau and X) with the same workspace.
 
-Written for the compiler's vectoriser: dense layers keep their weights transposed and zero-padded
-([nin][nout_pad], contiguous, row-major) and accumulate tiles of 64 outputs in registers over the
-inputs (unit stride, no reduction, so no -ffast-math is needed), with the bias and the activation
-fused into the tile's store; the batch call pushes 8 tasks at a time through each weight row (register
-tiles of 8 tasks x 32 outputs with AVX-512, 4 x 24 with AVX2, 4 x 16 otherwise; the activation as one
-vectorised pass after them). Multiply-adds are fmaf where the target has FMA (``-std=c99`` turns GCC's
-own contraction off), the same in the single and the batch call. Outputs are padded to multiples of 16 only, and a layer's last tile is one tile
-of 16, 32 or 48 (16-wide tiles alone would each wait on a single FMA chain). The
+Written for the compiler's vectoriser: dense layers keep their weights transposed, zero-padded to
+multiples of 16 outputs and packed in panels of 48 outputs ([nin][48] each, the last one 16 or 32
+wide), and accumulate a panel in registers over the inputs (unit stride, no reduction, so no
+-ffast-math is needed), with the bias and the activation fused into the tile's store; the batch call
+pushes 8 tasks at a time through each panel (register tiles of 8 tasks x 48 outputs with AVX-512,
+2 x 48 with AVX2, 1 x 48 otherwise; the activation as one vectorised pass after them).
+Multiply-adds are fmaf where the target has FMA (``-std=c99`` turns GCC's own contraction off), the
+same in the single and the batch call, whose outputs are bit for bit the same. The
 spline head's coefficient layer is reordered [k][channel] (channels padded to a multiple of 4) with
 each channel's std folded in, and each output sample reads only the 4 consecutive coefficient rows
-where its cubic B-spline basis is nonzero (the band is found from the basis; a basis that is not banded takes the dense sum).
+where its cubic B-spline basis is nonzero (the band is found from the basis; a basis that is not
+banded takes the dense sum); a row [q, v] is one p-wide sum over those rows of [a_k, a_k / T]. A
+batch call whose X is at least GTL_STREAM_MIN_BYTES (4 MiB unless defined at compile time) writes
+it with non-temporal stores where its rows are 16-byte aligned (x86: the lines are not read first).
 
 X is row-major [L_T, p] (sample i at t_i = i / (L_T - 1) * T), in the state order of the
 checkpoint (``GTL_STATE_NAMES``); ``GTL_PARAM_NAMES``, ``GTL_PARAM_LOW`` / ``GTL_PARAM_HIGH`` (the
@@ -118,14 +122,19 @@ def _t(x) -> np.ndarray:
     return x.detach().cpu().double().numpy()
 
 
-TILE = 64  # outputs accumulated in registers per tile of a dense layer (4 AVX-512 / 8 AVX2 registers)
+PW = 48  # outputs per weight panel: a tile of the dense layers (3 AVX-512 / 6 AVX2 registers a task)
 VEC = 16  # outputs are padded to a multiple of this (one AVX-512 register); a layer's last tiles are VEC wide
-NB, BTILE = 8, 32  # the batch kernel: 8 tasks x 32 outputs per tile where AVX-512 is on (16 registers), else x VEC
+NB = 8  # tasks per block of the batch kernel
 SPLINE_PAD = 4  # the spline head's channels per coefficient row are padded to a multiple of this
 
 
 def _pad(n: int) -> int:
     return -(-int(n) // VEC) * VEC
+
+
+def _panels(Wt: np.ndarray) -> np.ndarray:
+    """[nin][nout_pad] -> the panels of PW columns (the last one narrower), each [nin][width], one after another."""
+    return np.concatenate([Wt[:, o0:o0 + PW].ravel() for o0 in range(0, Wt.shape[1], PW)])
 
 
 def _banded(B: np.ndarray, D: np.ndarray, width: int):
@@ -166,7 +175,7 @@ def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, s
            _arr("t_mean", _t(net.t_mean)), _arr("t_std", _t(net.t_std))]
     pads = {}
 
-    def wt(name, W, bias):  # W [nout, nin] -> transposed [nin][nout_pad] (zero columns), bias [nout_pad]
+    def wt(name, W, bias):  # W [nout, nin] -> transposed, zero columns to nout_pad, in panels of PW; bias [nout_pad]
         nout = W.shape[0]
         npad = _pad(nout)
         Wt = np.zeros((W.shape[1], npad))
@@ -174,48 +183,58 @@ def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, s
         bp = np.zeros(npad)
         bp[:nout] = bias
         pads[name] = npad
-        return _arr(f"{name}_wt", Wt) + _arr(f"{name}_b", bp)
+        return _arr(f"{name}_wt", _panels(Wt)) + _arr(f"{name}_b", bp)
 
     for i, lin in enumerate(hidden):
         src.append(wt(f"h{i}", _t(lin.weight), _t(lin.bias)))
     src.append(f"""
-/* y = act(W x + b). W is stored transposed and zero-padded (wt [nin][nout_pad], nout_pad a multiple
-   of {VEC}); each tile of {TILE} outputs (the last one {VEC}, 32 or 48) is accumulated in registers over the
-   inputs (unit stride, no reduction: -O3 vectorises it without -ffast-math). */
+/* y = act(W x + b). W is stored transposed, zero-padded to nout_pad outputs (a multiple of {VEC}) and
+   packed in panels of {PW} outputs (the last one {VEC} or 32 where nout_pad is not a multiple of {PW}):
+   panel o0 is wt[o0 * nin ...] = [nin][width], so that a tile reads its weights as one unit-stride
+   stream. Each panel is accumulated in registers over the inputs (no reduction: -O3 vectorises it
+   without -ffast-math). */
+/* GCC peels loops of more than 16 iterations only after vectorising them, and then keeps a 2 x {PW}
+   tile's accumulators in memory: unrolled first, they stay in registers */
+#if defined(__GNUC__) && !defined(__clang__)
+#define UNROLL _Pragma("GCC unroll 64")
+#else
+#define UNROLL
+#endif
 #define DENSE_TILE(W_) {{ \
     float acc[W_]; \
     for (int j = 0; j < W_; ++j) acc[j] = b[o0 + j]; \
+    const float *restrict wp = wt + (long)o0 * nin; \
     for (int i = 0; i < nin; ++i) {{ \
       const float xi = x[i]; \
-      const float *restrict w = wt + (long)i * nout_pad + o0; \
-      for (int j = 0; j < W_; ++j) acc[j] = MADD(w[j], xi, acc[j]); \
+      const float *restrict w = wp + i * W_; \
+      UNROLL for (int j = 0; j < W_; ++j) acc[j] = MADD(w[j], xi, acc[j]); \
     }} \
     if (activate) for (int j = 0; j < W_; ++j) y[o0 + j] = act(acc[j]); \
     else for (int j = 0; j < W_; ++j) y[o0 + j] = acc[j]; }}
 static void dense(const float *restrict wt, const float *restrict b, const float *restrict x, float *restrict y,
                   int nin, int nout_pad, int activate) {{
   int o0 = 0;
-  for (; o0 + {TILE} <= nout_pad; o0 += {TILE}) DENSE_TILE({TILE})
-  switch (nout_pad - o0) {{  /* the rest as one tile: {VEC}-wide tiles alone would each wait on one FMA chain */
-    case 48: DENSE_TILE(48) break;
+  for (; o0 + {PW} <= nout_pad; o0 += {PW}) DENSE_TILE({PW})
+  switch (nout_pad - o0) {{
     case 32: DENSE_TILE(32) break;
     case 16: DENSE_TILE(16) break;
   }}
 }}
-/* the same for {NB} tasks at once (x [{NB}][ldx], y [{NB}][ldy]), in register tiles of NB_G tasks x
-   NB_TILE outputs: each weight row is read once per NB_G tasks, each input once per NB_TILE outputs.
-   The tile is sized to the vector registers: AVX-512 (32 of 16 floats) 8 x 32, AVX (16 of 8) 4 x 24,
-   else (SSE, NEON: 4 floats) 4 x 16; a layer's last outputs in tiles of 8. */
+/* the same for {NB} tasks at once (x [{NB}][ldx], y [{NB}][ldy]), in register tiles of NB_G tasks x one
+   panel: each weight is read once per NB_G tasks, each input once per panel. NB_G is sized to the vector
+   registers: AVX-512 (32 of 16 floats) {NB} tasks x {PW} outputs (24 accumulators), AVX (16 of 8) 2 x {PW}
+   (12), else (SSE: 16 of 4) 1 x {PW} (12). */
 #define DENSE_NB_TILE(G_, W_) {{ \
+    const float *restrict wp = wt + (long)o0 * nin; \
     for (int t0 = 0; t0 < {NB}; t0 += G_) {{ \
       float acc[G_][W_]; \
       for (int t = 0; t < G_; ++t) for (int j = 0; j < W_; ++j) acc[t][j] = b[o0 + j]; \
       const float *restrict xg = x + t0 * ldx; \
       for (int i = 0; i < nin; ++i) {{ \
-        const float *restrict w = wt + (long)i * nout_pad + o0; \
-        for (int t = 0; t < G_; ++t) {{ \
+        const float *restrict w = wp + i * W_; \
+        UNROLL for (int t = 0; t < G_; ++t) {{ \
           const float xt = xg[t * ldx + i]; \
-          for (int j = 0; j < W_; ++j) acc[t][j] = MADD(w[j], xt, acc[t][j]); \
+          UNROLL for (int j = 0; j < W_; ++j) acc[t][j] = MADD(w[j], xt, acc[t][j]); \
         }} \
       }} \
       float *restrict yg = y + t0 * ldy + o0; \
@@ -224,19 +243,19 @@ static void dense(const float *restrict wt, const float *restrict b, const float
     }} }}
 #if defined(__AVX512F__)
 #define NB_G {NB}
-#define NB_TILE 32
 #elif defined(__AVX__)
-#define NB_G 4
-#define NB_TILE 24
+#define NB_G 2
 #else
-#define NB_G 4
-#define NB_TILE 16
+#define NB_G 1
 #endif
 static void dense_nb(const float *restrict wt, const float *restrict b, const float *restrict x, int ldx,
                      float *restrict y, int ldy, int nin, int nout_pad, int activate) {{
   int o0 = 0;
-  for (; o0 + NB_TILE <= nout_pad; o0 += NB_TILE) DENSE_NB_TILE(NB_G, NB_TILE)
-  for (; o0 < nout_pad; o0 += 8) DENSE_NB_TILE(NB_G, 8)
+  for (; o0 + {PW} <= nout_pad; o0 += {PW}) DENSE_NB_TILE(NB_G, {PW})
+  switch (nout_pad - o0) {{
+    case 32: DENSE_NB_TILE(NB_G, 32) break;
+    case 16: DENSE_NB_TILE(NB_G, 16) break;
+  }}
   if (activate)  /* after the tiles, one unit-stride pass per task (vectorised) */
     for (int t = 0; t < {NB}; ++t)
       for (int j = 0; j < nout_pad; ++j) y[t * ldy + j] = act(y[t * ldy + j]);

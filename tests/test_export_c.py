@@ -100,7 +100,7 @@ def test_the_spline_head_reads_only_the_bases_band_and_falls_back_to_the_dense_s
                                            ("spline", 100, 10), ("deconv", 40, 8)])
 def test_the_batch_call_is_the_single_call_and_names_the_task_that_is_not_finite(tmp_path, head, hidden, p):
     """21 tasks: two blocks of the 8-task kernel and 5 single calls; the hidden widths put every
-    kind of last tile (16, 32, 48 outputs, none) in the dense layers; p = 10 gives the spline head
+    kind of last weight panel (16, 32 outputs, none) in the dense layers; p = 10 gives the spline head
     5 positions (rows of 10 floats, not a multiple of 4: no streamed stores). The third and fourth
     builds stream every batch's X (GTL_STREAM_MIN_BYTES=0: non-temporal stores where the rows are
     16-byte aligned), so that path is checked on these 21 tasks too."""
