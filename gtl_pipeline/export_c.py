@@ -20,7 +20,7 @@ Written for the compiler's vectoriser: dense layers keep their weights transpose
 multiples of 16 outputs and packed in panels of 48 outputs ([nin][48] each, the last one 16 or 32
 wide), and accumulate a panel in registers over the inputs (unit stride, no reduction, so no
 -ffast-math is needed), with the bias and the activation fused into the tile's store; the batch call
-pushes 8 tasks at a time through each panel (register tiles of 8 tasks x 48 outputs with AVX-512,
+pushes 8 tasks at a time through each panel (register tiles of 4 tasks x 48 outputs with AVX-512,
 2 x 48 with AVX2, 1 x 48 otherwise; the activation as one vectorised pass after them).
 Multiply-adds are fmaf where the target has FMA (``-std=c99`` turns GCC's own contraction off), the
 same in the single and the batch call, whose outputs are bit for bit the same. The
@@ -222,8 +222,8 @@ static void dense(const float *restrict wt, const float *restrict b, const float
 }}
 /* the same for {NB} tasks at once (x [{NB}][ldx], y [{NB}][ldy]), in register tiles of NB_G tasks x one
    panel: each weight is read once per NB_G tasks, each input once per panel. NB_G is sized to the vector
-   registers: AVX-512 (32 of 16 floats) {NB} tasks x {PW} outputs (24 accumulators), AVX (16 of 8) 2 x {PW}
-   (12), else (SSE: 16 of 4) 1 x {PW} (12). */
+   registers: AVX-512 (32 registers) 4 tasks x {PW} outputs, AVX (16 of 8 floats) 2 x {PW} (12
+   accumulators), else (SSE: 16 of 4) 1 x {PW} (12). */
 #define DENSE_NB_TILE(G_, W_) {{ \
     const float *restrict wp = wt + (long)o0 * nin; \
     for (int t0 = 0; t0 < {NB}; t0 += G_) {{ \
@@ -241,8 +241,8 @@ static void dense(const float *restrict wt, const float *restrict b, const float
       for (int t = 0; t < G_; ++t) \
         for (int j = 0; j < W_; ++j) yg[t * ldy + j] = acc[t][j]; \
     }} }}
-#if defined(__AVX512F__)
-#define NB_G {NB}
+#if defined(__AVX512F__)  /* 4: 24 accumulators where the compiler prefers 256-bit vectors (GCC on Intel), 12 with 512 */
+#define NB_G 4
 #elif defined(__AVX__)
 #define NB_G 2
 #else
