@@ -295,9 +295,6 @@ static inline float dot(const float *restrict w, const float *restrict x, int n)
         Wc = np.vstack([Wp.reshape(K * NP, -1), _t(net.t_head.weight)])
         bc = np.concatenate([bp.reshape(-1), _t(net.t_head.bias)])
         KNP = K * NP
-        mean_p = np.zeros(NP)
-        mean_p[:n] = _t(net.x_mean)[:n]
-        src.append(_arr("q_mean", mean_p))
         B, D = _t(net.spline_basis).astype(np.float32), _t(net.spline_basis_ds).astype(np.float32)
         src.append(wt("c", Wc, bc))
         AP = pads["c"]
