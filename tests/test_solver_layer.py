@@ -61,6 +61,21 @@ def test_compiled_blocks_evaluate_the_same_nlp_as_the_inlined_graph(tmp_path):
     assert [n for n, _, _ in nlp.constraint_groups()] == ["defect", "circle", "mean"]
 
 
+def test_full_lagrangian_is_the_gradient_and_whole_hessian_of_the_inlined_graph(tmp_path):
+    """What fatrop's interface asks for (nlp_hess_l): both triangles, and sigma grad f + J^T lam."""
+    nlp = _toy()
+    w, sigma, lam = ca.SX.sym("w", nlp.n_w), ca.SX.sym("s"), ca.SX.sym("l", nlp.n_g)
+    f, g = nlp.sx(w)
+    L = sigma * f + ca.dot(lam, g)
+    ref = ca.Function("ref", [w, nlp.p, sigma, lam], [ca.gradient(L, w), ca.densify(ca.hessian(L, w)[0])])
+    got = nlp.compiled(cache_dir=tmp_path, flags=("-O0",), full_hessian=True)["lagrangian"]
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        args = [rng.standard_normal(nlp.n_w), rng.standard_normal(2), 0.7, rng.standard_normal(nlp.n_g)]
+        for u, v in zip(ref(*args), got(*args)):
+            assert float(ca.norm_inf(ca.DM(u) - ca.densify(ca.DM(v)))) < 1e-12
+
+
 def test_dropped_hessian_kinds_leave_out_their_curvature_and_keep_the_optimum(tmp_path):
     """drop_hessian: the Lagrangian Hessian without one kind's rows and cost (an inexact Newton
     matrix, the benchmark's lever), the Jacobian exact, and Ipopt still reaching the same optimum."""

@@ -70,6 +70,9 @@ class Backend:
     # Whether the plugin takes user derivative functions (grad_f, jac_g, hess_lag): the compiled
     # per-block evaluation needs them. Only CasADi's Ipopt interface does.
     takes_derivatives: ClassVar[bool] = False
+    # Whether the plugin needs the NLP in stage order (x_k+1 = F(x_k, u_k), rows per stage): the solver
+    # then solves the problem's stage form (Problem.stage_form) and maps w to it and back.
+    needs_stages: ClassVar[bool] = False
 
     def options(self, defaults: dict, user: dict, wall_limit_s: float | None, warm: str | None,
                 warm_mu_init: float | None, equality=None) -> dict:
@@ -159,19 +162,36 @@ class SQPMethod(Backend):
 
 
 class Fatrop(Backend):
-    """fatrop (structure-exploiting interior point for optimal control) through CasADi: needs the
-    variables and constraints in stage order; `structure_detection: auto` finds the stages."""
+    """fatrop (structure-exploiting interior point for optimal control) through CasADi. It needs the
+    NLP in stage order: the solver asks the problem for its stage form (Problem.stage_form) and gives
+    fatrop the structure and the compiled derivatives (`structure_detection: auto` where a problem
+    has none, which finds the stages of a plain OCP only). fatrop has no time limit option, and no
+    warm-start switch of Ipopt's kind: a primal-dual start only lowers its initial barrier."""
 
     name = plugin = "fatrop"
+    needs_stages = True
 
     def options(self, defaults, user, wall_limit_s, warm, warm_mu_init, equality=None):
         fo = {"print_level": 0, **defaults, **user}
         opts = {"structure_detection": "auto", "print_time": False, "error_on_fail": False, "fatrop": fo,
                 "equality": [bool(e) for e in equality] if equality is not None else []}
         if warm == "primal_dual":
-            fo.setdefault("warm_start_init_point", True)
             fo.setdefault("mu_init", 1e-4)
+        elif warm == "primal" and warm_mu_init is not None:
+            fo.setdefault("mu_init", float(warm_mu_init))
         return opts
+
+    # fatrop's IpSolverReturnFlag, in Ipopt's words where they mean the same
+    FLAGS = {0: ("Solve_Succeeded", "solved"), 1: ("Maximum_Iterations_Exceeded", "failed"),
+             2: ("Solved_To_Acceptable_Level", "acceptable"), 3: ("Infeasible_Problem_Detected", "failed"),
+             4: ("Line_Search_Failed", "failed"), 5: ("Error_In_Step_Computation", "failed")}
+
+    def status(self, stats):
+        iters = int(stats.get("iter_count", -1))
+        flag = (stats.get("fatrop") or {}).get("return_flag")
+        if flag in self.FLAGS:
+            return (*self.FLAGS[flag], iters)
+        return f"fatrop_return_flag_{flag}", "solved" if stats.get("success", False) else "failed", iters
 
 
 BACKENDS: dict[str, type[Backend]] = {c.name: c for c in (Ipopt, SQPMethod, Fatrop)}

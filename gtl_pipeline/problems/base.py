@@ -184,6 +184,11 @@ class Problem(ABC):
     @abstractmethod
     def guess_from_trajectory(self, tau: np.ndarray, X: np.ndarray, T: float) -> np.ndarray: ...
 
+    def stage_form(self, tr: Transcription):
+        """The same NLP in stage order (x_k+1 = F(x_k, u_k), every row in one stage), for a backend that
+        needs it (fatrop): a problems.talos_walk.stages.StageNLP-like object, or None (no such form)."""
+        return None
+
     # The problem's own options per backend (problems/backends.py), under the config's problem.solver.options.
     solver_defaults: ClassVar[dict[str, dict]] = {
         "ipopt": {"max_iter": 1000, "tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10}}

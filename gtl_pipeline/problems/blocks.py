@@ -264,8 +264,13 @@ class BlockNLP:
         os.replace(tmp, path)
         return spJ, spH
 
-    def compiled(self, extra=None, drop_hessian=(), **library_kw) -> dict:
+    def compiled(self, extra=None, drop_hessian=(), full_hessian=False, **library_kw) -> dict:
         """NLP dict (MX) and nlpsol options {grad_f, jac_g, hess_lag} over the compiled block code.
+
+        full_hessian: also "lagrangian": (x, p, lam_f, lam_g) -> (the Lagrangian's gradient, its whole
+        symmetric Hessian), what fatrop's interface asks for (`nlp_hess_l`), both triangles scattered
+        from the block Hessians directly and J^T lam_g from the Jacobian's nonzeros: no transposes of
+        the big matrices at every evaluation.
 
         drop_hessian: names of block kinds whose rows' curvature is left out of hess_lag (their
         Jacobian stays exact): an inexact Newton matrix with fewer couplings between knots
@@ -313,15 +318,32 @@ class BlockNLP:
         sp_h = [(sj, ca.Sparsity(g.kind.nx, g.kind.nx) if g.kind.name in drop_hessian else sh)
                 for (sj, sh), g in zip(lib["sparsity"], self.groups)]
         spH, MH = self._assembly("hess", sp_h, key=tuple(sorted(drop_hessian)))
-        J = ca.MX(spJ, sum(ca.mtimes(M, v) for M, v in zip(MJ, jac_vals)))
+        J_nz = sum(ca.mtimes(M, v) for M, v in zip(MJ, jac_vals))
+        J = ca.MX(spJ, J_nz)
         H = ca.MX(spH, sum(ca.mtimes(M, v) for M, v in zip(MH, hess_vals)))
+        if full_hessian:
+            spF, MF = self._assembly("hess_full", sp_h, key=tuple(sorted(drop_hessian)))
+            H_full = ca.MX(spF, sum(ca.mtimes(M, v) for M, v in zip(MF, hess_vals)))
+            grad_L = ca.MX(self.n_w, 1)  # sigma grad f + J^T lam_g, from each kind's compiled reverse mode (adj1_)
+            for gi, grp in enumerate(self.groups):
+                k, n = grp.kind, grp.n
+                Xg = ca.reshape(w[grp.var_idx.reshape(-1).tolist()], k.nx, n)
+                val = ext[f"{k.name}_val"]
+                Fg, Cg = val.map(n)(Xg, P_all[gi])
+                lam_c = ca.reshape(ca.mtimes(self._A(gi).T, lam_g), k.nc, n)
+                adj_x = val.reverse(1).map(n)(Xg, P_all[gi], Fg, Cg, ca.repmat(sigma, 1, n), lam_c)[0]
+                grad_L += ca.mtimes(self._scatter(grp), ca.vec(adj_x))
         if extra is not None:
             ws, pe, fe = extra
             s = ca.SX.sym("s")
             pp = ca.vertcat(self.p, pe)
             fe_v, fe_g = ca.Function("f_extra", [ws, pp], [fe, ca.densify(ca.gradient(fe, ws))])(w, p_full)
-            fe_h = ca.Function("h_extra", [ws, pp, s], [ca.triu(ca.hessian(s * fe, ws)[0])])(w, p_full, sigma)
+            He = ca.hessian(s * fe, ws)[0]
+            fe_h = ca.Function("h_extra", [ws, pp, s], [ca.triu(He)])(w, p_full, sigma)
             f_tot, grad_tot, H = f_tot + fe_v, grad_tot + fe_g, H + fe_h
+            if full_hessian:
+                H_full = H_full + ca.Function("h_extra_full", [ws, pp, s], [He])(w, p_full, sigma)
+                grad_L = grad_L + sigma * fe_g
         nlp = {"x": w, "p": p_full, "f": f_tot, "g": g_tot}
         opts = {
             # dense: the solver interfaces copy the gradient's nonzeros into a dense vector
@@ -330,13 +352,18 @@ class BlockNLP:
             "hess_lag": ca.Function("hess_lag", [w, p_full, sigma, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
                                     ["triu_hess_gamma_x_x"]),
         }
-        return {"nlp": nlp, "options": opts, "libraries": lib["paths"]}
+        out = {"nlp": nlp, "options": opts, "libraries": lib["paths"]}
+        if full_hessian:
+            out["lagrangian"] = ca.Function("lagrangian", [w, p_full, sigma, lam_g], [grad_L, H_full],
+                                            ["x", "p", "lam_f", "lam_g"], ["grad_gamma_x", "hess_gamma_x_x"])
+        return out
 
     def _assembly(self, which: str, sparsity, key=()):
         cache = self.__dict__.setdefault("_assembly_cache", {})
         if (which, key) not in cache:
             parts = [(gi, sp[0] if which == "jac" else sp[1]) for gi, sp in enumerate(sparsity)]
-            cache[which, key] = self._assemble_jac(parts) if which == "jac" else self._assemble_hess(parts)
+            cache[which, key] = self._assemble_jac(parts) if which == "jac" else \
+                self._assemble_hess(parts, full=which == "hess_full")
         return cache[which, key]
 
     def _scatter(self, grp: BlockGroup) -> ca.DM:
@@ -369,18 +396,25 @@ class BlockNLP:
                 W.append(np.full(len(ls), wgt))
         return self._assemble(parts, R, C, G, S, W, self.n_g)
 
-    def _assemble_hess(self, parts):
+    def _assemble_hess(self, parts, full=False):
+        """The upper triangle (Ipopt's hess_lag), or with full=True both triangles (each block's
+        off-diagonal entries scattered twice)."""
         R, C, G, S, W = [], [], [], [], []
         for gi, sp in parts:
             grp = self.groups[gi]
             n, nnz = grp.n, sp.nnz()
             rl, cl = (np.asarray(v, dtype=np.int64) for v in sp.get_triplet())
             gr, gc = grp.var_idx[:, rl], grp.var_idx[:, cl]  # [n, nnz]
-            R.append(np.minimum(gr, gc).reshape(-1))
-            C.append(np.maximum(gr, gc).reshape(-1))
-            G.append(np.full(n * nnz, gi))
-            S.append((np.arange(n)[:, None] * nnz + np.arange(nnz)[None, :]).reshape(-1))
-            W.append(np.ones(n * nnz))
+            src = (np.arange(n)[:, None] * nnz + np.arange(nnz)[None, :]).reshape(-1)
+            lo, hi = np.minimum(gr, gc).reshape(-1), np.maximum(gr, gc).reshape(-1)
+            if full:
+                off = lo != hi
+                lo, hi, src = np.concatenate([lo, hi[off]]), np.concatenate([hi, lo[off]]), np.concatenate([src, src[off]])
+            R.append(lo)
+            C.append(hi)
+            S.append(src)
+            G.append(np.full(len(src), gi))
+            W.append(np.ones(len(src)))
         return self._assemble(parts, R, C, G, S, W, self.n_w)
 
     def _assemble(self, parts, R, C, G, S, W, nrow):

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import casadi as ca
 import numpy as np
 
+from gtl_pipeline.checks import ConfigError
 from gtl_pipeline.problems.backends import get_backend
 from gtl_pipeline.problems.blocks import CompileUnavailable, warn
 from gtl_pipeline.problems.process_memory import keep_freed_memory
@@ -72,11 +73,25 @@ class ProblemSolver:
         lam_X = ca.SX.sym("lam_X", L_T, p)
         Z_T, lam_T, rho, gamma = (ca.SX.sym(n) for n in ("Z_T", "lam_T", "rho", "gamma"))
         w_X, w_T = problem.channel_weights()  # the training loss's weights too (one norm)
-        dev = (tr.X_samples - Z_X + lam_X) * ca.repmat(ca.DM(w_X).T, L_T, 1)  # row [1, p] per sample
-        D = ca.sumsqr(dev) / L_T + (w_T * (gamma * (tr.T - Z_T) + lam_T)) ** 2
+
+        def distance(X, T):
+            dev = (X - Z_X + lam_X) * ca.repmat(ca.DM(w_X).T, L_T, 1)  # row [1, p] per sample
+            return ca.sumsqr(dev) / L_T + (w_T * (gamma * (T - Z_T) + lam_T)) ** 2
+
+        D = distance(tr.X_samples, tr.T)
         self._guide = ca.vertcat(ca.vec(Z_X), Z_T, ca.vec(lam_X), lam_T, rho, gamma)
         self.P = ca.vertcat(tr.tau, self._guide)
         self._penalty = rho / 2 * D
+        # A backend that needs stage order (fatrop) solves the problem's stage form over y; w = y[...]
+        self.stage = None
+        if self.backend.needs_stages:
+            self.stage = problem.stage_form(tr)
+            if self.stage is None:
+                raise ConfigError(f"problem.solver.backend: {self.backend.name} needs the NLP in stage order, and "
+                                  f"{problem.name} (with these options) has no stage form")
+            self._y = ca.SX.sym("y", self.stage.n_y)
+            T_y = ca.substitute(tr.T, tr.w, self.stage.w_of(self._y))  # the guided samples from one stage each
+            self._penalty_y = rho / 2 * distance(self.stage.samples(self._y, tr.tau), T_y)
         self.mode = self._choose_mode(log)
         if self.mode != "compiled" and self.spec["drop_hessian"]:
             warn(f"{self.problem.name}: problem.solver.drop_hessian applies to the compiled NLP only: the exact "
@@ -130,14 +145,17 @@ class ProblemSolver:
     def _choose_mode(self, log) -> str:
         """'compiled' when the transcription has blocks and codegen is not off (and gcc exists), else 'sx'."""
         want = self.spec["codegen"]
-        if want == "off" or self.tr.blocks is None or not self.backend.takes_derivatives:
+        blocks = self.stage.nlp if self.stage is not None else self.tr.blocks
+        # the stage form's compiled derivatives reach fatrop through its function cache (stages.py)
+        takes = self.backend.takes_derivatives or self.stage is not None
+        if want == "off" or blocks is None or not takes:
             if want == "on":
-                why = "this problem has no blocks" if self.tr.blocks is None else \
+                why = "this problem has no blocks" if blocks is None else \
                     f"backend {self.backend.name} takes no user derivative functions"
                 warn(f"{self.problem.name}: problem.solver.codegen: on, but {why}; using the SX interpreter")
             return "sx"
         try:
-            self.tr.blocks.library(flags=codegen_flags(self.spec), log=log)
+            blocks.library(flags=codegen_flags(self.spec), log=log)
             return "compiled"
         except CompileUnavailable as exc:
             if want == "on":
@@ -147,6 +165,15 @@ class ProblemSolver:
 
     def _nlp(self, guided: bool) -> tuple[dict, dict]:
         tr, pb = self.tr, self.problem
+        if self.stage is not None:
+            extra = (self._y, self._guide, self._penalty_y) if guided else None
+            opts = {**self.stage.structure_options(), "calc_lam_p": False}
+            if self.mode == "compiled":
+                c = self.stage.oracle(extra=extra, drop_hessian=tuple(self.spec["drop_hessian"]))
+                return c["nlp"], {**opts, "cache": c["cache"]}
+            f, g = self.stage.nlp.sx(self._y)
+            return {"x": self._y, "p": self.P if guided else tr.tau, "f": f + (self._penalty_y if guided else 0),
+                    "g": g}, opts
         if self.mode == "compiled":
             c = tr.blocks.compiled(extra=(tr.w, self._guide, self._penalty) if guided else None,
                                    drop_hessian=tuple(self.spec["drop_hessian"]))
@@ -170,13 +197,18 @@ class ProblemSolver:
     def _equality(self) -> list[bool]:
         """Rows with lbg == ubg, at the centre of the task space (the problems' lbg/ubg do not depend on tau)."""
         ts = self.problem.task_space
-        _, _, lbg, ubg = self.tr.bounds(0.5 * (ts.low + ts.high))
+        centre = 0.5 * (ts.low + ts.high)
+        _, _, lbg, ubg = self.tr.bounds(centre) if self.stage is None else self.stage.bounds(centre)
         return list(np.asarray(lbg) == np.asarray(ubg))
 
     @property
     def size(self) -> dict:
-        return {"variables": int(self.n_w), "constraints": int(self.n_g), "parameters": int(self.P.numel()),
-                "mode": self.mode, "backend": self.backend.name}
+        out = {"variables": int(self.n_w), "constraints": int(self.n_g), "parameters": int(self.P.numel()),
+               "mode": self.mode, "backend": self.backend.name}
+        if self.stage is not None:
+            out.update(stage_variables=int(self.stage.n_y), stage_constraints=int(self.stage.nlp.n_g),
+                       stages=len(self.stage.nx))
+        return out
 
     def parameters(self, tau, Z_X=None, Z_T=None, lam_X=None, lam_T=None, rho=0.0, gamma=1.0) -> np.ndarray:
         """The guided NLP's parameter vector (tau, Z, lam, rho, gamma); zeros where unguided."""
@@ -247,6 +279,8 @@ class ProblemSolver:
             start = start or "cold"
         solver = self._solver(guided, kind if kind == "primal_dual" or self.spec.get("warm_mu_init") else None,
                               max_iter)
+        if self.stage is not None:  # the same solve on the stage form: y from w, w from y
+            args = self._stage_args(args, tau)
         c0, t0 = time.process_time(), time.perf_counter()
         try:
             sol = solver(**args)
@@ -255,6 +289,9 @@ class ProblemSolver:
             return self._failed(f"Exception: {exc}".splitlines()[0][:200], start, time.process_time() - c0,
                                 time.perf_counter() - t0)
         cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+        if self.stage is not None:
+            lam_g, lam_x = self.stage.lam_from_stage(sol["lam_g"], sol["lam_x"], self.n_g)
+            sol = {"x": self.stage.to_w(sol["x"]), "lam_g": lam_g, "lam_x": lam_x}
         w = np.asarray(sol["x"]).ravel()
         outs = self._outputs(w, pvec)
         X, T, U, J, D = (np.asarray(o) for o in outs[:5])
@@ -267,6 +304,16 @@ class ProblemSolver:
             start=start, extras=extras, scalars=scalars, w=w, lam_g=np.asarray(sol["lam_g"]).ravel(),
             lam_x=np.asarray(sol["lam_x"]).ravel(),
         )
+
+    def _stage_args(self, args: dict, tau) -> dict:
+        """nlpsol arguments on w (bounds, start, multipliers) as the stage form's."""
+        st = self.stage
+        out = dict(args)
+        out["lbx"], out["ubx"], out["lbg"], out["ubg"] = st.bounds(tau, (args["lbx"], args["ubx"], args["lbg"], args["ubg"]))
+        out["x0"] = st.lift(args["x0"], tau)
+        if "lam_g0" in args:
+            out["lam_g0"], out["lam_x0"] = st.lam_to_stage(args["lam_g0"], args["lam_x0"])
+        return out
 
     def _failed(self, status, start, cpu, wall) -> SolveResult:
         pb = self.problem

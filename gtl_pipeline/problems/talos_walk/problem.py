@@ -462,6 +462,14 @@ class TalosWalkProblem(Problem):
 
         return transcribe(self)
 
+    def stage_form(self, tr):
+        """The walking NLP in stage order (talos_walk/stages.py), for fatrop; None for legacy8 (T a variable)."""
+        if not self.gait16:
+            return None
+        from .stages import stage_nlp
+
+        return stage_nlp(self, tr)
+
     # ------------------------------------------------------------------ guesses
     def initial_guesses(self, tau) -> dict[str, np.ndarray]:
         """The diverse cold starts of the multi-start policy (problems/multistart.py): the configured
@@ -564,7 +572,8 @@ class TalosWalkProblem(Problem):
     # mumps_pivot_order 0 (AMD): 1.17x METIS (5) per compiled solve, same optimum (README); METIS was
     # 2-4x faster than the default (7) with the SX interpreter (solver-notes).
     solver_defaults = {"ipopt": {"max_iter": 500, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
-                                 "mumps_pivot_order": 0, "linear_solver": "mumps"}}
+                                 "mumps_pivot_order": 0, "linear_solver": "mumps"},
+                       "fatrop": {"max_iter": 500, "tolerance": 1e-6, "tol_acceptable": 1e-4, "acceptable_iter": 5}}
     # Guided solves (and solves from a prediction) stop at 150 iterations: 91 guided solves from W^0's
     # predictions over the declared ranges converged in <= 111 (p99 65), while the 9 that failed ran
     # 500 + 500 (warm, then the cold fallback) and took 89% of the stage's CPU (README, issue 13).
