@@ -4,6 +4,7 @@ onnxruntime vs the C file of gtl_pipeline/export_c.py; batched throughput agains
 
     .venv/bin/python benchmarks/bench_planner.py [--n 2000] [--head deconv|spline|both]
         [--m 6] [--p 24] [--L_T 200] [--checkpoint W.pt] [--batch 1000] [--no-c]
+        [--c-baseline OLD_export_c.py]
 
 The paper-size network of benchmarks/bench_inference.py (m = 6, p = 24, L_T = 200, the default
 NetworkConfig: 1 hidden layer of 200, N_up = 5, kernel 5; random weights: latency does not depend on
@@ -27,6 +28,11 @@ best of 5, measured in the same run). FLOPs per task are the network's as torch 
 each); the C spline head skips the zeros of the B-spline basis (4 of N + 3 per sample), so its
 executed FLOPs are fewer and its rate is given both ways. Run it on an idle machine: it measures
 one core.
+
+``--c-baseline F``: F is another version of gtl_pipeline/export_c.py (``git show REV:gtl_pipeline/export_c.py
+> F``); its C file of the same network, compiled native, joins the batched timing as ``c baseline
+native``, interleaved with the others, so that a kernel change is read as a ratio of one run (its
+FLOPs are counted as the current file's).
 """
 from __future__ import annotations
 
@@ -143,6 +149,19 @@ def _c_backends(net, folder: Path, tau: np.ndarray) -> tuple[dict, dict, dict]:
     return calls, timers, libs
 
 
+def _c_baseline(net, folder: Path, module_file: str):
+    """The C file written by another version of export_c.py (module_file), checked and compiled native."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gtl_pipeline._export_c_baseline", module_file)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "gtl_pipeline"  # its relative imports (export, planner) are today's
+    spec.loader.exec_module(mod)
+    rec = mod.export_c(net, folder / "c_baseline")
+    lib = mod.compile_shared(folder / "c_baseline", "gtl", folder / "lib_baseline.so", mod.NATIVE_FLAGS)
+    return mod.CPredictor(lib, net.m, net.p, net.L_T, rec["workspace"])
+
+
 def _time_in_c(timers: dict, n: int) -> dict[str, np.ndarray]:
     import ctypes
 
@@ -243,6 +262,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="a trained checkpoint instead of the random paper-size net")
     ap.add_argument("--batch", type=int, default=1000, help="tasks per call of the batched throughput (0: skip)")
     ap.add_argument("--no-c", action="store_true", help="leave the C file out")
+    ap.add_argument("--c-baseline", default=None, metavar="FILE",
+                    help="another export_c.py whose C file joins the batched timing (a same-run baseline)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.set_num_interop_threads(1)
@@ -266,6 +287,8 @@ def main() -> None:
             if not args.no_c:
                 times.update(_time_in_c(timers, args.n))
             if args.batch > 0:
+                if args.c_baseline and not args.no_c:
+                    libs = {**libs, "c baseline native": _c_baseline(net, Path(tmp), args.c_baseline)}
                 _report_batched(net, calls, errors, libs, args.batch)
         base = times["torch eager"]
         b50, b90 = np.percentile(base, 50), np.percentile(base, 90)
