@@ -319,24 +319,25 @@ static inline float dot(const float *restrict w, const float *restrict x, int n)
             src.append(_arr("sp_qm", qm))
             streamable = p % 4 == 0
 
-            def rows(store):  # the row loop, with this store of the row o (kept out of the loop's branches)
+            def rows(stream_it):  # the row loop; streamed: through o [p] into non-temporal stores, else into X itself
+                dst = "o" if stream_it else "xr"
                 return (f"    for (int l = 0; l < {L_T}; ++l) {{\n"
                         f"      const float *restrict A = aa + sp_k0[l] * {p};\n"
                         f"      const float *bl = sp_b + 4 * l, *dl = sp_d + 4 * l;\n"
                         f"      const float b0 = bl[0], b1 = bl[1], b2 = bl[2], b3 = bl[3], d0 = dl[0], d1 = dl[1], d2 = dl[2], d3 = dl[3];\n"
-                        f"      float *restrict xr = X + l * {p}, o[{p}];\n"
-                        f"      for (int j = 0; j < {p}; ++j) {{\n"
+                        f"      float *restrict xr = X + l * {p};\n"
+                        + (f"      float o[{p}];\n" if stream_it else "")
+                        + f"      for (int j = 0; j < {p}; ++j) {{\n"
                         f"        const int pos = j < {n};\n"
                         f"        const float c0 = pos ? b0 : d0, c1 = pos ? b1 : d1, c2 = pos ? b2 : d2, c3 = pos ? b3 : d3;\n"
-                        f"        o[j] = sp_qm[j] + MADD(c3, A[{3 * p} + j], MADD(c2, A[{2 * p} + j], MADD(c1, A[{p} + j], c0 * A[j])));\n"
+                        f"        {dst}[j] = sp_qm[j] + MADD(c3, A[{3 * p} + j], MADD(c2, A[{2 * p} + j], MADD(c1, A[{p} + j], c0 * A[j])));\n"
                         f"      }}\n"
-                        f"      {store}\n"
-                        f"    }}\n")
+                        + (f"      for (int j = 0; j < {p}; j += 4) SP_STREAM4(xr + j, o + j);\n" if stream_it else "")
+                        + f"    }}\n")
             out.append(f"  for (int k = 0; k < {K}; ++k)\n"
                        f"    for (int c = 0; c < {n}; ++c) {{ const float u = a[k * {NP} + c]; aa[k * {p} + c] = u; aa[k * {p} + {n} + c] = u * inv; }}\n"
-                       + (f"  if (stream) {{\n" + rows(f"for (int j = 0; j < {p}; j += 4) SP_STREAM4(xr + j, o + j);") + "    return 0;\n  }\n"
-                          if streamable else "")
-                       + "  {\n" + rows(f"for (int j = 0; j < {p}; ++j) xr[j] = o[j];") + "  }\n  return 0;\n")
+                       + (f"  if (stream) {{\n" + rows(True) + "    return 0;\n  }\n" if streamable else "")
+                       + "  {\n" + rows(False) + "  }\n  return 0;\n")
         else:
             src += [_arr("basis", B), _arr("basis_ds", D)]
             out.append(f"  for (int l = 0; l < {L_T}; ++l)\n    for (int c = 0; c < {n}; ++c) {{\n"
