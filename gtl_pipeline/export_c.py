@@ -197,8 +197,10 @@ def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, s
    tile's accumulators in memory: unrolled first, they stay in registers */
 #if defined(__GNUC__) && !defined(__clang__)
 #define UNROLL _Pragma("GCC unroll 64")
+#define NO_MEMCPY __attribute__((optimize("no-tree-loop-distribute-patterns")))  /* a tile's bias copy stays inline */
 #else
 #define UNROLL
+#define NO_MEMCPY
 #endif
 #define DENSE_TILE(W_) {{ \
     float acc[W_]; \
@@ -211,8 +213,8 @@ def c_source(net, prefix: str = "gtl", meta: dict | None = None) -> tuple[str, s
     }} \
     if (activate) for (int j = 0; j < W_; ++j) y[o0 + j] = act(acc[j]); \
     else for (int j = 0; j < W_; ++j) y[o0 + j] = acc[j]; }}
-static void dense(const float *restrict wt, const float *restrict b, const float *restrict x, float *restrict y,
-                  int nin, int nout_pad, int activate) {{
+NO_MEMCPY static void dense(const float *restrict wt, const float *restrict b, const float *restrict x, float *restrict y,
+                            int nin, int nout_pad, int activate) {{
   int o0 = 0;
   for (; o0 + {PW} <= nout_pad; o0 += {PW}) DENSE_TILE({PW})
   switch (nout_pad - o0) {{
@@ -248,7 +250,7 @@ static void dense(const float *restrict wt, const float *restrict b, const float
 #else
 #define NB_G 1
 #endif
-static void dense_nb(const float *restrict wt, const float *restrict b, const float *restrict x, int ldx,
+NO_MEMCPY static void dense_nb(const float *restrict wt, const float *restrict b, const float *restrict x, int ldx,
                      float *restrict y, int ldy, int nin, int nout_pad, int activate) {{
   int o0 = 0;
   for (; o0 + {PW} <= nout_pad; o0 += {PW}) DENSE_NB_TILE(NB_G, {PW})
