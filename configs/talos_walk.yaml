@@ -60,7 +60,7 @@ problem:
   cost_scale: 100.0              # J0 [J], nominal cost (median J)
   T_scale: 0.1
   solver:                        # problems/backends.py; the levers: benchmarks/bench_walk.py --levers
-    backend: ipopt               # sqpmethod + osqp crashed, fatrop cannot detect stages in this NLP (README)
+    backend: ipopt               # sqpmethod + osqp crashed; fatrop (on the stage form) 0.44-0.88x and less robust (README)
     codegen: auto                # per-block C (-O1), compiled once and cached: 2.1x the SX interpreter
     warm_mu_init: 1.0e-3         # guided solves from a trajectory: 20 instead of 30 iterations (20/20 validated)
     # guided_max_iter: the problem's default, 150 (talos_walk/problem.py): guided attempts converge in <= 111
