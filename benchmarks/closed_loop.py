@@ -96,7 +96,7 @@ def compare(args) -> None:
     from gtl_pipeline.planner import Planner
     from gtl_pipeline.simulation.metrics import summarise
     from gtl_pipeline.simulation.runner import run_walk, walk_sequences
-    from gtl_pipeline.simulation.sources import OptimumSource, PlannerSource
+    from gtl_pipeline.simulation.sources import OptimumSource, PlannerSource, RepairedWalkSource
     from storage import RunDir
 
     args.lift_assist = _lift(args)  # the number, in the results' arguments
@@ -130,8 +130,12 @@ def compare(args) -> None:
         controls.append((label, ctrl))
     repaired = [] if args.no_repair else [(f"W^{iterations[-1]}", last)] + (controls if args.repair_controls else [])
     for label, planner in repaired:
-        models.append((f"{label} repaired (K={args.repair_iterations})",
-                       PlannerSource(planner, repair=True, repair_iterations=args.repair_iterations)))
+        if args.repair_walks:  # like the optimum's: fallbacks for failed repairs, transitions between tasks
+            models.append((f"{label} repaired (K={args.repair_iterations}, walks planned)",
+                           RepairedWalkSource(planner, repair_iterations=args.repair_iterations)))
+        else:
+            models.append((f"{label} repaired (K={args.repair_iterations})",
+                           PlannerSource(planner, repair=True, repair_iterations=args.repair_iterations)))
     results, lines = {}, []
     t_all = time.perf_counter()
     for name, src in models:
@@ -428,6 +432,9 @@ def main(argv=None) -> None:
     c.add_argument("--no-optimum", action="store_true")
     c.add_argument("--no-raw", action="store_true", help="leave out the raw predictions of every W^k")
     c.add_argument("--no-repair", action="store_true", help="leave out the repaired predictions")
+    c.add_argument("--repair-walks", action="store_true",
+                   help="plan the repaired predictions' walks as the optimum's are (simulation/walk_plan.py: a "
+                        "failed repair falls back, a task change gets a transition step) instead of step by step")
     c.add_argument("--repair-controls", action="store_true",
                    help="also repair the equal-data controls' predictions (the last W^k's always are)")
     c.add_argument("--balance", default="default",

@@ -5,7 +5,10 @@ Each source turns one task dict into a `PlannedStep`:
   should walk); whole walks through `walk_plan.WalkPlanner` (fallbacks for failed solves,
   transition steps between tasks).
 - `PlannerSource`: `Planner.plan(task, repair=..., repair_iterations=K)`: the network's prediction
-  with the torques and base motion at its lifted guess, or its bounded repair.
+  with the torques and base motion at its lifted guess, or its bounded repair, step by step.
+- `RepairedWalkSource`: the repaired predictions as the periodic steps of a whole walk planned as the
+  optimum's are (`WalkPlanner.plan_walk(periodic=...)`: a failed repair falls back, a task change
+  gets a transition step): the like-for-like comparison with `OptimumSource`.
 """
 from __future__ import annotations
 
@@ -58,3 +61,21 @@ class PlannerSource:
         if self.repair:
             self.converged.append(bool(step.converged))
         return PlannedStep.from_step(step, source=self.name)
+
+
+class RepairedWalkSource(PlannerSource):
+    """Repaired predictions, whole walks planned by `walk_plan.WalkPlanner` from them: each task's
+    periodic step is the planner's repair (not a cold solve), then the same fallbacks and transition
+    steps as the optimum's walks get, solved by the planner's problem. A step still unconverged after
+    the fallback is executed as it ends (as PlannerSource's repairs are; the optimum's is refused)."""
+
+    def __init__(self, planner, repair_iterations: int = 150, name: str | None = None, **walk_kw):
+        super().__init__(planner, repair=True, repair_iterations=repair_iterations,
+                         name=name or "repaired (walks planned)")
+        from .walk_plan import WalkPlanner
+
+        self.walks = WalkPlanner(planner.problem, **walk_kw)
+
+    def plan_walk(self, tasks) -> list[PlannedStep]:
+        periodic = [self(t) for t in tasks]
+        return self.walks.plan_walk(tasks, periodic=periodic)
