@@ -221,3 +221,43 @@ def test_a_step_replanned_from_a_perturbed_state_starts_there_and_ends_on_its_or
         assert rec.dq_start == pytest.approx(np.max(np.abs(state[:12] - p.X[0, :12])))
     with pytest.raises(ValueError, match="velocity"):
         StateReplanner(pb, [p], velocity="guessed", solver=planner.solver)
+
+
+@pytest.mark.slow  # walking solves and repairs
+def test_repaired_predictions_walks_are_planned_like_the_optimums(planner, tmp_path):
+    """closed_loop.py compare --repair-walks: each task's periodic step is the planner's repair, then
+    the optimum's fallbacks and transition steps (sources.RepairedWalkSource)."""
+    import torch
+
+    from gtl_pipeline.config import parse_config
+    from gtl_pipeline.network import TrajectoryNet
+    from gtl_pipeline.planner import Planner
+    from gtl_pipeline.simulation.sources import RepairedWalkSource
+    from gtl_pipeline.training import save_checkpoint
+
+    pb = planner.problem
+    a = _centre(pb, step_length=0.12, duration=0.95)
+    b = _centre(pb, step_length=0.16, duration=0.80)
+    raw = {"problem": dict(CONFIG), "network": {"n_hidden_layers": 1, "hidden_size": 16, "n_up": 3, "kernel_size": 3},
+           "training": {"num_threads": 1}}
+    cfg = parse_config(raw)
+    ts = pb.task_space
+    sols = [planner.periodic(t) for t in (a, b)]
+    tau = np.stack([[t[n] for n in ts.names] for t in (a, b)])
+    torch.manual_seed(0)
+    net = TrajectoryNet(ts.m, pb.p, pb.L_T, cfg.network)
+    net.fit_normalisation(tau, np.stack([s.X for s in sols]), np.array([s.T for s in sols]))  # predicts ~ their mean
+    ckpt = tmp_path / "W0.pt"
+    save_checkpoint(ckpt, net, {"problem": pb.name, "state_names": pb.state_names, "param_names": ts.names,
+                                "param_low": [float(v) for v in ts.low], "param_high": [float(v) for v in ts.high],
+                                "iteration": 0})
+    src = RepairedWalkSource(Planner.load(ckpt, problem_config=raw, torch_threads=1), repair_iterations=150)
+    src.walks._solver = planner.solver  # the same built NLP for the transitions
+    steps = src.plan_walk([a, b, b])
+    assert len(src.converged) == 3 and all(src.converged)  # three repairs, one per task
+    assert not steps[0].transition and not steps[2].transition and steps[2].source == src.name
+    t = steps[1]
+    assert t.transition and t.converged and t.tau == b
+    np.testing.assert_allclose(t.X[0], steps[0].X[0], atol=1e-6)  # from where the first repaired step ends
+    np.testing.assert_allclose(t.X[-1, :12], steps[2].X[-1, :12], atol=1e-6)  # onto the repaired b's orbit
+    assert plan_summary(steps)["transitions"] == 1 and plan_summary(steps)["unconverged"] == 0
