@@ -27,7 +27,8 @@ change): what the controller does with one periodic plan; --first-only does so s
 tasks only. --by PARAM prints the falls against a task parameter of each walk's first task. --walk-plan fallback | full executes the
 walks as simulation/walk_plan.py plans them from the same periodic optima (a failed solve replaced by
 a continuation, the nearest solvable task or the previous step; 'full' adds transition steps where
-the task changes), also kept in DIR; 'periodic' (default) executes the periodic optima as solved,
+the task changes; 'full-repeat' repeats the step before where a transition fails, instead of
+blending in the new task's orbit), also kept in DIR; 'periodic' (default) executes the periodic optima as solved,
 failed ones included (the earlier measurement). --replan measured | planned re-solves each step from
 the measured joint state as it starts (simulation/replan.py; --replan-end orbit | free), and
 --velocity-blend starts each step's velocity reference at the measured velocities
@@ -271,7 +272,14 @@ def walk_plans(config: str, recs: list[dict], seed: int, plans_dir: Path, mode: 
             fb = plans_dir / f"walkplan_fallback_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.npz"
             if mode == "full" and fb.is_file():  # the fallbacks are the same (they follow the periodic steps)
                 periodic = _load_plans(fb, rec["tasks"])["steps"]
-            wp = wp or WalkPlanner(load_config(config).make_problem(), fallback=True, transitions=mode == "full")
+            full = f"walkplan_full_seed{seed}_{i:03d}_steps{len(rec['tasks'])}.npz"
+            if mode == "full-repeat" and (plans_dir / full).is_file():
+                kept = _load_plans(plans_dir / full, rec["tasks"])
+                if not any("transition failed" in (st.fallback or "") for st in kept["steps"]):
+                    out.append(kept)  # no failed transition: the same plan (the solves are deterministic)
+                    continue
+            wp = wp or WalkPlanner(load_config(config).make_problem(), fallback=True, transitions=mode != "fallback",
+                                   failed_transition="repeat" if mode == "full-repeat" else "blend")
             t0, c0, n0 = time.perf_counter(), time.process_time(), len(wp.cpu_s)
             steps = wp.plan_walk(rec["tasks"], periodic=periodic)
             new = {"tasks": rec["tasks"], "steps": steps, "cpu_s": wp.cpu_s[n0:], "summary": plan_summary(steps)}
@@ -462,10 +470,11 @@ def main(argv=None) -> None:
     b.add_argument("--repeat-first", action="store_true",
                    help="execute each walk's first plan --steps times (no task change; the same solves)")
     b.add_argument("--controller", action="append", help="NAME=off|default|key:value,... (repeatable)")
-    b.add_argument("--walk-plan", choices=("periodic", "fallback", "full"), default="periodic",
+    b.add_argument("--walk-plan", choices=("periodic", "fallback", "full", "full-repeat"), default="periodic",
                    help="periodic: the tasks' periodic optima as solved, failed solves executed (the earlier "
                         "measurement); fallback: failed solves replaced (simulation/walk_plan.py); full: and "
-                        "transition steps between tasks")
+                        "transition steps between tasks; full-repeat: and where a transition fails, the step "
+                        "before repeated instead of the new orbit blended in")
     b.add_argument("--first-only", action="store_true",
                    help="solve only each walk's first task and execute it --steps times (--repeat-first without "
                         "the other steps' solves)")

@@ -4,6 +4,7 @@ transition step that starts where the previous step ends and ends on the new tas
 Reduced walking problem (8 knots, as tests/test_talos_walk.py); real solves, no stand-ins."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -261,3 +262,31 @@ def test_repaired_predictions_walks_are_planned_like_the_optimums(planner, tmp_p
     np.testing.assert_allclose(t.X[0], steps[0].X[0], atol=1e-6)  # from where the first repaired step ends
     np.testing.assert_allclose(t.X[-1, :12], steps[2].X[-1, :12], atol=1e-6)  # onto the repaired b's orbit
     assert plan_summary(steps)["transitions"] == 1 and plan_summary(steps)["unconverged"] == 0
+
+
+@pytest.mark.parametrize("policy", ["blend", "repeat"])
+def test_a_failed_transition_blends_in_the_new_orbit_or_repeats_the_step_before(policy, monkeypatch):
+    """What a walk executes where a transition step does not converge (WalkPlanner.transition is
+    made to fail here: the policy after it is what is tested; no solve runs)."""
+    z = np.load(FIXTURE)
+    names = [str(n) for n in z["param_names"]]
+    ta = dict(zip(names, z["tau"].tolist()))
+    tb = {**ta, "step_length": ta["step_length"] + 0.01}
+    a = PlannedStep(tau=ta, X=z["X"], T=float(z["T"]), U=z["U"], base_v0=z["extra_base_v"][0], converged=True)
+    Xb = z["X"].copy()
+    Xb[:, :12] += 0.01  # another orbit: it does not start where a's ends
+    b = dataclasses.replace(a, tau=tb, X=Xb)
+    wp = WalkPlanner(TalosWalkProblem(CONFIG), failed_transition=policy)
+    calls = []
+    monkeypatch.setattr(wp, "transition", lambda prev, step: calls.append((prev, step)) or None)
+    steps = wp.plan_walk([ta, tb, tb], periodic=[a, b, b])
+    if policy == "blend":
+        assert steps[1].X is Xb and steps[1].fallback == "transition failed" and steps[2] is b
+        assert len(calls) == 1  # the robot is on b's orbit after the blend
+    else:
+        for s in steps[1:]:  # a again, with b recorded as asked for; the change is tried at every step
+            assert s.X is a.X and s.fallback == "transition failed; repeat" and s.requested == tb
+            assert not s.transition
+        assert len(calls) == 2 and all(prev is a for prev, _ in calls)
+    with pytest.raises(ValueError, match="failed_transition"):
+        WalkPlanner(TalosWalkProblem(CONFIG), failed_transition="jump")

@@ -25,8 +25,11 @@ executed, and records what it did on each step (`PlannedStep.fallback`, `.reques
    (`transition_bounds`): a step of task k that joins the two orbits. After it the robot is on task
    k's periodic orbit, so that a next step of the same task is the periodic optimum itself and every
    step starts exactly where the previous one ended. Warm-started from task k's periodic optimum
-   (~1-2 CPU s). A transition that does not converge is not executed: the periodic optimum is,
-   with the executor's position blend, as before ("transition failed").
+   (~1-2 CPU s). A transition that does not converge is not executed. With
+   ``failed_transition='blend'`` (default) the new task's periodic optimum is, with the executor's
+   position blend ("transition failed"): a jump between orbits that do not meet. With 'repeat' the
+   step before is repeated instead ("transition failed; repeat"): the robot stays on the orbit it
+   is on, the request is recorded, and the next step tries the change again from there.
 """
 from __future__ import annotations
 
@@ -42,6 +45,7 @@ from gtl_pipeline.robots.mirror import mirror_q
 from .walk import NJ, PlannedStep
 
 PERIODIC_ROWS = ("periodicity", "impact_periodicity")
+FAILED_TRANSITION = ("blend", "repeat")  # what a walk executes where a transition step does not converge
 DEFAULT_FREE = ("step_length", "duration")
 
 
@@ -108,9 +112,13 @@ class WalkPlanner:
     """Plans walks of one problem (the NLP built once); see the module docstring."""
 
     def __init__(self, problem, *, fallback: bool = True, transitions: bool = True,
-                 free: Sequence[str] = DEFAULT_FREE, continuation: int = 6, step_iter: int = 100):
+                 free: Sequence[str] = DEFAULT_FREE, continuation: int = 6, step_iter: int = 100,
+                 failed_transition: str = "blend"):
         self.problem = problem
         self.fallback, self.transitions = bool(fallback), bool(transitions)
+        if failed_transition not in FAILED_TRANSITION:
+            raise ValueError(f"failed_transition must be one of {', '.join(FAILED_TRANSITION)}, got {failed_transition!r}")
+        self.failed_transition = failed_transition
         unknown = [n for n in free if n not in problem.task_space.names]
         if unknown:
             raise ValueError(f"free parameters {unknown} are not in the task space")
@@ -204,13 +212,19 @@ class WalkPlanner:
             p = self.periodic(task) if periodic is None else periodic[k]
             if not p.converged and self.fallback:
                 p = self.recover(task, orbit, p)
-            step = p
+            step, joined = p, True
             if (self.transitions and orbit is not None and p.converged and
                     not np.array_equal(orbit.X[0], p.X[0])):
                 t = self.transition(orbit, p)
-                step = t if t is not None else replace(p, fallback=(p.fallback + "; " if p.fallback else "")
-                                                       + "transition failed")
-            if p.converged:
+                joined = t is not None
+                if joined:
+                    step = t
+                elif self.failed_transition == "repeat":  # stay on the orbit the robot is on
+                    step = replace(orbit, fallback=(p.fallback + "; " if p.fallback else "") + "transition failed; repeat",
+                                   requested=dict(p.requested or task), transition=False)
+                else:
+                    step = replace(p, fallback=(p.fallback + "; " if p.fallback else "") + "transition failed")
+            if p.converged and (joined or self.failed_transition == "blend"):
                 orbit = p
             out.append(step)
             if log is not None:
