@@ -49,6 +49,7 @@ class StageNLP:
     bounds_w: object  # the transcription's bounds(tau)
     g_old: np.ndarray  # per row: the transcription's row it is (bounds, multiplier), -1 for the new states' rows
     samples: ca.Function  # (y, tau) -> X_samples [L_T, p], each sample from one stage's variables
+    per_knot: int  # the transcription's variables per knot (q, v, a, vb, ab, f)
 
     @property
     def n_y(self) -> int:
@@ -89,8 +90,7 @@ class StageNLP:
         """y from a point w of the transcription: ahat, the carried copy and the running sums filled in
         (consistent when w satisfies the collocation and the means)."""
         w = np.asarray(w, float).ravel()
-        N = len(self.mean_weights) - 1
-        P_K = (len(w) - 25) // (N + 1)
+        N, P_K = len(self.mean_weights) - 1, self.per_knot
         y = np.zeros(self.n_y)
         y[self.w_index] = w
         K = w[:(N + 1) * P_K].reshape(N + 1, P_K)
@@ -310,7 +310,7 @@ def stage_nlp(pb, tr) -> StageNLP:
     assert len(g_old) == nlp.n_g
     return StageNLP(nlp=nlp, nx=nx, nu=nu, ng=ng, w_index=w_index, ahat_index=ahat, copy_index=copy,
                     sum_index=ssum, mean_weights=wq[0], mean_inputs=mean_inputs, bounds_w=tr.bounds,
-                    g_old=np.asarray(g_old, dtype=np.int64), samples=samples)
+                    g_old=np.asarray(g_old, dtype=np.int64), samples=samples, per_knot=P_K)
 
 
 def fatrop_oracle(stage: StageNLP, extra=None, **compiled_kw) -> dict:
