@@ -26,10 +26,12 @@ executed, and records what it did on each step (`PlannedStep.fallback`, `.reques
    k's periodic orbit, so that a next step of the same task is the periodic optimum itself and every
    step starts exactly where the previous one ended. Warm-started from task k's periodic optimum
    (~1-2 CPU s). A transition that does not converge is not executed. With
-   ``failed_transition='blend'`` (default) the new task's periodic optimum is, with the executor's
-   position blend ("transition failed"): a jump between orbits that do not meet. With 'repeat' the
-   step before is repeated instead ("transition failed; repeat"): the robot stays on the orbit it
-   is on, the request is recorded, and the next step tries the change again from there.
+   ``failed_transition='repeat'`` (the default since 2026-12-22) the step before is repeated
+   instead ("transition failed; repeat"): the robot stays on the orbit it is on, the request is
+   recorded, and the next step tries the change again from there. With 'blend' (the earlier
+   behaviour) the new task's periodic optimum is executed with the executor's position blend
+   ("transition failed"): a jump between orbits that do not meet. Of the 9 walks with a failed
+   transition over five walk seeds (docs/simulation.md), 'blend' walked 2, 'repeat' 4, none lost.
 """
 from __future__ import annotations
 
@@ -113,7 +115,7 @@ class WalkPlanner:
 
     def __init__(self, problem, *, fallback: bool = True, transitions: bool = True,
                  free: Sequence[str] = DEFAULT_FREE, continuation: int = 6, step_iter: int = 100,
-                 failed_transition: str = "blend"):
+                 failed_transition: str = "repeat"):
         self.problem = problem
         self.fallback, self.transitions = bool(fallback), bool(transitions)
         if failed_transition not in FAILED_TRANSITION:
