@@ -21,6 +21,7 @@ so this is the same NLP re-parametrised: the same optima (tests/test_stage_nlp.p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -55,6 +56,11 @@ class StageNLP:
     def n_y(self) -> int:
         return self.nlp.n_w
 
+    @cached_property
+    def collocation_rows(self) -> np.ndarray:
+        """Mask of the rows that are the defects (the dynamics of q and v): never released."""
+        return np.array([n == "collocation" for n in self.nlp.row_names])
+
     def bounds(self, tau, w_bounds=None):
         """(lby, uby, lbg, ubg) from the transcription's (lbw, ubw, lbg, ubg) (its own for tau unless
         given): the new states free, the new rows equalities. A given set must keep the defects."""
@@ -66,7 +72,7 @@ class StageNLP:
             lbg_w, ubg_w = np.asarray(lbg_w, float), np.asarray(ubg_w, float)
             kept = self.g_old >= 0
             lbg[kept], ubg[kept] = lbg_w[self.g_old[kept]], ubg_w[self.g_old[kept]]
-            dyn = np.array([n == "collocation" for n in self.nlp.row_names])
+            dyn = self.collocation_rows
             if (lbg[dyn] != 0).any() or (ubg[dyn] != 0).any():
                 raise ValueError("stage order: the collocation rows are the dynamics; they cannot be released")
         return lby, uby, lbg, ubg
