@@ -268,9 +268,9 @@ class BlockNLP:
         """NLP dict (MX) and nlpsol options {grad_f, jac_g, hess_lag} over the compiled block code.
 
         full_hessian: also "lagrangian": (x, p, lam_f, lam_g) -> (the Lagrangian's gradient, its whole
-        symmetric Hessian), what fatrop's interface asks for (`nlp_hess_l`), both triangles scattered
-        from the block Hessians directly and J^T lam_g from the Jacobian's nonzeros: no transposes of
-        the big matrices at every evaluation.
+        symmetric Hessian), what fatrop's interface asks for (`nlp_hess_l`): both triangles scattered
+        from the block Hessians directly, and the gradient from each kind's compiled reverse mode,
+        so that no big matrix is transposed and no Jacobian evaluated at every call.
 
         drop_hessian: names of block kinds whose rows' curvature is left out of hess_lag (their
         Jacobian stays exact): an inexact Newton matrix with fewer couplings between knots
@@ -298,21 +298,26 @@ class BlockNLP:
         f_tot = 0
         g_tot = ca.Function("offsets", [self.p], [self._offset()])(p)
         grad_tot = ca.MX(self.n_w, 1)
+        grad_L = ca.MX(self.n_w, 1)  # full_hessian: sigma grad f + J^T lam_g, by each kind's compiled reverse mode
         jac_vals, hess_vals = [], []
         for gi, grp in enumerate(self.groups):
             k, n = grp.kind, grp.n
             Xg = ca.reshape(w[grp.var_idx.reshape(-1).tolist()], k.nx, n)  # column i = instance i
             Pg = P_all[gi]
             A = self._A(gi)
-            Fg, Cg = ext[f"{k.name}_val"].map(n)(Xg, Pg)
+            val = ext[f"{k.name}_val"]
+            Fg, Cg = val.map(n)(Xg, Pg)
             f_tot += ca.sum2(Fg)
             g_tot = g_tot + ca.mtimes(A, ca.vec(Cg))
             grad_tot += ca.mtimes(self._scatter(grp), ca.vec(ext[f"{k.name}_grad"].map(n)(Xg, Pg)))
             jac_vals.append(ca.vec(ext[f"{k.name}_jac"].map(n)(Xg, Pg)))
+            lam_c = ca.reshape(ca.mtimes(A.T, lam_g), k.nc, n)
+            if full_hessian:  # adj1_<kind>_val, compiled beside the value (val_unit)
+                adj_x = val.reverse(1).map(n)(Xg, Pg, Fg, Cg, ca.repmat(sigma, 1, n), lam_c)[0]
+                grad_L += ca.mtimes(self._scatter(grp), ca.vec(adj_x))
             if k.name in drop_hessian:
                 hess_vals.append(ca.MX(0, 1))
                 continue
-            lam_c = ca.reshape(ca.mtimes(A.T, lam_g), k.nc, n)
             hess_vals.append(ca.vec(ext[f"{k.name}_hess"].map(n)(Xg, Pg, ca.repmat(sigma, 1, n), lam_c)))
         spJ, MJ = self._assembly("jac", lib["sparsity"])
         sp_h = [(sj, ca.Sparsity(g.kind.nx, g.kind.nx) if g.kind.name in drop_hessian else sh)
@@ -324,15 +329,6 @@ class BlockNLP:
         if full_hessian:
             spF, MF = self._assembly("hess_full", sp_h, key=tuple(sorted(drop_hessian)))
             H_full = ca.MX(spF, sum(ca.mtimes(M, v) for M, v in zip(MF, hess_vals)))
-            grad_L = ca.MX(self.n_w, 1)  # sigma grad f + J^T lam_g, from each kind's compiled reverse mode (adj1_)
-            for gi, grp in enumerate(self.groups):
-                k, n = grp.kind, grp.n
-                Xg = ca.reshape(w[grp.var_idx.reshape(-1).tolist()], k.nx, n)
-                val = ext[f"{k.name}_val"]
-                Fg, Cg = val.map(n)(Xg, P_all[gi])
-                lam_c = ca.reshape(ca.mtimes(self._A(gi).T, lam_g), k.nc, n)
-                adj_x = val.reverse(1).map(n)(Xg, P_all[gi], Fg, Cg, ca.repmat(sigma, 1, n), lam_c)[0]
-                grad_L += ca.mtimes(self._scatter(grp), ca.vec(adj_x))
         if extra is not None:
             ws, pe, fe = extra
             s = ca.SX.sym("s")
