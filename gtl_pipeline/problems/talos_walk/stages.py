@@ -235,12 +235,14 @@ def stage_nlp(pb, tr) -> StageNLP:
         by_row.setdefault(r, []).append((g, o, wgt))
     stage_rows: list[list[int]] = [[] for _ in range(N + 1)]
     means = []  # old rows that are weighted sums over the knots
+    colloc = {}  # (interval k, output) -> old row: the defects' rows, now the dynamics' first 2 * NJ
     for r in range(old.n_g):
         terms = by_row[r]
         groups = {g for g, _, _ in terms}
         if gi_o in groups:
             if groups != {gi_o} or old.row_names[r] != "collocation":
                 raise ValueError(f"stage order: row {r} ({old.row_names[r]}) mixes the interval block with others")
+            colloc[divmod(terms[0][1], int_grp.kind.nc)] = r
             continue  # the defects: now the dynamics
         if len(terms) > 1:
             if groups != {gk_o}:
@@ -265,11 +267,6 @@ def stage_nlp(pb, tr) -> StageNLP:
         raise ValueError("stage order: the three gait means must share their knot weights")
     offsets = old._offsets
 
-    colloc = {}  # (interval k, output) -> old row: the defects' rows, now the dynamics' first 2 * NJ
-    for r in range(old.n_g):
-        (g, o, _), = by_row[r][:1]
-        if g == gi_o:
-            colloc[divmod(o, int_grp.kind.nc)] = r
     g_old = []  # per new row: the old row it is (its bounds and multiplier), or -1
     ng = []
     for k in range(N + 1):
@@ -327,12 +324,12 @@ def fatrop_oracle(stage: StageNLP, extra=None, **compiled_kw) -> dict:
     c = stage.nlp.compiled(extra=extra, full_hessian=True, **compiled_kw)
     nlp, o = c["nlp"], c["options"]
     w, p = nlp["x"], nlp["p"]
-    f, grad = o["grad_f"](w, p)
+    grad = o["grad_f"](w, p)[1]
     g, J = o["jac_g"](w, p)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", stage.nlp.n_g)
-    cache = {
-        "nlp_f": ca.Function("nlp_f", [w, p], [f], ["x", "p"], ["f"]),
-        "nlp_g": ca.Function("nlp_g", [w, p], [g], ["x", "p"], ["g"]),
+    cache = {  # f and g from the values alone (a call of grad_f or jac_g would evaluate the derivatives too)
+        "nlp_f": ca.Function("nlp_f", [w, p], [nlp["f"]], ["x", "p"], ["f"]),
+        "nlp_g": ca.Function("nlp_g", [w, p], [nlp["g"]], ["x", "p"], ["g"]),
         "nlp_grad_f": ca.Function("nlp_grad_f", [w, p], [grad], ["x", "p"], ["grad_f_x"]),
         "nlp_jac_g": ca.Function("nlp_jac_g", [w, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
         "nlp_hess_l": ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], list(c["lagrangian"](w, p, lam_f, lam_g)),
